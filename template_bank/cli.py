@@ -1,0 +1,107 @@
+"""``python -m template_bank {validate,info,merge}``: inspect, check and join banks.
+
+Exit codes: 0 success (valid), 1 the bank is invalid or cannot be read, 2 bad command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from .exceptions import BankError
+from .merge import merge_banks
+from .reader import Bank
+from .validate import validate_bank
+
+
+def _validate(args) -> int:
+    status = 0
+    for path in args.files:
+        problems = validate_bank(path, max_problems=args.max_problems)
+        if problems:
+            status = 1
+            capped = " (the first ones)" if len(problems) >= args.max_problems else ""
+            print(f"INVALID {path}: {len(problems)} problem(s){capped}:", file=sys.stderr)
+            for message in problems:
+                print(f"  {message}", file=sys.stderr)
+        else:
+            print(f"OK {path}")
+    return status
+
+
+def summary(path: str) -> dict:
+    """Machine-readable description of a bank (what ``info --json`` prints)."""
+    with Bank(path) as bank:
+        obj_ids = bank.read("obj_id")
+        counts = dict(zip(*np.unique(obj_ids, return_counts=True), strict=True))
+        feats = bank.features
+        return {
+            "path": str(path), "kind": bank.kind, "schema_version": bank.schema_version,
+            "num_rows": len(bank), "image_size": list(bank.image_size),
+            "fields": list(bank.fields), "producer": bank.producer,
+            "created_utc": bank.created_utc,
+            "objects": [{"obj_id": o.obj_id, "name": o.name, "diameter_mm": o.diameter_mm,
+                         "symmetric": o.is_symmetric, "rows": int(counts.get(o.obj_id, 0))}
+                        for o in bank.objects],
+            "features": None if feats is None else {
+                "extractor": feats.extractor, "checkpoint_sha256": feats.checkpoint_sha256,
+                "shape": list(feats.shape), "dtype": feats.dtype, "complete": feats.complete},
+        }
+
+
+def _info(args) -> int:
+    info = summary(args.file)
+    if args.json:
+        print(json.dumps(info, indent=1))
+        return 0
+    h, w = info["image_size"]
+    print(f"{info['path']}: {info['kind']} bank, schema {info['schema_version']}, "
+          f"{info['num_rows']} rows of {w}x{h}, by {info['producer']} at {info['created_utc']}")
+    for obj in info["objects"]:
+        sym = ", symmetric" if obj["symmetric"] else ""
+        print(f"  obj {obj['obj_id']:>4} {obj['name']:<20} {obj['rows']:>7} rows, "
+              f"diameter {obj['diameter_mm']:.1f} mm{sym}")
+    feats = info["features"]
+    print("  features: " + ("none" if feats is None else
+                            f"{feats['extractor']} {feats['shape']} {feats['dtype']} "
+                            f"ckpt {feats['checkpoint_sha256'][:12]}"
+                            f"{'' if feats['complete'] else ' (INCOMPLETE)'}"))
+    return 0
+
+
+def _merge(args) -> int:
+    out = merge_banks(args.out, args.shards, overwrite=args.overwrite)
+    print(f"merged {len(args.shards)} shards into {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m template_bank", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("validate", help="check files against the contract (SCHEMA.md)")
+    p.add_argument("files", nargs="+", help="bank or query-set files")
+    p.add_argument("--max-problems", type=int, default=50, help="stop after this many findings")
+    p.set_defaults(run=_validate)
+    p = sub.add_parser("info", help="print a summary of a bank")
+    p.add_argument("file")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(run=_info)
+    p = sub.add_parser("merge", help="join shards into one self-contained bank")
+    p.add_argument("out", help="output bank (written atomically)")
+    p.add_argument("shards", nargs="+", help="complete shard banks, in row order")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.set_defaults(run=_merge)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except BankError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1

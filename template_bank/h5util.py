@@ -1,0 +1,74 @@
+"""Small HDF5 helpers shared by the writer, reader, validator and merger."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .exceptions import NotABankError
+
+STR_DTYPE = h5py.string_dtype("utf-8")
+
+
+def write_str_column(group: h5py.Group, name: str, values: list[str]) -> None:
+    group.create_dataset(name, data=np.array(values, dtype=object), dtype=STR_DTYPE)
+
+
+def read_str_column(dataset: h5py.Dataset) -> list[str]:
+    return [v.decode("utf-8") if isinstance(v, bytes) else str(v) for v in dataset[()]]
+
+
+def write_json(group: h5py.Group, name: str, value) -> None:
+    """JSON as a scalar UTF-8 string dataset (attributes are limited to 64 KiB)."""
+    if name in group:
+        del group[name]
+    group.create_dataset(name, data=json.dumps(value, sort_keys=True, indent=1), dtype=STR_DTYPE)
+
+
+def read_json(group: h5py.Group, name: str):
+    raw = group[name][()]
+    return json.loads(raw.decode("utf-8") if isinstance(raw, bytes) else raw)
+
+
+def attr_str(obj: h5py.HLObject, name: str, default: str | None = None) -> str | None:
+    if name not in obj.attrs:
+        return default
+    value = obj.attrs[name]
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
+    """Open an HDF5 file with an error that names the file and says what is wrong with it."""
+    path = Path(path)
+    if mode == "r":
+        if not path.exists():
+            raise NotABankError(f"{path}: no such file")
+        if not path.is_file():
+            raise NotABankError(f"{path}: not a regular file")
+        if not h5py.is_hdf5(path):
+            raise NotABankError(f"{path}: not an HDF5 file (wrong signature; truncated or "
+                                f"another format)")
+    try:
+        return h5py.File(path, mode)
+    except OSError as err:
+        raise NotABankError(f"{path}: cannot be opened as HDF5 ({err}); the file is probably "
+                            f"truncated or was being written when its writer died") from err
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def row_chunks(n: int, step: int):
+    """Yield slices covering range(n) in blocks of ``step`` rows."""
+    for start in range(0, n, step):
+        yield slice(start, min(n, start + step))

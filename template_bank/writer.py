@@ -1,0 +1,327 @@
+"""Streaming, resumable, atomic writer of template banks and query sets (see ``SCHEMA.md``).
+
+Rows are appended in batches to ``OUT.partial``; ``close()`` validates the whole file, writes the
+``complete`` flag last and renames it to ``OUT``. A crash leaves only ``OUT.partial``, whose
+``complete`` flag is false, so nothing that was interrupted ever reads as a finished bank.
+
+    with BankWriter("bank.h5", "templates", (224, 224), config=cfg, producer="me 1.0") as w:
+        w.add_object(ObjectInfo(6, "cat", 172.0))
+        w.append({"rgb": ..., "mask": ..., "depth_mm": ..., ...})   # arrays with axis 0 = row
+
+``mode="resume"`` continues an interrupted ``OUT.partial`` (or a finished ``OUT``), and
+``existing()`` tells the producer which rows are already there; ``mode="append"`` adds rows to a
+finished bank through a copy, so the original stays valid until the new one is complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import warnings
+from datetime import UTC, datetime
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import schema
+from .exceptions import BankError, NotABankError, ValidationError
+from .h5util import attr_str, open_h5, read_json, write_json
+from .objects import ObjectInfo, read_objects, write_objects
+
+MODES = ("create", "resume", "append")
+_SMALL_CHUNK = 4096  # rows per chunk for per-row scalars and poses
+
+
+def partial_path(path: str | os.PathLike) -> Path:
+    return Path(f"{path}.partial")
+
+
+def library_versions() -> dict:
+    from . import __version__
+
+    return {"python": sys.version.split()[0], "numpy": np.__version__, "h5py": h5py.__version__,
+            "hdf5": h5py.version.hdf5_version, "template_bank": __version__}
+
+
+class BankWriter:
+    """Write one bank. Arrays follow ``schema.FIELDS``; pass depth as float ``depth_mm``."""
+
+    def __init__(self, path: str | os.PathLike, kind: str, image_size: tuple[int, int], *,
+                 config: dict, producer: str, versions: dict | None = None,
+                 mode: str = "create", optional_fields: tuple[str, ...] = (),
+                 depth_scale_mm: float = schema.DEFAULT_DEPTH_SCALE_MM,
+                 gzip_level: int = schema.DEFAULT_GZIP_LEVEL, overwrite: bool = False):
+        schema.check_kind(kind)
+        if mode not in MODES:
+            raise ValueError(f"mode {mode!r} is not one of {MODES}")
+        self.path, self.partial = Path(path), partial_path(path)
+        self.kind = kind
+        self.height, self.width = (int(v) for v in image_size)
+        self.config = json.loads(json.dumps(config))  # fails early on non-JSON values
+        self.fields = self._select_fields(optional_fields)
+        self._gzip = int(gzip_level)
+        self._depth_scale = float(depth_scale_mm)
+        if not self.path.parent.is_dir():
+            raise BankError(f"{self.path}: output folder {self.path.parent} does not exist")
+        if not os.access(self.path.parent, os.W_OK):
+            raise BankError(f"{self.path}: output folder {self.path.parent} is not writable")
+        self._producer, self._versions = str(producer), dict(versions or {})
+        if mode == "create":
+            if self.path.exists() and not overwrite:
+                raise BankError(f"{self.path}: exists; pass overwrite=True, or mode='resume' / "
+                                f"'append' to add to it")
+            self._create(producer, versions or {})
+        elif mode == "append" or not self.partial.exists():
+            if not self.path.exists():
+                if mode == "append":
+                    raise BankError(f"{self.path}: cannot append, no such bank")
+                self._create(producer, versions or {})
+            else:
+                self._start_append()
+        else:
+            self._resume()
+
+    # ----------------------------------------------------------------- set-up
+    def _select_fields(self, optional: tuple[str, ...]) -> list[schema.Field]:
+        allowed = {f.name for f in schema.fields_for(self.kind)}
+        required = {f.name for f in schema.required_fields(self.kind)}
+        for name in optional:
+            if name not in allowed:
+                raise ValueError(f"optional field {name!r} is not part of a {self.kind} bank; "
+                                 f"allowed: {sorted(allowed - required)}")
+        return [f for f in schema.FIELDS if f.name in required or f.name in optional]
+
+    def _create(self, producer: str, versions: dict) -> None:
+        self.partial.unlink(missing_ok=True)
+        self._h5 = h5py.File(self.partial, "w")
+        attrs = self._h5.attrs
+        attrs["format"] = schema.FORMAT_NAME
+        attrs["schema_version"] = schema.SCHEMA_VERSION
+        attrs["kind"] = self.kind
+        attrs["complete"] = False
+        attrs["created_utc"] = datetime.now(UTC).isoformat(timespec="seconds")
+        attrs["producer"] = str(producer)
+        attrs["image_height"] = self.height
+        attrs["image_width"] = self.width
+        for key, value in schema.CONVENTIONS.items():
+            attrs[key] = value
+        meta = self._h5.create_group("meta")
+        write_json(meta, "config", self.config)
+        write_json(meta, "versions", {**library_versions(), **versions})
+        self._h5.create_group("objects")
+        group = self._h5.create_group(self.kind)
+        group.attrs["rows_committed"] = 0
+        for f in self.fields:
+            self._create_dataset(group, f)
+        self._objects: dict[int, ObjectInfo] = {}
+        self._order: list[int] = []  # object ids in row order (rows are contiguous per object)
+        self._counts: dict[int, int] = {}
+        self._write_objects()
+
+    def _create_dataset(self, group: h5py.Group, f: schema.Field) -> None:
+        row = f.row_shape(self.height, self.width)
+        chunk_rows = 1 if f.is_image else _SMALL_CHUNK
+        ds = group.create_dataset(f.name, shape=(0, *row), maxshape=(None, *row), dtype=f.dtype,
+                                  chunks=(chunk_rows, *row), compression="gzip",
+                                  compression_opts=self._gzip, shuffle=True)
+        ds.attrs["unit"] = f.unit
+        ds.attrs["doc"] = f.doc
+        if f.name == "depth":
+            ds.attrs["depth_scale_mm"] = self._depth_scale
+
+    def _start_append(self) -> None:
+        from .reader import check_header
+
+        check_header(self.path)
+        shutil.copyfile(self.path, self.partial)
+        self._open_existing(self.partial)
+        self._h5.attrs["complete"] = False
+        self._h5.flush()
+
+    def _resume(self) -> None:
+        try:
+            self._open_existing(self.partial)
+        except (NotABankError, OSError, KeyError) as err:
+            warnings.warn(f"{self.partial}: interrupted bank is damaged ({err}); starting over",
+                          stacklevel=3)
+            self._h5 = None
+            self._create(self._producer, self._versions)
+
+    def _open_existing(self, path: Path) -> None:
+        self._h5 = open_h5(path, "r+")
+        attrs = self._h5.attrs
+        schema.check_version(attr_str(self._h5, "schema_version", "0.0.0"), str(path))
+        if attr_str(self._h5, "kind") != self.kind:
+            raise BankError(f"{path}: holds {attr_str(self._h5, 'kind')}, not {self.kind}")
+        if (int(attrs["image_height"]), int(attrs["image_width"])) != (self.height, self.width):
+            raise BankError(f"{path}: image size {attrs['image_height']}x{attrs['image_width']} "
+                            f"differs from the requested {self.height}x{self.width}")
+        old = read_json(self._h5["meta"], "config")
+        if old != self.config:
+            diff = sorted(k for k in set(old) | set(self.config)
+                          if old.get(k) != self.config.get(k))
+            raise BankError(f"{path}: written with another configuration (differs in {diff}); "
+                            f"use the same options, or remove the file to start over")
+        group = self._h5[self.kind]
+        present = {f.name for f in self.fields}
+        if set(group.keys()) != present:
+            raise BankError(f"{path}: has fields {sorted(group.keys())}, this writer expects "
+                            f"{sorted(present)}")
+        n = int(group.attrs["rows_committed"])
+        for name in group:  # drop rows of a batch that was interrupted before it was committed
+            group[name].resize(n, axis=0)
+        objects, _, counts = read_objects(self._h5["objects"])
+        self._objects = {o.obj_id: o for o in objects}
+        self._order = [o.obj_id for o, c in zip(objects, counts, strict=True) if c > 0]
+        self._counts = {o.obj_id: int(c) for o, c in zip(objects, counts, strict=True)}
+        if "depth" in group:
+            self._depth_scale = float(group["depth"].attrs["depth_scale_mm"])
+
+    # ----------------------------------------------------------------- writing
+    @property
+    def num_rows(self) -> int:
+        return int(self._h5[self.kind].attrs["rows_committed"])
+
+    def add_object(self, obj: ObjectInfo) -> None:
+        """Declare an object before appending its rows; on resume it must equal the stored one."""
+        known = self._objects.get(obj.obj_id)
+        if known is not None:
+            if not known.same_object(obj):
+                raise BankError(f"{self.partial}: object {obj.obj_id} ({obj.name}) differs from "
+                                f"the one already in the bank ({known})")
+            return
+        self._objects[obj.obj_id] = obj
+        self._write_objects()
+
+    def set_meta(self, name: str, value) -> None:
+        """Store JSON ``value`` as ``/meta/<name>`` (e.g. ``merge_sources``)."""
+        if name in ("config", "versions"):
+            raise BankError(f"/meta/{name} is written by the writer itself")
+        write_json(self._h5["meta"], name, value)
+
+    def existing(self, *names: str) -> dict[str, np.ndarray]:
+        """Columns of the rows already committed (e.g. ``existing("obj_id", "view_id")``)."""
+        group = self._h5[self.kind]
+        return {name: group[name][: self.num_rows] for name in names}
+
+    def append(self, rows: dict[str, np.ndarray]) -> None:
+        """Append a batch; every array has the same length along axis 0."""
+        arrays = self._check_batch(rows)
+        n = len(arrays["obj_id"])
+        if n == 0:
+            return
+        order = self._check_contiguous(arrays["obj_id"])
+        group = self._h5[self.kind]
+        start = self.num_rows
+        for name, values in arrays.items():
+            group[name].resize(start + n, axis=0)
+            group[name][start:start + n] = values
+        ids, counts = np.unique(arrays["obj_id"], return_counts=True)
+        for obj_id, count in zip(ids.tolist(), counts.tolist(), strict=True):
+            self._counts[obj_id] = self._counts.get(obj_id, 0) + count
+        group.attrs["rows_committed"] = start + n  # the batch counts only once this is written
+        self._order = order
+        self._write_objects()
+        self._h5.flush()
+
+    def _check_batch(self, rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        rows = dict(rows)
+        if "depth_mm" in rows:
+            rows["depth"] = self._quantize_depth(np.asarray(rows.pop("depth_mm")))
+        expected = {f.name for f in self.fields}
+        if set(rows) != expected:
+            missing, extra = sorted(expected - set(rows)), sorted(set(rows) - expected)
+            raise BankError(f"{self.partial}: batch fields do not match the bank "
+                            f"(missing {missing}, unexpected {extra})")
+        n = len(np.asarray(rows["obj_id"]))
+        out = {}
+        for f in self.fields:
+            value = np.asarray(rows[f.name])
+            shape = (n, *f.row_shape(self.height, self.width))
+            if value.shape != shape:
+                raise BankError(f"{self.partial}: {f.name} has shape {value.shape}, expected "
+                                f"{shape}")
+            if f.dtype == "uint8" and value.dtype != np.uint8:
+                raise BankError(f"{self.partial}: {f.name} must be uint8, got {value.dtype}")
+            if value.dtype.kind == "f" and not np.isfinite(value).all():
+                raise BankError(f"{self.partial}: {f.name} contains NaN or inf "
+                                f"(batch rows {np.unique(np.nonzero(~np.isfinite(value))[0])})")
+            out[f.name] = value.astype(f.dtype, copy=False)
+        unknown = set(np.unique(out["obj_id"]).tolist()) - set(self._objects)
+        if unknown:
+            raise BankError(f"{self.partial}: rows for undeclared objects {sorted(unknown)}; "
+                            f"call add_object() first")
+        return out
+
+    def _quantize_depth(self, depth_mm: np.ndarray) -> np.ndarray:
+        if not np.isfinite(depth_mm).all():
+            raise BankError(f"{self.partial}: depth_mm contains NaN or inf")
+        raw = np.rint(depth_mm / self._depth_scale)
+        if raw.min(initial=0) < 0 or raw.max(initial=0) > np.iinfo(np.uint16).max:
+            raise BankError(f"{self.partial}: depth_mm outside [0, "
+                            f"{np.iinfo(np.uint16).max * self._depth_scale:g}] mm for "
+                            f"depth_scale_mm={self._depth_scale}")
+        return raw.astype(np.uint16)
+
+    def _check_contiguous(self, obj_ids: np.ndarray) -> list[int]:
+        """The object order after this batch; rows of one object must stay contiguous."""
+        order = list(self._order)
+        runs = obj_ids[np.r_[True, obj_ids[1:] != obj_ids[:-1]]].tolist()
+        previous = order[-1] if order else None
+        started = set(order)
+        for obj_id in runs:
+            if obj_id == previous:
+                continue
+            if obj_id in started:
+                raise BankError(f"{self.partial}: rows of object {obj_id} must be contiguous, but "
+                                f"rows of object {previous} came in between; write objects one "
+                                f"after another, or write shards and join them with "
+                                f"`python -m template_bank merge`")
+            started.add(obj_id)
+            order.append(obj_id)
+            previous = obj_id
+        return order
+
+    def _write_objects(self) -> None:
+        order = self._order + [i for i in self._objects if i not in self._order]
+        counts = np.array([self._counts.get(i, 0) for i in order], np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        write_objects(self._h5["objects"], [self._objects[i] for i in order], starts, counts)
+
+    # ----------------------------------------------------------------- finishing
+    def close(self) -> Path:
+        """Validate, mark complete and rename ``OUT.partial`` to ``OUT``; returns ``OUT``."""
+        from .validate import validate_bank
+
+        if self._h5 is None:
+            return self.path
+        self._objects = {i: self._objects[i] for i in self._order}
+        self._write_objects()
+        self._h5.close()
+        self._h5 = None
+        problems = validate_bank(self.partial, allow_incomplete=True)
+        if problems:
+            raise ValidationError(str(self.partial), problems)
+        with h5py.File(self.partial, "r+") as h5:
+            h5.attrs["complete"] = True  # the last write: the bank is finished only now
+        os.replace(self.partial, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Close without finishing; ``OUT.partial`` stays for ``mode='resume'``."""
+        if self._h5 is not None:
+            self._h5.flush()
+            self._h5.close()
+            self._h5 = None
+
+    def __enter__(self) -> BankWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
