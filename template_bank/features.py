@@ -108,10 +108,10 @@ class FeatureWriter:
         self._h5.flush()
 
     def close(self) -> None:
-        if self.rows_committed != self.num_rows:
+        done = self.rows_committed
+        if done != self.num_rows:
             self._h5.close()
-            raise BankError(f"{self.path}: features written for {self.rows_committed} of "
-                            f"{self.num_rows} rows")
+            raise BankError(f"{self.path}: features written for {done} of {self.num_rows} rows")
         self._group.attrs["created_utc"] = datetime.now(UTC).isoformat(timespec="seconds")
         self._group.attrs["complete"] = True
         self._h5.close()

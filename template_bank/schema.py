@@ -136,9 +136,12 @@ def parse_version(text: str) -> tuple[int, int, int]:
 
 def check_version(text: str, path: str = "") -> tuple[int, int, int]:
     """Accept any 1.y.z (a newer minor only adds optional content); refuse other majors."""
-    version = parse_version(text)
-    ours = parse_version(SCHEMA_VERSION)
     where = f"{path}: " if path else ""
+    try:
+        version = parse_version(text)
+    except SchemaVersionError as err:
+        raise SchemaVersionError(f"{where}{err}") from None
+    ours = parse_version(SCHEMA_VERSION)
     if version[0] != ours[0]:
         raise SchemaVersionError(
             f"{where}schema version {text} has major {version[0]}, but this template_bank "
