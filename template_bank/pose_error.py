@@ -1,4 +1,4 @@
-"""Pose errors of the paper: viewpoint angle (in-plane ignored) and rotation geodesic, with symmetry.
+"""Pose errors: viewpoint angle of the paper (in-plane ignored), rotation geodesic, symmetries.
 
 Conventions (the project's contract)
 ------------------------------------
@@ -159,6 +159,9 @@ def symmetry_transforms(sym: dict | None, continuous_steps: int = 360) -> np.nda
         (K, 3, 3) float64 rotations; K = n_disc + 1 without continuous symmetries, else
         (n_disc + 1) * continuous_steps * n_cont.
     """
+    if isinstance(continuous_steps, bool) or not isinstance(continuous_steps, int | np.integer) \
+            or continuous_steps < 1:
+        raise ValueError(f"continuous_steps must be an int >= 1, got {continuous_steps!r}")
     sym = sym or _NO_SYMMETRY
     discrete = _discrete_rotations(sym)
     axes = _continuous_axes(sym)

@@ -13,14 +13,31 @@ Conventions (the project's contract)
   lower ("level 2" = 642 vertices, "level 3" = 2562), because Blender's ``subdivisions=1`` is the
   bare icosahedron.
 * The base icosahedron has a vertex at the +z pole, an upper ring of 5 at ``z = 1/sqrt(5)`` with
-  azimuths 0, 72, ..., 288 deg (from +x towards +y), a lower ring at ``z = -1/sqrt(5)`` with
-  azimuths 36 + 72 k deg and the -z pole. This is the orientation of the reference; a golden-ratio
-  oriented icosahedron would give 305 upper views at level 3 instead of 301.
+  azimuths 36 + 72 k deg (from +x towards +y), a lower ring at ``z = -1/sqrt(5)`` with azimuths
+  72 k deg and the -z pole. This is the orientation of the reference's LINEMOD viewpoint files,
+  so our "lm" (301) and 1542 sets equal the reference's (a golden-ratio oriented icosahedron
+  would even give 305 upper views at level 3 instead of 301).
 * Subdivision keeps existing vertices at their indices and appends each edge midpoint once, in
   face order then edge order, so ``icosphere(L) == icosphere(L + 1)[:len(icosphere(L))]`` bit for
   bit: a vertex index (``view_id``) names the same direction at every level >= its own.
 * Template order is view-major, in-plane minor; in-plane angles are ``k * 360 / inplane_steps``
   deg (see :func:`template_bank.poses.apply_inplane` for their sense).
+
+Reference viewpoint files (measured; see ``tests/test_reference_viewpoints.py``)
+---------------------------------------------------------------------------------
+* ``half_sphere_level2.npy`` (301) and ``half_sphere_level2_and_level3.npy`` (1542 = 301 + 1241)
+  equal our "lm" and "lm" + "lm-train" sets, rotations included.
+* ``sphere_level2.npy`` (602, T-LESS coarse) is not the 642-sphere without its equator: it is the
+  301 upper views plus their mirror images through the xy plane. Our "tless" preset uses that
+  construction (hemisphere ``"upper+mirror"``) so that it equals the reference; the true
+  icosphere filter ``"no-equator"`` (also 602 views) stays available for custom sets.
+  Mirrored views get ``view_id = V + id`` of the upper vertex they mirror (V = vertex count).
+* ``sphere_level3.npy`` (2562, T-LESS dense) was sampled from an icosphere turned by 180 deg
+  about z relative to the LINEMOD files; our level 4 (and "tless-dense") follows the LINEMOD
+  orientation, so it is that set turned by 180 deg about z. The file also uses another
+  convention: its translation column holds ``-view_dir`` and its rotations carry an extra
+  180 deg in-plane turn. Any such turn only shifts the grid relative to the object: spacing and
+  counts are unchanged.
 """
 
 from __future__ import annotations
@@ -32,7 +49,7 @@ import numpy as np
 
 from .poses import apply_inplane, look_at
 
-HEMISPHERES = ("upper", "no-equator", "full")
+HEMISPHERES = ("upper", "no-equator", "full", "upper+mirror")
 # Equator vertices have z == 0.0 exactly (midpoints of +-1/sqrt(5) rings cancel exactly), so any
 # tiny threshold separates them; 1e-9 also tolerates directions recomputed from stored poses.
 _Z_EPS = 1e-9
@@ -50,6 +67,9 @@ def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
     lower = np.stack([r_ring * np.cos(lower_az), r_ring * np.sin(lower_az),
                       np.full(5, -z_ring)], axis=1)
     vertices = np.concatenate([[[0.0, 0.0, 1.0]], upper, lower, [[0.0, 0.0, -1.0]]])
+    # Turn by 180 deg about z (exact: a sign flip) to the reference's orientation: upper ring at
+    # 36 + 72 k deg, lower ring at 72 k deg; the connectivity below is unchanged by the turn.
+    vertices = vertices * np.array([-1.0, -1.0, 1.0]) + 0.0  # + 0.0 turns -0.0 into 0.0
     faces = []
     for k in range(5):
         u0, u1 = 1 + k, 1 + (k + 1) % 5
@@ -131,19 +151,35 @@ def select_views(level: int, hemisphere: str) -> np.ndarray:
     ----------
     level : int
         Icosphere subdivision level.
-    hemisphere : {"upper", "no-equator", "full"}
+    hemisphere : {"upper", "no-equator", "full", "upper+mirror"}
         "upper": z > 1e-9 (camera above the object's xy plane); "no-equator": |z| > 1e-9;
-        "full": every vertex.
+        "full": every vertex; "upper+mirror": the upper views followed by their mirror images
+        through the xy plane (the reference's T-LESS coarse set), numbered ``V + upper id``.
 
     Returns
     -------
     np.ndarray
-        (V',) int32 indices into ``icosphere(level)``.
+        (V',) int32 view ids; resolve them to directions with :func:`view_directions`.
     """
     z = icosphere(level)[:, 2]
+    if _check_hemisphere(hemisphere) == "upper+mirror":
+        upper = np.flatnonzero(z > _Z_EPS)
+        return np.concatenate([upper, len(z) + upper]).astype(np.int32)
     keep = {"upper": z > _Z_EPS, "no-equator": np.abs(z) > _Z_EPS,
             "full": np.ones(z.shape, bool)}[_check_hemisphere(hemisphere)]
     return np.flatnonzero(keep).astype(np.int32)
+
+
+def view_directions(level: int, view_ids: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 unit directions of view ids of ``level`` (mirrored ids included)."""
+    vertices = icosphere(level)
+    ids = np.asarray(view_ids, dtype=np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= 2 * len(vertices)):
+        raise ValueError(f"view ids must lie in [0, {2 * len(vertices)}) at level {level}")
+    mirrored = ids >= len(vertices)
+    dirs = vertices[np.where(mirrored, ids - len(vertices), ids)]
+    dirs[mirrored, 2] *= -1.0
+    return dirs
 
 
 def nearest_view(bank_dirs: np.ndarray, query_dirs: np.ndarray,
@@ -261,7 +297,8 @@ class ViewpointSpec:
         steps = self.inplane_steps
         if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
             raise ValueError(f"inplane_steps must be an int >= 1, got {steps!r}")
-        if not np.isfinite(self.distance_mm) or self.distance_mm <= 0:
+        if not isinstance(self.distance_mm, int | float | np.number) \
+                or not np.isfinite(self.distance_mm) or self.distance_mm <= 0:
             raise ValueError(f"distance_mm must be finite and > 0, got {self.distance_mm!r}")
 
     def __len__(self) -> int:
@@ -276,8 +313,9 @@ class ViewpointSpec:
 
 def _build_views(levels: np.ndarray, ids: np.ndarray, inplane_steps: int,
                  distance_mm: float) -> TemplateViews:
-    # icosphere(max level) holds every lower level's vertices at the same index.
-    dirs = icosphere(int(levels.max()))[ids]
+    dirs = np.empty((len(ids), 3))
+    for level in np.unique(levels).tolist():
+        dirs[levels == level] = view_directions(level, ids[levels == level])
     R_base, t_base = look_at(dirs, distance_mm)
     inplane = np.arange(inplane_steps) * (360.0 / inplane_steps)
     R, t = apply_inplane(R_base[:, None], t_base[:, None], inplane[None, :])
@@ -295,7 +333,7 @@ def _build_views(levels: np.ndarray, ids: np.ndarray, inplane_steps: int,
 PRESETS: dict[str, ViewpointSpec] = {
     "lm": ViewpointSpec(3, "upper", 1),
     "lm-train": ViewpointSpec(4, "upper", 1),
-    "tless": ViewpointSpec(3, "no-equator", 36),
+    "tless": ViewpointSpec(3, "upper+mirror", 36),  # equals the reference's 602 set
     "tless-dense": ViewpointSpec(4, "full", 36),
 }
 

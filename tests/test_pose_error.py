@@ -170,6 +170,11 @@ def test_symmetry_transforms_counts():
     np.testing.assert_allclose(S_cyl[3], rot_z(10.0) @ np.diag([1.0, -1, -1]), atol=1e-12)
 
 
+def test_symmetry_transforms_rejects_bad_steps():
+    with pytest.raises(ValueError, match="continuous_steps"):
+        symmetry_transforms(SYM_Z_CONT, 0)
+
+
 def test_axis_angle_matrix():
     np.testing.assert_allclose(axis_angle_matrix([0, 0, 2], np.pi / 2), rot_z(90.0), atol=1e-15)
     R = axis_angle_matrix([1, 2, 3], 0.7)

@@ -22,6 +22,7 @@ from template_bank.sphere import (
     nearest_view,
     reference_lm_1542_views,
     select_views,
+    view_directions,
 )
 
 EPS = 1e-9
@@ -49,8 +50,11 @@ def test_base_icosahedron_orientation():
     az = np.rad2deg(np.arctan2(v[:, 1], v[:, 0])) % 360.0
     np.testing.assert_allclose(v[1:6, 2], 1 / np.sqrt(5), atol=1e-15)
     np.testing.assert_allclose(v[6:11, 2], -1 / np.sqrt(5), atol=1e-15)
-    np.testing.assert_allclose((az[1:6] + 1e-9) % 360.0, 72.0 * np.arange(5), atol=1e-6)
-    np.testing.assert_allclose(az[6:11], 36.0 + 72.0 * np.arange(5), atol=1e-6)
+    # the reference's LINEMOD orientation: upper ring at 36 + 72 k, lower ring at 72 k deg
+    np.testing.assert_allclose(np.sort(az[1:6]), 36.0 + 72.0 * np.arange(5), atol=1e-6)
+    np.testing.assert_allclose(np.sort((az[6:11] + 1e-9) % 360.0), 72.0 * np.arange(5),
+                               atol=1e-6)
+    assert not np.any(np.signbit(v) & (v == 0))  # no negative zeros at the poles
 
 
 @pytest.mark.parametrize("level", range(4))
@@ -124,11 +128,27 @@ def test_preset_counts(name, count):
 
 def test_tless_order_is_view_major_inplane_minor():
     views = get_preset("tless").views()
-    ids = select_views(3, "no-equator")
+    ids = select_views(3, "upper+mirror")
     np.testing.assert_array_equal(views.view_id, np.repeat(ids, 36))
     np.testing.assert_array_equal(views.inplane_deg[:36], 10.0 * np.arange(36))
     np.testing.assert_array_equal(views.inplane_deg, np.tile(10.0 * np.arange(36), len(ids)))
-    np.testing.assert_array_equal(views.view_dir, icosphere(3)[views.view_id])
+    np.testing.assert_array_equal(views.view_dir, view_directions(3, views.view_id))
+
+
+def test_upper_plus_mirror_is_the_upper_half_and_its_reflection():
+    upper = select_views(3, "upper")
+    ids = select_views(3, "upper+mirror")
+    assert len(ids) == 602 and len(np.unique(ids)) == 602
+    np.testing.assert_array_equal(ids[:301], upper)
+    np.testing.assert_array_equal(ids[301:], 642 + upper)
+    dirs = view_directions(3, ids)
+    np.testing.assert_array_equal(dirs[301:], dirs[:301] * [1, 1, -1])
+    assert (dirs[:301, 2] > 0).all() and (dirs[301:, 2] < 0).all()
+    # the same count as the true icosphere filter, but a different set below the equator
+    no_eq = icosphere(3)[select_views(3, "no-equator")]
+    assert nearest_view(no_eq, dirs)[1].max() > 5.0
+    with pytest.raises(ValueError, match=r"view ids must lie in \[0, 1284\)"):
+        view_directions(3, [1284])
 
 
 def test_template_poses_are_consistent():
@@ -138,7 +158,7 @@ def test_template_poses_are_consistent():
     np.testing.assert_allclose(view_dir_from_pose(views.R_m2c, views.t_m2c), views.view_dir,
                                atol=1e-12)
     # same base view, in-plane 0: identical to the "lm" base pose
-    lm = ViewpointSpec(3, "no-equator").views()
+    lm = ViewpointSpec(3, "upper+mirror").views()
     np.testing.assert_allclose(views.R_m2c[::36], lm.R_m2c, atol=1e-15)
 
 
@@ -158,7 +178,8 @@ def test_get_preset_errors_list_names():
     [dict(level=-1, hemisphere="upper"), dict(level=3, hemisphere="top"),
      dict(level=3, hemisphere="upper", inplane_steps=0),
      dict(level=3, hemisphere="upper", distance_mm=-5.0),
-     dict(level=3, hemisphere="upper", distance_mm=float("nan"))],
+     dict(level=3, hemisphere="upper", distance_mm=float("nan")),
+     dict(level=3, hemisphere="upper", distance_mm="400")],
 )
 def test_spec_validation(kwargs):
     with pytest.raises(ValueError):

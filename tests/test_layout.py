@@ -1,0 +1,49 @@
+"""The package layout rule: template_bank needs only numpy and h5py; the renderer and the matcher
+never import each other."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+STDLIB = set(sys.stdlib_module_names)
+ALLOWED = {
+    "template_bank": {"numpy", "h5py", "template_bank"},
+    "blender_templates": {"numpy", "h5py", "bpy", "mathutils", "template_bank",
+                          "blender_templates", "tqdm", "ray", "PIL"},
+    "matcher": {"numpy", "h5py", "torch", "torchvision", "template_bank", "matcher", "tqdm",
+                "safetensors", "PIL", "cv2", "matplotlib", "tensorboard"},
+}
+
+
+def imported_roots(path: Path) -> set[str]:
+    roots = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            roots |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            roots.add(node.module.split(".")[0])
+    return roots - STDLIB
+
+
+@pytest.mark.parametrize("package", sorted(ALLOWED))
+def test_imports_respect_the_layout(package):
+    files = sorted((ROOT / package).rglob("*.py"))
+    if not files:
+        pytest.skip(f"{package} has no modules yet")
+    for path in files:
+        extra = imported_roots(path) - ALLOWED[package]
+        assert not extra, f"{path.relative_to(ROOT)} imports {sorted(extra)}"
+
+
+def test_core_import_pulls_in_nothing_else():
+    code = ("import sys, template_bank, template_bank.cli, template_bank.sphere, "
+            "template_bank.crops, template_bank.pose_error, template_bank.dataset_defs; "
+            "bad = {'torch', 'bpy', 'tqdm', 'matcher', 'blender_templates', 'cv2', 'PIL'} "
+            "& set(sys.modules); print(sorted(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
