@@ -18,6 +18,7 @@ from .exceptions import BankError, ValidationError
 from .h5util import read_str_column, row_chunks
 from .objects import OBJECT_COLUMNS_REQUIRED
 from .reader import read_header
+from .sphere import icosphere, view_directions
 
 BLOCK = 256  # rows per block for image checks
 ROT_ATOL = 1e-5
@@ -221,9 +222,30 @@ def _row_problems(cols: dict, rows: np.ndarray, diameters: np.ndarray, header):
         angle = cols["inplane_deg"]
         if (bad := (angle < 0) | (angle >= 360)).any():
             yield f"inplane_deg[{_first(rows, bad)}]: outside [0, 360)"
+    if "level" in cols:
+        yield from _check_sphere_ids(cols, rows)
     yield from _check_images(cols, rows, header)
     if header.kind == "queries":
         yield from _check_queries(cols, rows)
+
+
+def _check_sphere_ids(cols: dict, rows: np.ndarray):
+    """Templates on an icosphere (level >= 0) must have the direction of their view id."""
+    level, view_id = cols["level"].astype(int), cols["view_id"].astype(int)
+    if (bad := (level < -1) | (level > 7)).any():
+        yield f"level[{_first(rows, bad)}]: must be -1 (not on an icosphere) or in [0, 7]"
+        return
+    for lv in np.unique(level[level >= 0]).tolist():
+        sel = np.nonzero(level == lv)[0]
+        limit = 2 * len(icosphere(lv))
+        if (bad := (view_id[sel] < 0) | (view_id[sel] >= limit)).any():
+            yield f"view_id[{rows[sel][bad][0]}]: outside [0, {limit}) for level {lv}"
+            return
+        expected = view_directions(lv, view_id[sel])
+        if (bad := np.abs(cols["view_dir"][sel] - expected).max(axis=1) > VIEW_DIR_ATOL).any():
+            yield (f"view_dir[{rows[sel][bad][0]}]: not the direction of view_id "
+                   f"{view_id[sel][bad][0]} at level {lv}")
+            return
 
 
 def _check_K(K: np.ndarray, rows: np.ndarray, h: int, w: int):

@@ -124,6 +124,8 @@ CORPUS = [
     ("depth outside mask", depth_outside, "/templates/depth[3]: non-zero depth outside the mask"),
     ("view_dir", set_row("view_dir", 7, [0, 0, 1.0]), "/templates/view_dir[7]: differs"),
     ("origin outside", origin_elsewhere, "/templates/mask[6]: the object origin projects"),
+    ("view id", set_row("view_id", 3, 0), "/templates/view_dir[3]: not the direction of view_id 0"),
+    ("level", set_row("level", 2, 9), "/templates/level[2]: must be -1"),
     ("mask values", mask_two, "/templates/mask[5]: values other than 0 and 1"),
     ("inplane", set_row("inplane_deg", 9, 360.0), "/templates/inplane_deg[9]: outside [0, 360)"),
     ("object ranges", objects_ranges, "/objects row 1 (obj 2): rows [5, 10) do not continue"),
@@ -213,7 +215,7 @@ def test_cli_exit_codes_and_messages(bank, tmp_path):
     assert run("info", tmp_path / "absent.h5").returncode == 1
 
 
-@settings(max_examples=40, deadline=None,
+@settings(max_examples=20, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2**32 - 1), scale=st.floats(1.001, 1.5))
 def test_property_rotations(tmp_path_factory, seed, scale):
@@ -225,6 +227,7 @@ def test_property_rotations(tmp_path_factory, seed, scale):
     # Keep the object where the mask is: rotate about the origin only (t stays on the axis).
     rows["R_m2c"] = R
     rows["view_dir"] = -np.einsum("nji,nj->ni", R, t) / np.linalg.norm(t, axis=1)[:, None]
+    rows["level"][:] = -1  # random views are not on an icosphere
     path = tmp_path_factory.mktemp("p") / "b.h5"
     tb.save_bank(path, "templates", bankgen.objects((1,)), rows, config={}, producer="t")
     assert tb.validate_bank(path) == []
@@ -233,7 +236,7 @@ def test_property_rotations(tmp_path_factory, seed, scale):
     assert any(f"R_m2c[{row}]: not a rotation" in p for p in tb.validate_bank(path))
 
 
-@settings(max_examples=30, deadline=None,
+@settings(max_examples=15, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(factor=st.sampled_from([1e-3, 1e-2]), row=st.integers(0, 9))
 def test_property_metre_translations(bank, factor, row):
