@@ -34,6 +34,7 @@ DEFAULT_GZIP_LEVEL = 4
 
 # Bits of the per-row ``crop_flags`` of query sets.
 CROP_PADDED = 1  # the crop reached outside the source image; the outside was filled with zeros
+CROP_TRUNCATED = 2  # the object's full mask extends beyond the crop (the crop cuts the object)
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,8 @@ FIELDS: tuple[Field, ...] = (
     Field("im_id", "int32", (), "1", "image id within the scene", ("queries",)),
     Field("inst_id", "int32", (), "1", "index of the object instance in the image's GT list",
           ("queries",)),
-    Field("crop_flags", "uint8", (), "bits", "bit 0: crop padded outside the source image",
+    Field("crop_flags", "uint8", (), "bits",
+          "bit 0: crop padded outside the source image; bit 1: object cut by the crop",
           ("queries",)),
 )
 FIELDS_BY_NAME = {f.name: f for f in FIELDS}

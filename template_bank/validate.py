@@ -212,7 +212,7 @@ def _row_problems(cols: dict, rows: np.ndarray, diameters: np.ndarray, header):
                f"where millimetres are declared?")
     if (bad := t[:, 2] <= 0).any():
         yield f"t_m2c[{_first(rows, bad)}]: object behind the camera (z <= 0)"
-    yield from _check_K(K, rows, h, w)
+    yield from _check_K(K, rows, h, w, centre_inside=header.kind == "templates")
     view = cols["view_dir"]
     expected = -np.einsum("nji,nj->ni", R, t) / np.maximum(dist, 1e-12)[:, None]
     if (bad := np.abs(view - expected).max(axis=1) > VIEW_DIR_ATOL).any():
@@ -248,15 +248,20 @@ def _check_sphere_ids(cols: dict, rows: np.ndarray):
             return
 
 
-def _check_K(K: np.ndarray, rows: np.ndarray, h: int, w: int):
+def _check_K(K: np.ndarray, rows: np.ndarray, h: int, w: int, centre_inside: bool):
+    """Pinhole K. Templates keep the principal point in the image; a query's bounding-box crop
+    of an off-centre object legitimately moves it outside, so queries only get a loose bound."""
     bottom_ok = np.all(np.abs(K[:, 2] - [0, 0, 1]) < 1e-9, axis=1) & (np.abs(K[:, 1, 0]) < 1e-9)
     focal_ok = (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0) & (np.abs(K[:, 0, 1]) < 1e-6 * K[:, 0, 0])
-    centre_ok = ((K[:, 0, 2] >= -0.5) & (K[:, 0, 2] <= w - 0.5)
-                 & (K[:, 1, 2] >= -0.5) & (K[:, 1, 2] <= h - 0.5))
+    margin = 0.0 if centre_inside else 100.0  # how many image sizes beyond the image
+    cx, cy = K[:, 0, 2], K[:, 1, 2]
+    centre_ok = ((cx >= -0.5 - margin * w) & (cx <= w - 0.5 + margin * w)
+                 & (cy >= -0.5 - margin * h) & (cy <= h - 0.5 + margin * h))
     if (bad := ~(bottom_ok & focal_ok & centre_ok)).any():
         i = np.nonzero(bad)[0][0]
+        where = "inside the image" if centre_inside else "within 100 image sizes"
         yield (f"K[{rows[i]}]: not a pinhole intrinsic matrix of a {w}x{h} image "
-               f"(need [[fx,0,cx],[0,fy,cy],[0,0,1]], fx, fy > 0, principal point inside): "
+               f"(need [[fx,0,cx],[0,fy,cy],[0,0,1]], fx, fy > 0, principal point {where}): "
                f"{np.round(K[i], 4).tolist()}")
 
 
@@ -314,11 +319,11 @@ def _check_queries(cols: dict, rows: np.ndarray):
     fract = cols["visib_fract"]
     if (bad := (fract < 0) | (fract > 1)).any():
         yield f"visib_fract[{_first(rows, bad)}]: outside [0, 1]"
-    # Crops may cut the object: the stored fraction is measured on the source image, so it can
-    # only be checked where the crop kept the whole object (not padded).
+    # The stored fraction is measured on the source image, so it can only be checked where the
+    # crop kept the whole object and stayed inside the image.
     area = mask.reshape(n, -1).sum(axis=1)
     measured = visib.reshape(n, -1).sum(axis=1) / np.maximum(area, 1)
-    inside = (cols["crop_flags"] & schema.CROP_PADDED) == 0
+    inside = (cols["crop_flags"] & (schema.CROP_PADDED | schema.CROP_TRUNCATED)) == 0
     if (bad := inside & (area > 0) & (np.abs(measured - fract) > 0.1)).any():
         i = np.nonzero(bad)[0][0]
         yield (f"visib_fract[{rows[i]}]: {fract[i]:.3f} but mask_visib / mask = "
