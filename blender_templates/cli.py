@@ -1,0 +1,248 @@
+"""Command line of the renderer: ``python scripts/render.py ARGS`` or
+``blender --background --python scripts/render.py -- ARGS``.
+
+Exit codes: 0 success; 1 runtime failure (Blender error, interrupted; ``OUT.partial`` is kept
+for ``--resume``); 2 bad arguments or bad input (nothing is left behind).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import traceback
+from pathlib import Path
+
+from .errors import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUNTIME, InputError, TemplateRenderError
+
+PRESET_CHOICES = ("lm", "lm-train", "tless", "tless-dense", "custom")
+EPILOG = """\
+examples:
+  python scripts/render.py --models builtin:suzanne --preset lm --size 64 --out out/demo_bank.h5
+  python scripts/render.py --models ../shared/data/bop_mini/lm/models --obj-ids 5,6 \\
+      --preset lm --size 224 --out out/lm_bank.h5
+  blender --background --python scripts/render.py -- --models builtin:torus --out torus.h5
+  python scripts/render.py ... --num-shards 4 --shard-index 0 --out shard0.h5  (then
+      python -m template_bank merge bank.h5 shard0.h5 shard1.h5 ...)
+  python -m blender_templates.launch --jobs 2 -- --models ... --out bank.h5
+
+presets (icosphere level / hemisphere / in-plane steps; 400 mm):
+  lm 3/upper/1 (301)  lm-train 4/upper/1 (1241)  tless 3/no-equator/36 (602x36)
+  tless-dense 4/full/36 (2562x36)   custom: --level --hemisphere --inplane-steps --distance-mm
+
+exit codes: 0 ok, 1 runtime failure (OUT.partial kept: rerun with --resume), 2 bad arguments
+or bad input (nothing written)
+"""
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("empty list")
+    return values
+
+
+def _float_list(n: int):
+    def parse(text: str) -> list[float]:
+        try:
+            values = [float(v) for v in text.replace("x", ",").split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {n} numbers, got {text!r}") from None
+        if len(values) != n:
+            raise argparse.ArgumentTypeError(f"expected {n} numbers, got {text!r}")
+        return values
+    return parse
+
+
+def _key_value(text: str) -> tuple[str, object]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key.strip(), json.loads(value)
+    except ValueError:
+        return key.strip(), value  # a bare string, e.g. engine=workbench
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="scripts/render.py", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Render a template bank (HDF5, template_bank format) of one or more objects "
+                    "with Blender.", epilog=EPILOG)
+    g = p.add_argument_group("objects")
+    g.add_argument("--models", required=True, metavar="PATH",
+                   help="BOP models folder (obj_XXXXXX.ply + models_info.json), one mesh file "
+                        "(.ply .obj .stl .glb .gltf), or builtin:suzanne / builtin:torus")
+    g.add_argument("--obj-ids", type=_int_list, metavar="5,6",
+                   help="objects to render (default: all in the folder; the id of a single file "
+                        "or built-in, default from obj_XXXXXX or 1)")
+    g.add_argument("--units", choices=("auto", "mm", "cm", "m"), default="auto",
+                   help="unit of the mesh files; auto infers it from the size, checked against "
+                        "models_info.json's diameter when present (default: auto)")
+    g.add_argument("--recenter", action="store_true",
+                   help="move the bounding-box centre of each mesh to the origin (changes the "
+                        "object frame; BOP models are already centred, so off by default)")
+    g = p.add_argument_group("viewpoints")
+    g.add_argument("--preset", choices=PRESET_CHOICES, default="lm",
+                   help="viewpoint set (default: lm = 301 upper-hemisphere views)")
+    g.add_argument("--level", type=int, help="custom: icosphere subdivision level (3 = 642 "
+                                             "vertices, 4 = 2562)")
+    g.add_argument("--hemisphere", choices=("upper", "no-equator", "full"),
+                   help="custom: which views of the sphere")
+    g.add_argument("--inplane-steps", type=int, help="custom: in-plane rotations per view "
+                                                     "(k * 360 / steps deg)")
+    g.add_argument("--distance-mm", type=float, help="custom: camera distance (default 400)")
+    g = p.add_argument_group("images")
+    g.add_argument("--size", type=int, default=224, help="template side in px (default 224; 64 "
+                                                         "for the Base network)")
+    g.add_argument("--box-side-mm", type=float,
+                   help="side of the virtual square around the object that spans the crop "
+                        "(default 200)")
+    g.add_argument("--full-frame", action="store_true",
+                   help="render whole camera images (default 640x480 LINEMOD K) instead of "
+                        "crops")
+    g.add_argument("--K", type=_float_list(4), metavar="FX,FY,CX,CY",
+                   help="intrinsics (px) of --full-frame renders")
+    g.add_argument("--frame-size", type=_float_list(2), metavar="WxH",
+                   help="image size of --full-frame renders (default 640x480)")
+    g.add_argument("--inplane", choices=("rotate", "render"), default="rotate",
+                   help="in-plane variants: rotate one render exactly (default) or render each")
+    g = p.add_argument_group("engine")
+    g.add_argument("--engine", choices=("cycles", "workbench"), default="cycles",
+                   help="Cycles path tracing (default) or Workbench (fast preview, needs EGL)")
+    g.add_argument("--samples", type=int, help="Cycles samples per pixel (default: automatic, "
+                                               "see config.py)")
+    g.add_argument("--denoise", choices=("auto", "on", "off"),
+                   help="OpenImageDenoise (default auto: when available, for >= 128 px)")
+    g.add_argument("--threads", type=int, help="CPU threads (default: all)")
+    g.add_argument("--seed", type=int, help="Cycles sampling seed (default 0)")
+    g.add_argument("--set", type=_key_value, action="append", default=[], metavar="KEY=VALUE",
+                   help="override any key of blender_templates.config.DEFAULT_CONFIG (JSON "
+                        "value), e.g. --set world_grey=0.1; repeatable")
+    g = p.add_argument_group("output and jobs")
+    g.add_argument("--out", required=True, type=Path, help="output bank (.h5), written "
+                                                           "atomically via OUT.partial")
+    g.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    g.add_argument("--resume", action="store_true",
+                   help="continue an interrupted render (OUT.partial) with the same arguments")
+    g.add_argument("--num-shards", type=int, default=1, help="split the templates into K "
+                                                             "contiguous shards (default 1)")
+    g.add_argument("--shard-index", type=int, default=0, help="which shard to render (0-based)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _overrides(args) -> dict:
+    over = {"size_px": args.size, "engine": args.engine, "inplane": args.inplane}
+    for key, value in (("samples", args.samples), ("denoise", args.denoise),
+                       ("threads", args.threads), ("seed", args.seed),
+                       ("box_side_mm", args.box_side_mm)):
+        if value is not None:
+            over[key] = value
+    if args.full_frame:
+        over["full_frame"] = True
+        if args.K is not None:
+            fx, fy, cx, cy = args.K
+            over["full_frame_K"] = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+        if args.frame_size is not None:
+            over["full_frame_size"] = [int(v) for v in args.frame_size]
+    elif args.K is not None or args.frame_size is not None:
+        raise InputError("--K and --frame-size go with --full-frame")
+    over.update(dict(args.set))
+    return over
+
+
+def _viewpoints(args):
+    from template_bank.sphere import ViewpointSpec, get_preset
+
+    custom = {"level": args.level, "hemisphere": args.hemisphere,
+              "inplane_steps": args.inplane_steps, "distance_mm": args.distance_mm}
+    given = [k for k, v in custom.items() if v is not None]
+    if args.preset != "custom":
+        if given:
+            raise InputError(f"--{given[0].replace('_', '-')} goes with --preset custom, not "
+                             f"--preset {args.preset}")
+        return get_preset(args.preset)
+    if args.level is None or args.hemisphere is None:
+        raise InputError("--preset custom needs --level and --hemisphere (and optionally "
+                         "--inplane-steps, --distance-mm)")
+    try:
+        return ViewpointSpec(args.level, args.hemisphere, args.inplane_steps or 1,
+                             args.distance_mm if args.distance_mm is not None else 400.0)
+    except ValueError as err:
+        raise InputError(f"--preset custom: {err}") from err
+
+
+def make_job(args):
+    """(Job, config) from parsed arguments; raises InputError for bad values."""
+    from .config import make_config
+    from .job import Job
+    from .sources import discover
+
+    try:
+        cfg = make_config(_overrides(args))
+    except ValueError as err:
+        raise InputError(str(err)) from err
+    viewpoints = _viewpoints(args)
+    if args.resume and args.overwrite:
+        raise InputError("--resume and --overwrite contradict each other")
+    out = args.out
+    if out.exists() and out.is_dir():
+        raise InputError(f"--out {out} is a folder; give a file name such as {out}/bank.h5")
+    if out.exists() and not (args.overwrite or args.resume):
+        raise InputError(f"--out {out} exists; pass --overwrite to replace it (or --resume)")
+    if not out.parent.is_dir():
+        raise InputError(f"--out {out}: output folder {out.parent} does not exist")
+    if Path(f"{out}.partial").exists() and not args.resume:
+        print(f"warning: {out}.partial (an interrupted render) exists and will be replaced; "
+              f"pass --resume to continue it instead", file=sys.stderr)
+    sources = discover(args.models, args.obj_ids, args.units)
+    models = args.models if args.models.startswith("builtin:") else str(Path(args.models)
+                                                                         .resolve())
+    try:
+        from .plan import shard_groups
+
+        shard_groups(1, viewpoints.views(), args.num_shards, args.shard_index)
+    except ValueError as err:
+        raise InputError(str(err)) from err
+    return Job(sources, viewpoints, out, args.preset, models, args.recenter, args.num_shards,
+               args.shard_index, args.resume, args.overwrite, not args.quiet), cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` (without the program name), render, print the summary; exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        job, cfg = make_job(args)
+        from .job import run_job
+
+        result = run_job(job, cfg)
+    except InputError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except TemplateRenderError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_RUNTIME
+    except KeyboardInterrupt:
+        print(f"interrupted: {args.out}.partial kept; rerun with --resume to continue",
+              file=sys.stderr)
+        return EXIT_RUNTIME
+    except Exception as err:  # noqa: BLE001 - report and keep OUT.partial
+        traceback.print_exc()
+        print(f"error: {type(err).__name__}: {err}\n({args.out}.partial kept; rerun with "
+              f"--resume to continue)", file=sys.stderr)
+        return EXIT_RUNTIME
+    engine = result.engine
+    detail = (f"{engine.get('samples')} spp, denoiser {engine.get('denoiser')}"
+              if engine.get("engine") == "cycles" else engine.get("engine"))
+    print(f"done ({engine.get('engine')}, Blender {engine.get('blender')}, {detail}): "
+          f"{result.line()}")
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,246 @@
+"""Which meshes to render: BOP models folders, single mesh files, built-in objects (no bpy).
+
+``--models`` accepts
+* a BOP models folder (``obj_000005.ply`` ... + ``models_info.json``, mm, vertex colours);
+* one mesh file: ``.ply``, ``.obj``, ``.stl``, ``.glb`` / ``.gltf`` (a ``models_info.json``
+  beside it is used when it has an entry for the object id);
+* ``builtin:NAME`` (:data:`BUILTINS`), meshes generated inside Blender that need no files.
+
+Units (``--units``): BOP models are in mm; other files may be in mm, cm or m. ``auto`` infers the
+unit (see :func:`resolve_units`). Symmetries come from ``models_info.json``
+(``symmetries_continuous`` / ``symmetries_discrete``, BOP form, translations in mm).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf")
+UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+UNITS = ("auto", *UNIT_TO_MM)
+BUILTINS = ("suzanne", "torus")
+TYPICAL_SIZE_MM = 150.0  # auto units: the candidate closest (log scale) to this size wins
+PLAUSIBLE_MM = (5.0, 3000.0)  # bounding-box diagonals outside this range are refused
+DIAMETER_RTOL = 0.05  # mesh diameter vs models_info diameter
+# BOP LINEMOD object names (the models folder of "lm" / "lmo" datasets carries only ids).
+LINEMOD_NAMES = {1: "ape", 2: "benchvise", 3: "bowl", 4: "camera", 5: "can", 6: "cat", 7: "cup",
+                 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher",
+                 13: "iron", 14: "lamp", 15: "phone"}
+_OBJ_FILE = re.compile(r"obj_(\d+)$")
+
+
+@dataclass
+class MeshSource:
+    """One object to render.
+
+    ``path`` is the mesh file (None for built-ins), ``builtin`` the built-in name (or None),
+    ``units`` the requested unit (one of :data:`UNITS`), ``info`` the models_info.json entry
+    (diameter in mm, symmetries) or {}.
+    """
+
+    obj_id: int
+    name: str
+    path: Path | None = None
+    builtin: str | None = None
+    units: str = "auto"
+    info: dict = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        """How messages name the object: ``obj 6 (cat, /path/obj_000006.ply)``."""
+        where = self.path if self.path is not None else f"builtin:{self.builtin}"
+        return f"obj {self.obj_id} ({self.name}, {where})"
+
+    @property
+    def symmetry(self) -> dict:
+        keys = ("symmetries_continuous", "symmetries_discrete")
+        return {k: self.info[k] for k in keys if self.info.get(k)}
+
+
+def _read_models_info(path: Path) -> dict[int, dict]:
+    try:
+        raw = json.loads(path.read_text())
+        return {int(k): dict(v) for k, v in raw.items()}
+    except (OSError, ValueError, TypeError, AttributeError) as err:
+        raise InputError(f"{path}: not a readable BOP models_info.json ({err})") from err
+
+
+def _object_name(obj_id: int, path: Path) -> str:
+    dataset = path.resolve().parent.parent.name.lower()
+    if dataset in ("lm", "lmo", "linemod") and obj_id in LINEMOD_NAMES:
+        return LINEMOD_NAMES[obj_id]
+    return path.stem
+
+
+def _from_folder(folder: Path, obj_ids: list[int] | None, units: str) -> list[MeshSource]:
+    info_path = folder / "models_info.json"
+    info = _read_models_info(info_path) if info_path.exists() else {}
+    files = {}
+    for path in sorted(folder.iterdir()):
+        match = _OBJ_FILE.match(path.stem)
+        if match and path.suffix.lower() in MESH_SUFFIXES:
+            files.setdefault(int(match.group(1)), path)
+    if not files:
+        raise InputError(f"{folder}: no obj_XXXXXX.{{ply,obj,stl,glb,gltf}} meshes in this "
+                         f"folder (expected a BOP models folder)")
+    wanted = sorted(files) if obj_ids is None else list(obj_ids)
+    missing = [i for i in wanted if i not in files]
+    if missing:
+        raise InputError(f"{folder}: no mesh for object id(s) {missing}; available: "
+                         f"{sorted(files)}")
+    return [MeshSource(i, _object_name(i, files[i]), files[i], None, units, info.get(i, {}))
+            for i in wanted]
+
+
+def _from_file(path: Path, obj_ids: list[int] | None, units: str) -> list[MeshSource]:
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"{path}: unsupported mesh format {path.suffix!r}; supported: "
+                         f"{', '.join(MESH_SUFFIXES)} (or a BOP models folder, or builtin:NAME)")
+    if obj_ids is not None and len(obj_ids) != 1:
+        raise InputError(f"{path}: one mesh file is one object, but --obj-ids lists {obj_ids}")
+    match = _OBJ_FILE.match(path.stem)
+    obj_id = obj_ids[0] if obj_ids else int(match.group(1)) if match else 1
+    info_path = path.parent / "models_info.json"
+    info = _read_models_info(info_path).get(obj_id, {}) if info_path.exists() else {}
+    return [MeshSource(obj_id, _object_name(obj_id, path), path, None, units, info)]
+
+
+def discover(models: str, obj_ids: list[int] | None = None,
+             units: str = "auto") -> list[MeshSource]:
+    """The objects named by ``--models`` (and ``--obj-ids``), in render order."""
+    if units not in UNITS:
+        raise InputError(f"--units {units!r}: expected one of {', '.join(UNITS)}")
+    if obj_ids is not None and len(set(obj_ids)) != len(obj_ids):
+        raise InputError(f"--obj-ids {obj_ids}: duplicate ids")
+    if models.startswith("builtin:"):
+        name = models.split(":", 1)[1]
+        if name not in BUILTINS:
+            raise InputError(f"--models {models}: unknown built-in object; available: "
+                             f"{', '.join('builtin:' + b for b in BUILTINS)}")
+        if obj_ids is not None and len(obj_ids) != 1:
+            raise InputError(f"--models {models} is one object, but --obj-ids lists {obj_ids}")
+        return [MeshSource(obj_ids[0] if obj_ids else 1, name, None, name, "mm", {})]
+    path = Path(models)
+    if not path.exists():
+        raise InputError(f"--models {models}: no such file or folder")
+    if path.is_dir():
+        return _from_folder(path, obj_ids, units)
+    return _from_file(path, obj_ids, units)
+
+
+def resolve_units(source: MeshSource, diameter_file_units: float) -> str:
+    """The unit of ``source``'s file, given the mesh diameter measured in file units.
+
+    ``auto``: with a models_info diameter (mm), the unit that reproduces it within 5 %; without,
+    the unit whose size is closest (log scale) to a typical object (150 mm). Either way the
+    result must give a plausible size (5 mm .. 3 m), else :class:`InputError`. An explicit
+    unit is checked against the models_info diameter too.
+    """
+    d = float(diameter_file_units)
+    expected = source.info.get("diameter")
+    candidates = list(UNIT_TO_MM) if source.units == "auto" else [source.units]
+    if expected:
+        matching = [u for u in candidates
+                    if abs(d * UNIT_TO_MM[u] - expected) <= DIAMETER_RTOL * expected]
+        if not matching:
+            sizes = ", ".join(f"{d * UNIT_TO_MM[u]:.4g} mm if {u}" for u in candidates)
+            raise InputError(f"{source.label}: implausible units: the mesh diameter is {d:.4g} "
+                             f"file units ({sizes}) but models_info.json says "
+                             f"{expected:.4g} mm; pass the right --units or fix the file")
+        unit = matching[0]
+    else:
+        unit = min(candidates,
+                   key=lambda u: abs(math.log(max(d * UNIT_TO_MM[u], 1e-12) / TYPICAL_SIZE_MM)))
+    size_mm = d * UNIT_TO_MM[unit]
+    if not PLAUSIBLE_MM[0] <= size_mm <= PLAUSIBLE_MM[1]:
+        raise InputError(f"{source.label}: implausible units: diameter {size_mm:.4g} mm with "
+                         f"--units {unit} (expected {PLAUSIBLE_MM[0]:g} mm .. "
+                         f"{PLAUSIBLE_MM[1]:g} mm); pass the right --units")
+    return unit
+
+
+def ply_texture_file(path: Path) -> Path | None:
+    """The texture a PLY header names (``comment TextureFile NAME``), resolved beside it."""
+    if path.suffix.lower() != ".ply":
+        return None
+    with open(path, "rb") as handle:
+        for _ in range(200):
+            line = handle.readline()
+            if not line or line.strip() == b"end_header":
+                break
+            parts = line.decode("latin-1").split()
+            if len(parts) >= 3 and parts[0] == "comment" and parts[1].lower() == "texturefile":
+                return path.parent / " ".join(parts[2:])
+    return None
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
+              "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
+              "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
+              "float64": "f8"}
+
+
+def _ply_vertices(path: Path) -> np.ndarray | None:
+    """(N, 3) float64 x, y, z of a PLY file's vertices, or None when it cannot tell."""
+    with open(path, "rb") as handle:
+        header = []
+        while True:
+            line = handle.readline()
+            if not line:
+                return None
+            header.append(line.decode("latin-1").strip())
+            if header[-1] == "end_header":
+                break
+        fmt = next((h.split()[1] for h in header if h.startswith("format ")), "")
+        props, count, in_vertex = [], 0, False
+        for h in header:
+            parts = h.split()
+            if parts[:1] == ["element"]:
+                in_vertex = parts[1] == "vertex"
+                count = int(parts[2]) if in_vertex else count
+                if not in_vertex and props:
+                    break
+            elif parts[:1] == ["property"] and in_vertex:
+                if parts[1] == "list":
+                    return None
+                props.append((parts[2], parts[1]))
+        names = [n for n, _ in props]
+        if not all(c in names for c in "xyz"):
+            return None
+        cols = [names.index(c) for c in "xyz"]
+        if fmt == "ascii":
+            rows = [handle.readline().split() for _ in range(count)]
+            return np.array([[float(r[c]) for c in cols] for r in rows]) if count else \
+                np.zeros((0, 3))
+        endian = "<" if fmt == "binary_little_endian" else ">"
+        dtype = np.dtype([(n, endian + _PLY_TYPES[t]) for n, t in props])
+        data = np.frombuffer(handle.read(dtype.itemsize * count), dtype, count)
+        return np.stack([data[c].astype(np.float64) for c in "xyz"], axis=1)
+
+
+def non_finite_vertices(path: Path) -> int:
+    """Number of vertices with NaN / inf coordinates in a PLY or OBJ file (importers silently
+    turn them into numbers); 0 for other formats, which are checked after import."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".ply":
+            v = _ply_vertices(path)
+            return 0 if v is None else int((~np.isfinite(v).all(axis=1)).sum())
+        if suffix == ".obj":
+            bad = 0
+            with open(path, encoding="latin-1") as handle:
+                for line in handle:
+                    if line.startswith("v "):
+                        bad += not all(math.isfinite(float(x)) for x in line.split()[1:4])
+            return bad
+    except (ValueError, IndexError, KeyError, OSError):
+        return 0  # unreadable here: the importer reports it
+    return 0
