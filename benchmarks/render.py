@@ -73,6 +73,7 @@ def worker_render(spec: dict) -> dict:
         rgb.append(out["rgb"])
         mask.append(out["mask"])
     seconds = time.perf_counter() - start
+    renderer.close()
     np.savez(spec["images"], rgb=np.stack(rgb), mask=np.stack(mask))
     return {"seconds": seconds, "n": len(spec["views"]), "engine_info": renderer.engine_info,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -125,7 +126,9 @@ def _reference(args, size: int, cache: Path) -> dict:
             "views": _views(args.views)[:args.psnr_views],
             "overrides": {**args.overrides, "samples": args.reference_samples,
                           "denoise": "off", "seed": 12345, "adaptive_threshold": 0.0}}
-    key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+    # The runtime is part of the key: Blender 3.4 and 5.0 renders differ (Principled BSDF v2).
+    key = hashlib.sha256(json.dumps({**spec, "runtime": BLENDER or "bpy"},
+                                    sort_keys=True).encode()).hexdigest()[:16]
     path = cache / f"reference_{size}_{key}.npz"
     if not path.exists():
         print(f"rendering the {args.reference_samples}-sample reference at {size} px "

@@ -13,6 +13,8 @@ import sys
 import traceback
 from pathlib import Path
 
+from template_bank.sphere import HEMISPHERES
+
 from .errors import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUNTIME, InputError, TemplateRenderError
 
 PRESET_CHOICES = ("lm", "lm-train", "tless", "tless-dense", "custom")
@@ -27,7 +29,7 @@ examples:
   python -m blender_templates.launch --jobs 2 -- --models ... --out bank.h5
 
 presets (icosphere level / hemisphere / in-plane steps; 400 mm):
-  lm 3/upper/1 (301)  lm-train 4/upper/1 (1241)  tless 3/no-equator/36 (602x36)
+  lm 3/upper/1 (301)  lm-train 4/upper/1 (1241)  tless 3/upper+mirror/36 (602x36)
   tless-dense 4/full/36 (2562x36)   custom: --level --hemisphere --inplane-steps --distance-mm
 
 exit codes: 0 ok, 1 runtime failure (OUT.partial kept: rerun with --resume), 2 bad arguments
@@ -91,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="viewpoint set (default: lm = 301 upper-hemisphere views)")
     g.add_argument("--level", type=int, help="custom: icosphere subdivision level (3 = 642 "
                                              "vertices, 4 = 2562)")
-    g.add_argument("--hemisphere", choices=("upper", "no-equator", "full"),
+    g.add_argument("--hemisphere", choices=HEMISPHERES,
                    help="custom: which views of the sphere")
     g.add_argument("--inplane-steps", type=int, help="custom: in-plane rotations per view "
                                                      "(k * 360 / steps deg)")
@@ -196,7 +198,11 @@ def make_job(args):
     if out.exists() and not (args.overwrite or args.resume):
         raise InputError(f"--out {out} exists; pass --overwrite to replace it (or --resume)")
     if not out.parent.is_dir():
-        raise InputError(f"--out {out}: output folder {out.parent} does not exist")
+        try:  # a fresh checkout has no out/ folder: create it, as mkdir -p would
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(f"--out {out}: cannot create the output folder {out.parent} "
+                             f"({err.strerror or err})") from err
     if Path(f"{out}.partial").exists() and not args.resume:
         print(f"warning: {out}.partial (an interrupted render) exists and will be replaced; "
               f"pass --resume to continue it instead", file=sys.stderr)

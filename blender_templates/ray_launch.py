@@ -3,9 +3,12 @@
     python -m blender_templates.ray_launch --jobs 8 [--address auto] -- --models ... --out bank.h5
 
 Same arguments and shard files as :mod:`blender_templates.launch`; each shard runs
-``scripts/render.py`` in a subprocess of a Ray task that reserves ``--threads`` CPUs (default:
-cores of this machine / jobs). The shard files must be on storage every node can reach (the
-``--out`` folder). Without Ray installed, this module exits with a message.
+``scripts/render.py --resume`` in a subprocess of a Ray task that reserves ``--threads`` CPUs
+(default: cores of this machine / jobs). A shard that fails at run time (exit status 1: a
+crash, a killed worker, a lost node) raises, so Ray retries it up to ``--retries`` times, and
+the retry resumes from the rows the failed attempt committed; bad input (exit status 2) is not
+retried. The shard files must be on storage every node can reach (the ``--out`` folder).
+Without Ray installed, this module exits with a message.
 """
 
 from __future__ import annotations
@@ -48,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=2, help="number of shards (Ray tasks)")
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--threads", type=int, help="CPUs per task (default: cores / jobs)")
+    p.add_argument("--retries", type=int, default=2,
+                   help="Ray retries of a shard that failed at run time (resumed each time)")
     p.add_argument("--keep-shards", action="store_true")
     args = p.parse_args(mine)
     if not render_args:
@@ -55,16 +60,25 @@ def main(argv: list[str] | None = None) -> int:
     out = out_path(render_args)
     shards = shard_paths(out, args.jobs)
     threads = args.threads or max(1, (os.cpu_count() or 1) // args.jobs)
-    commands = [shard_command(render_args, s, i, args.jobs, threads, None)
+    resume = [] if "--resume" in render_args else ["--resume"]
+    commands = [shard_command(render_args + resume, s, i, args.jobs, threads, None)
                 for i, s in enumerate(shards)]
     ray.init(address=args.address, ignore_reinit_error=True, log_to_driver=False)
 
-    @ray.remote(num_cpus=threads)
+    @ray.remote(num_cpus=threads, max_retries=args.retries, retry_exceptions=True)
     def run(command: list[str]) -> int:
-        return subprocess.run(command, cwd=str(ROOT)).returncode
+        code = subprocess.run(command, cwd=str(ROOT)).returncode
+        if code == 1:  # a run-time failure: raise so that Ray retries (the retry resumes)
+            raise RuntimeError(f"shard command failed with exit status 1: {command}")
+        return code
 
     start = time.perf_counter()
-    codes = ray.get([run.remote(c) for c in commands])
+    try:
+        codes = ray.get([run.remote(c) for c in commands])
+    except ray.exceptions.RayTaskError as err:
+        print(f"error: a shard still failed after {args.retries} retries: {err}",
+              file=sys.stderr)
+        return 1
     if any(codes):
         print(f"error: shards {[i for i, c in enumerate(codes) if c]} failed; rerun with "
               f"--resume after --", file=sys.stderr)

@@ -45,8 +45,23 @@ class RawRender:
 
 
 def _ram_dir() -> str:
+    """A private folder on the RAM disk for this process's EXR files.
+
+    Named ``blender_templates_<pid>_*``; folders left by processes that died without cleaning
+    up (SIGKILL, ``os._exit``) are removed here.
+    """
     base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
-    return tempfile.mkdtemp(prefix="blender_templates_", dir=base)
+    root = base or tempfile.gettempdir()
+    for name in os.listdir(root):
+        parts = name.split("_")
+        if name.startswith("blender_templates_") and len(parts) > 3 and parts[2].isdigit():
+            try:
+                os.kill(int(parts[2]), 0)
+            except ProcessLookupError:
+                shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+            except OSError:
+                pass
+    return tempfile.mkdtemp(prefix=f"blender_templates_{os.getpid()}_", dir=base)
 
 
 def _channel(channels: dict, pass_name: str, component: str) -> np.ndarray:

@@ -152,6 +152,14 @@ class BankWriter:
 
     def _open_existing(self, path: Path) -> None:
         self._h5 = open_h5(path, "r+")
+        try:
+            self._load_existing(path)
+        except BaseException:
+            self._h5.close()  # a refused resume must not keep the file open
+            self._h5 = None
+            raise
+
+    def _load_existing(self, path: Path) -> None:
         attrs = self._h5.attrs
         schema.check_version(attr_str(self._h5, "schema_version", "0.0.0"), str(path))
         if attr_str(self._h5, "kind") != self.kind:

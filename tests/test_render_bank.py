@@ -145,6 +145,31 @@ def test_ray_launcher_when_ray_is_installed(tmp_path):
     assert validate(out).returncode == 0
 
 
+def test_ray_launcher_retries_and_resumes_a_failed_shard(tmp_path, monkeypatch):
+    pytest.importorskip("ray", reason="ray is not installed (optional 'cluster' extra)")
+    import blender_templates.ray_launch as ray_launch
+
+    real = ray_launch.shard_command
+    flag = tmp_path / "failed"
+
+    def flaky(render_args, shard, index, *rest):
+        # Each shard's first attempt dies with a run-time failure (exit 1), as a lost worker.
+        script = f'if [ ! -e {flag}{index} ]; then touch {flag}{index}; exit 1; fi; exec "$@"'
+        return ["bash", "-c", script, "shard", *real(render_args, shard, index, *rest)]
+
+    monkeypatch.setattr(ray_launch, "shard_command", flaky)
+    out = tmp_path / "bank.h5"
+    assert ray_launch.main(["--jobs", "2", "--retries", "1", "--", "--models", "builtin:torus",
+                            *TINY, "--size", "32", "--out", str(out)]) == 0
+    assert (tmp_path / "failed0").exists() and (tmp_path / "failed1").exists()
+    assert validate(out).returncode == 0
+    for index in (0, 1):  # without retries the same failures end the launch with status 1
+        (tmp_path / f"failed{index}").unlink()
+    out.unlink()
+    assert ray_launch.main(["--jobs", "2", "--retries", "0", "--", "--models", "builtin:torus",
+                            *TINY, "--size", "32", "--out", str(out)]) == 1
+
+
 def test_full_frame_bank_stores_the_camera_K(tmp_path):
     from blender_templates.config import LINEMOD_K, make_config
     from blender_templates.job import Job, run_job

@@ -98,10 +98,14 @@ def test_unwritable_output_folder(tmp_path, capsys):
     blocker.write_text("not a folder")
     rc, text = _main(["--models", "builtin:suzanne", *TINY, "--out", blocker / "bank.h5"],
                      capsys)
-    assert rc == 2 and "does not exist" in text
-    rc, text = _main(["--models", "builtin:suzanne", *TINY, "--out", tmp_path / "no" / "b.h5"],
-                     capsys)
-    assert rc == 2 and "does not exist" in text
+    assert rc == 2 and "cannot create the output folder" in text
+    assert not (blocker / "bank.h5.partial").exists()
+
+
+def test_missing_output_folder_is_created(tmp_path, capsys):
+    out = tmp_path / "new" / "deeper" / "bank.h5"
+    rc, text = _main(["--models", "builtin:suzanne", *TINY, "--out", out], capsys)
+    assert rc == 0 and out.is_file(), text
 
 
 @pytest.mark.parametrize("args, expected", [
