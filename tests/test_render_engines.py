@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 import pytest
-from test_render_util import ROOT, SCRIPT, needs_bpy, validate
+from test_render_util import LM_MODELS, ROOT, SCRIPT, needs_bpy, needs_shared, validate
 
 from template_bank import Bank
 from template_bank.sphere import ViewpointSpec
@@ -63,6 +63,22 @@ def test_blender_binary_renders_a_bank(tmp_path):
                           str(tmp_path / "x.h5")], cwd=ROOT, env=BLENDER_ENV,
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "no such file" in bad.stderr
+
+
+@needs_blender
+def test_blender_binary_renders_the_linemod_models(tmp_path):
+    needs_shared()
+    out = tmp_path / "lm.h5"
+    proc = subprocess.run([BLENDER, "--background", "--factory-startup", "--python",
+                           str(SCRIPT), "--", "--models", str(LM_MODELS), "--obj-ids", "5,6",
+                           *TINY, "--out", str(out)], cwd=ROOT, env=BLENDER_ENV,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert validate(out).returncode == 0
+    with Bank(out) as bank:
+        assert bank.object_ids == [5, 6] and len(bank) == 12
+        assert bank.versions["blender"].startswith("3.4")
+        assert [o.mesh_sha256 != "" for o in bank.objects] == [True, True]
 
 
 @needs_blender
