@@ -79,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: a shard still failed after {args.retries} retries: {err}",
               file=sys.stderr)
         return 1
+    finally:
+        if args.address is None:
+            ray.shutdown()  # the local Ray this call started
     if any(codes):
         print(f"error: shards {[i for i, c in enumerate(codes) if c]} failed; rerun with "
               f"--resume after --", file=sys.stderr)
