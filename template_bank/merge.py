@@ -128,7 +128,11 @@ def merge_banks(out: str | os.PathLike, sources: list[str | os.PathLike], *,
     finally:
         for bank in banks:
             bank.close()
-    return writer.close()
+    try:
+        return writer.close()
+    except BaseException:
+        writer.partial.unlink(missing_ok=True)  # no half-written output
+        raise
 
 
 def _join(ranges: list[list]) -> list[list]:
