@@ -41,6 +41,10 @@ def create(name: str, scene):
     """Create the built-in object ``name`` at the origin; returns (object, sha256 of geometry)."""
     from .meshes import geometry_digest
 
+    if name.startswith("proc:"):  # procedural training shapes (procedural.py)
+        from . import procedural
+
+        return procedural.create(name, scene)
     if name == "suzanne":
         bpy.ops.mesh.primitive_monkey_add(size=2.0, location=(0, 0, 0))
     elif name == "torus":

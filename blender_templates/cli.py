@@ -27,6 +27,9 @@ examples:
   python scripts/render.py ... --num-shards 4 --shard-index 0 --out shard0.h5  (then
       python -m template_bank merge bank.h5 shard0.h5 shard1.h5 ...)
   python -m blender_templates.launch --jobs 2 -- --models ... --out bank.h5
+  python scripts/render.py --mode queries --models training:all --num-queries 50 \\
+      --size 224 --out out/train_queries.h5     (randomized occluded query scenes)
+  python scripts/render.py --models training:all --preset lm --out out/train_bank.h5
 
 presets (icosphere level / hemisphere / in-plane steps; 400 mm):
   lm 3/upper/1 (301)  lm-train 4/upper/1 (1241)  tless 3/upper+mirror/36 (602x36)
@@ -125,6 +128,25 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--set", type=_key_value, action="append", default=[], metavar="KEY=VALUE",
                    help="override any key of blender_templates.config.DEFAULT_CONFIG (JSON "
                         "value), e.g. --set world_grey=0.1; repeatable")
+    g = p.add_argument_group("query scenes (--mode queries; blender_templates/queries.py)")
+    g.add_argument("--mode", choices=("templates", "queries"), default="templates",
+                   help="templates (default): a template bank; queries: randomized occluded "
+                        "query scenes with ground truth (a query set)")
+    g.add_argument("--num-queries", type=int, default=10,
+                   help="queries (scenes) per object (default 10)")
+    g.add_argument("--crop", choices=("virtual", "bbox"),
+                   help="query crop: virtual (LINEMOD virtual box, default) or bbox (T-LESS "
+                        "bounding box of the full mask)")
+    g.add_argument("--backgrounds", metavar="auto|photos|hdri|mixed|none|DIR",
+                   help="auto (default: photos shipped in pip packages, else Blender's HDRIs), "
+                        "photos, hdri, mixed, none (black), or a folder of images")
+    g.add_argument("--min-visib", type=float, help="re-sample scenes whose target is less "
+                                                   "visible (default 0.3)")
+    g.add_argument("--scene-seed", type=int, help="seed of the scene randomization (default 0)")
+    g.add_argument("--no-augment", action="store_true", help="no Pillow augmentations")
+    g.add_argument("--set-query", type=_key_value, action="append", default=[],
+                   metavar="KEY=VALUE",
+                   help="override a key of blender_templates.queries.QUERY_DEFAULTS")
     g = p.add_argument_group("output and jobs")
     g.add_argument("--out", required=True, type=Path, help="output bank (.h5), written "
                                                            "atomically via OUT.partial")
@@ -179,8 +201,21 @@ def _viewpoints(args):
         raise InputError(f"--preset custom: {err}") from err
 
 
+def _query_overrides(args) -> dict:
+    over = {}
+    for key, value in (("crop", args.crop), ("backgrounds", args.backgrounds),
+                       ("min_visib", args.min_visib), ("seed", args.scene_seed)):
+        if value is not None:
+            over[key] = value
+    if args.no_augment:
+        over["augment"] = False
+    over.update(dict(args.set_query))
+    return over
+
+
 def make_job(args):
-    """(Job, config) from parsed arguments; raises InputError for bad values."""
+    """(Job, config) from parsed arguments; raises InputError for bad values (QueryJob and
+    (config, query config) with --mode queries)."""
     from .config import make_config
     from .job import Job
     from .sources import discover
@@ -189,7 +224,16 @@ def make_job(args):
         cfg = make_config(_overrides(args))
     except ValueError as err:
         raise InputError(str(err)) from err
-    viewpoints = _viewpoints(args)
+    if args.mode == "queries":
+        if args.full_frame:
+            raise InputError("--full-frame does not go with --mode queries")
+        from .queries import make_query_config
+
+        qcfg = make_query_config(_query_overrides(args))
+    elif _query_overrides(args) or args.num_queries != 10:
+        raise InputError("--num-queries, --crop, --backgrounds, --min-visib, --scene-seed, "
+                         "--no-augment and --set-query go with --mode queries")
+    viewpoints = _viewpoints(args) if args.mode == "templates" else None
     if args.resume and args.overwrite:
         raise InputError("--resume and --overwrite contradict each other")
     out = args.out
@@ -207,8 +251,17 @@ def make_job(args):
         print(f"warning: {out}.partial (an interrupted render) exists and will be replaced; "
               f"pass --resume to continue it instead", file=sys.stderr)
     sources = discover(args.models, args.obj_ids, args.units)
-    models = args.models if args.models.startswith("builtin:") else str(Path(args.models)
-                                                                         .resolve())
+    named = args.models.startswith(("builtin:", "training:"))
+    models = args.models if named else str(Path(args.models).resolve())
+    if args.mode == "queries":
+        from .queries import QueryJob, plan
+        from .training import refuse_test_objects
+
+        refuse_test_objects(sources, "query scenes (training data)")
+        plan(len(sources), args.num_queries, args.num_shards, args.shard_index)
+        return QueryJob(sources, out, args.num_queries, models, args.recenter, args.num_shards,
+                        args.shard_index, args.resume, args.overwrite, not args.quiet), \
+            (cfg, qcfg)
     try:
         from .plan import shard_groups
 
@@ -224,9 +277,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         job, cfg = make_job(args)
-        from .job import run_job
+        if args.mode == "queries":
+            from .queries import run_query_job
 
-        result = run_job(job, cfg)
+            result = run_query_job(job, *cfg)
+        else:
+            from .job import run_job
+
+            result = run_job(job, cfg)
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -195,11 +195,15 @@ def load_object(source: MeshSource, scene, cfg: dict, recenter: bool = False) ->
     mesh = obj.data
     v = _vertices(mesh)
     _check_geometry(source, mesh, v)
-    unit = "mm" if source.builtin else resolve_units(source, diameter(v))
-    v_mm = v * UNIT_TO_MM[unit]
+    if source.mm_per_unit and not source.builtin:  # an explicit scale (training objects)
+        unit, mm_per_unit = f"{source.mm_per_unit:g} mm", float(source.mm_per_unit)
+    else:
+        unit = "mm" if source.builtin else resolve_units(source, diameter(v))
+        mm_per_unit = UNIT_TO_MM[unit]
+    v_mm = v * mm_per_unit
     centre = (v_mm.min(axis=0) + v_mm.max(axis=0)) / 2.0 if recenter else np.zeros(3)
     v_mm = v_mm - centre
-    scale = UNIT_TO_MM[unit] * MM_TO_SCENE
+    scale = mm_per_unit * MM_TO_SCENE
     mesh.transform(mathutils.Matrix.Translation((-centre * MM_TO_SCENE).tolist())
                    @ mathutils.Matrix.Scale(scale, 4))
     if source.path is None or source.path.suffix.lower() in (".ply", ".obj"):

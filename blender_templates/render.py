@@ -117,7 +117,8 @@ class Renderer:
             meshes.remove_object(self.loaded)
             self.loaded = None
         with quiet_stdout():
-            self.loaded = meshes.load_object(source, self.scene, self.cfg, recenter)
+            self.loaded = meshes.load_object(source, self.scene, self.cfg,
+                                             recenter or source.recenter)
         if self.cfg["engine"] == "workbench":
             scn.configure_workbench(self.scene, self.cfg, self.loaded.color_type)
         return self.loaded

@@ -52,6 +52,8 @@ class MeshSource:
     builtin: str | None = None
     units: str = "auto"
     info: dict = field(default_factory=dict)
+    recenter: bool = False  # re-centre this mesh even without --recenter (training objects)
+    mm_per_unit: float = 0.0  # > 0: the file's scale in mm per unit, instead of ``units``
 
     @property
     def label(self) -> str:
@@ -120,9 +122,20 @@ def discover(models: str, obj_ids: list[int] | None = None,
         raise InputError(f"--units {units!r}: expected one of {', '.join(UNITS)}")
     if obj_ids is not None and len(set(obj_ids)) != len(obj_ids):
         raise InputError(f"--obj-ids {obj_ids}: duplicate ids")
+    if models.startswith("training:"):
+        from .training import discover_training
+
+        return discover_training(models, obj_ids)
     if models.startswith("builtin:"):
         name = models.split(":", 1)[1]
-        if name not in BUILTINS:
+        if name.startswith("proc:"):
+            from .procedural import parse
+
+            try:
+                parse(name)
+            except ValueError as err:
+                raise InputError(f"--models {models}: {err}") from err
+        elif name not in BUILTINS:
             raise InputError(f"--models {models}: unknown built-in object; available: "
                              f"{', '.join('builtin:' + b for b in BUILTINS)}")
         if obj_ids is not None and len(obj_ids) != 1:

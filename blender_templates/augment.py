@@ -1,0 +1,35 @@
+"""Pillow augmentations of the final RGB query crop, as in the paper (T-LESS training: blur,
+contrast, brightness, colour, sharpness) plus Gaussian noise; seeded by the caller's RNG."""
+
+from __future__ import annotations
+
+import numpy as np
+
+DEFAULTS = {"p": 0.8, "blur_max_px": 1.2, "enhance": 0.35, "noise_max": 6.0}
+
+
+def augment(rgb: np.ndarray, rng: np.random.Generator, params: dict | None = None) -> np.ndarray:
+    """uint8 (H, W, 3) -> uint8 (H, W, 3). Each operation applies with probability ``p``:
+    Gaussian blur (radius U(0, blur_max_px)), ImageEnhance contrast / brightness / colour /
+    sharpness with factors U(1 - enhance, 1 + enhance), additive Gaussian noise with
+    sigma U(0, noise_max) grey levels. The same RNG state gives the same image."""
+    from PIL import Image, ImageEnhance, ImageFilter
+
+    p = {**DEFAULTS, **(params or {})}
+    draws = rng.random(6)
+    factors = rng.uniform(1 - p["enhance"], 1 + p["enhance"], 4)
+    radius = rng.uniform(0, p["blur_max_px"])
+    sigma = rng.uniform(0, p["noise_max"])
+    noise_seed = int(rng.integers(2**31))
+    im = Image.fromarray(rgb)
+    if draws[0] < p["p"] and radius > 0.05:
+        im = im.filter(ImageFilter.GaussianBlur(radius))
+    for draw, factor, enhancer in zip(draws[1:5], factors, (
+            ImageEnhance.Contrast, ImageEnhance.Brightness, ImageEnhance.Color,
+            ImageEnhance.Sharpness), strict=True):
+        if draw < p["p"]:
+            im = enhancer(im).enhance(float(factor))
+    out = np.asarray(im, dtype=np.float32)
+    if draws[5] < p["p"] and sigma > 0:
+        out = out + np.random.default_rng(noise_seed).normal(0, sigma, out.shape)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)

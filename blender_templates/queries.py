@@ -1,0 +1,517 @@
+"""Query-scene mode (``scripts/render.py --mode queries``): randomized, occluded, realistic
+query crops with ground truth, written as a ``template_bank`` query set (kind "queries").
+
+Each scene (one query): the target at a random viewpoint (upper hemisphere by default) and
+distance, seen by a source camera (LINEMOD K) with random roll and off-centre position; the
+query crop is the LINEMOD virtual-box crop of that pose (``template_bank.crops.virtual_box_crop``,
+up-aligned), turned by a random in-plane angle and jittered (principal point shift and scale), or
+the T-LESS bounding-box crop (``bbox_crop`` of the projected mesh's box, jittered) with
+``crop="bbox"``. The renderer's camera *is* the crop camera (K = the crop's K, pose = the crop
+frame pose), which is exactly what the real photo cropped with H would show.
+
+Distractors (procedural shapes, random size, colour, checker texture) are placed between the
+camera and the target so that they overlap it (occluders), and behind / around it (clutter);
+1-4 random point lights (position, colour, energy); world colour from the background; material
+perturbation of the target (hue / saturation / value / roughness); a real photo composited
+behind the render (linear light), or a Blender HDRI as world light and background; Pillow
+augmentations of the final crop.
+
+Visibility is measured: render 1 is the target alone (full / amodal mask = alpha >= 0.5, its
+z-depth), render 2 the full scene (RGB, z-depth). A pixel of the full mask is occluded when the
+full scene's depth there is nearer than the target's by more than ``occlusion_eps_mm``;
+``mask_visib = mask & ~occluded``, ``visib_fract = |mask_visib| / |mask|``. Scenes whose target
+is too small (``min_mask_frac`` of the crop) or too occluded (``visib_fract < min_visib``) are
+re-sampled (new random draw), at most ``max_tries`` times, then the job fails with a message.
+
+Determinism: the scene of (obj_id, query index q) is drawn from ``default_rng([seed, obj_id,
+q])``; its scene id is ``scene_id_offset + global index`` (object-major; automatic offset
+``100000 * seed``), so shards (contiguous
+chunks of the global list) merge into the single-run set, and ``--resume`` skips rows already
+written (row key (obj_id, scene_id, im_id = 0, inst_id = 0)).
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import importlib.util
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from template_bank import BankError, BankWriter
+from template_bank.crops import bbox_crop, virtual_box_crop
+from template_bank.poses import apply_inplane, look_at, project, transform
+from template_bank.schema import CROP_TRUNCATED
+
+from . import __version__
+from .config import LINEMOD_K
+from .errors import InputError
+from .job import JobResult
+from .outputs import NO_HIT_M, finalize, srgb_uint8
+from .progress import Progress
+from .sources import MeshSource
+
+PRODUCER = f"blender_templates {__version__} (queries)"
+BACKGROUNDS = ("auto", "photos", "hdri", "mixed", "none")
+CROPS = ("virtual", "bbox")
+SCENES_PER_SEED = 100_000  # automatic scene ids: seed * this + global query index
+
+QUERY_DEFAULTS: dict = {
+    "seed": 0,  # scene randomization seed (not Cycles' sampling seed)
+    "scene_id_offset": -1,  # scene_id = offset + global query index; -1: 100000 * seed, so
+    # sets made with different seeds merge too
+    "crop": "virtual",  # "virtual": LINEMOD virtual-box crop; "bbox": T-LESS bounding-box crop
+    "box_side_mm": 200.0,  # virtual box side (FACTS: 0.2 m)
+    "bbox_scale": 1.0,  # bbox crop: square side = max(w, h) * this
+    "hemisphere": "upper",  # "upper" (z >= 0 view directions, as the lm banks) or "full"
+    "distance_mm": [350.0, 650.0],  # target distance from the camera
+    "inplane_max_deg": 15.0,  # in-plane angle (virtual) / camera roll (bbox) in +- this
+    "offcentre_deg": 12.0,  # source camera yaw / pitch: object off the source image centre
+    "jitter_shift": 0.04,  # crop jitter: principal point shift, fraction of the crop side
+    "jitter_scale": 0.05,  # crop jitter: focal length scale in 1 +- this
+    "occluders": [1, 3],  # distractors placed in front of the target, min..max
+    "clutter": [0, 3],  # distractors behind / beside it
+    "p_no_occluder": 0.15,  # probability of a scene without occluders
+    "occluder_radius_mm": [25.0, 70.0],
+    "occluder_overlap": [0.35, 1.3],  # centre offset / (target + occluder radius in px)
+    "pool_size": 8,  # distractor meshes in the pool
+    "lights": [1, 4],
+    "light_energy_w": [120.0, 500.0],  # at 2 m; scaled with the squared distance
+    "light_distance_mm": [1000.0, 3000.0],
+    "light_saturation_max": 0.3,  # light colours: HSV saturation in [0, this]
+    "ambient": [0.1, 0.6],  # world strength (colour = mean background colour)
+    "material_hue": 0.02, "material_saturation": 0.2, "material_value": 0.25,
+    "material_roughness": 0.25,
+    "backgrounds": "auto",  # "auto" (photos if any package ships them, else HDRIs), "photos",
+    # "hdri", "mixed", "none", or a folder of images
+    "augment": True,  # Pillow augmentations of the final crop
+    "augment_params": {},  # overrides of augment.DEFAULTS
+    "min_visib": 0.3,  # re-sample scenes whose target is less visible
+    "min_mask_frac": 0.01,  # re-sample scenes whose target mask covers less of the crop
+    "max_tries": 25,  # per scene; then the job fails
+    "mask_samples": 8,  # Cycles samples of the target-only render (mask, depth)
+    "occlusion_eps_mm": 1.0,
+    "store_index_pass": False,  # tests: keep the object-index pass of the full render
+}
+
+
+def make_query_config(overrides: dict | None = None) -> dict:
+    cfg = copy.deepcopy(QUERY_DEFAULTS)
+    for key, value in (overrides or {}).items():
+        if key not in QUERY_DEFAULTS:
+            near = difflib.get_close_matches(key, QUERY_DEFAULTS, n=3)
+            hint = f"; did you mean {', '.join(near)}?" if near else ""
+            raise InputError(f"unknown query config key {key!r}{hint}")
+        default = QUERY_DEFAULTS[key]
+        if isinstance(default, float) and isinstance(value, int | float):
+            value = float(value)
+        elif isinstance(default, list) and isinstance(value, list | tuple):
+            value = list(value)
+        elif type(default) is not type(value) and not (isinstance(default, str)
+                                                       and isinstance(value, str)):
+            raise InputError(f"query config {key!r}: expected {type(default).__name__} like "
+                             f"{default!r}, got {value!r}")
+        cfg[key] = value
+    if cfg["crop"] not in CROPS:
+        raise InputError(f"--crop {cfg['crop']!r}: expected one of {CROPS}")
+    bg = cfg["backgrounds"]
+    if bg not in BACKGROUNDS and not Path(bg).is_dir():
+        raise InputError(f"--backgrounds {bg!r}: expected one of {BACKGROUNDS} or a folder of "
+                         f"images")
+    if not 0.0 <= cfg["min_visib"] <= 1.0:
+        raise InputError(f"min_visib must be in [0, 1], got {cfg['min_visib']}")
+    if cfg["max_tries"] < 1:
+        raise InputError("max_tries must be >= 1")
+    if cfg["occluders"][1] + cfg["clutter"][1] > cfg["pool_size"]:
+        raise InputError("occluders + clutter (max) must not exceed pool_size")
+    return cfg
+
+
+@dataclass
+class QueryJob:
+    sources: list[MeshSource]
+    out: Path
+    num_queries: int
+    models: str = ""
+    recenter: bool = False
+    num_shards: int = 1
+    shard_index: int = 0
+    resume: bool = False
+    overwrite: bool = False
+    progress: bool = True
+
+
+@dataclass
+class QueryResult(JobResult):
+    resampled: int = 0
+    visib: list = field(default_factory=list)
+
+    def line(self) -> str:
+        return (f"{self.out}: {self.rows} queries ({self.rendered} rendered now, "
+                f"{self.resampled} scenes re-sampled) in {self.seconds:.1f} s, "
+                f"{self.rate:.2f} queries/s, {self.size_bytes / 2**20:.1f} MiB")
+
+
+# ---------------------------------------------------------------------- plan (numpy only)
+def plan(num_objects: int, num_queries: int, num_shards: int = 1,
+         shard_index: int = 0) -> list[tuple[int, int, int]]:
+    """(object index, query index q, global index g) of one shard: contiguous chunks of the
+    object-major global list."""
+    if num_queries < 1:
+        raise InputError(f"--num-queries must be >= 1, got {num_queries}")
+    if not (num_shards >= 1 and 0 <= shard_index < num_shards):
+        raise InputError(f"--shard-index must be in [0, {num_shards - 1}], got {shard_index}")
+    total = num_objects * num_queries
+    return [(g // num_queries, g % num_queries, g) for g in range(total)
+            if (g * num_shards) // total == shard_index]
+
+
+def _rot(axis: int, deg: float) -> np.ndarray:
+    a = np.deg2rad(deg)
+    c, s = np.cos(a), np.sin(a)
+    i, j = [k for k in range(3) if k != axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def inplane_of(K_src, R_src, t_src, size: int) -> float:
+    """In-plane angle (deg, [0, 360)) of a pose relative to its up-aligned virtual crop."""
+    up = virtual_box_crop(K_src, R_src, t_src, size, align_up=True)
+    keep = virtual_box_crop(K_src, R_src, t_src, size, align_up=False)
+    M = keep.R_m2c @ up.R_m2c.T
+    return float(np.rad2deg(-np.arctan2(M[1, 0], M[0, 0])) % 360.0)
+
+
+def sample_camera(rng: np.random.Generator, q: dict, size: int, vertices_mm: np.ndarray):
+    """(R_m2c, t_m2c, K, inplane_deg) of the query crop camera (see module docstring)."""
+    if q["hemisphere"] == "upper":
+        z = rng.uniform(0.0, 1.0)
+    else:
+        z = rng.uniform(-1.0, 1.0)
+    phi = rng.uniform(0, 2 * np.pi)
+    view_dir = np.array([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z])
+    dist = rng.uniform(*q["distance_mm"])
+    R0, t0 = look_at(view_dir, dist)
+    roll = rng.uniform(-q["inplane_max_deg"], q["inplane_max_deg"])
+    off = _rot(0, rng.uniform(-q["offcentre_deg"], q["offcentre_deg"])) @ \
+        _rot(1, rng.uniform(-q["offcentre_deg"], q["offcentre_deg"]))
+    K_src = np.asarray(LINEMOD_K, dtype=np.float64)
+    shift = rng.uniform(-q["jitter_shift"], q["jitter_shift"], 2)
+    scale = rng.uniform(1 - q["jitter_scale"], 1 + q["jitter_scale"])
+    if q["crop"] == "virtual":
+        A = off @ _rot(2, rng.uniform(0, 360))  # any source roll: align_up removes it
+        R_src, t_src = A @ R0, A @ t0
+        vc = virtual_box_crop(K_src, R_src, t_src, size, q["box_side_mm"], align_up=True)
+        R, t = apply_inplane(vc.R_m2c, vc.t_m2c, roll)
+        K = vc.K_crop.copy()
+        K[0, 0] *= scale
+        K[1, 1] *= scale
+        K[:2, 2] += shift * size
+        return R, t, K, float(roll % 360.0)
+    A = off @ _rot(2, -roll)
+    R, t = A @ R0, A @ t0
+    uv = project(K_src, transform(R, t, vertices_mm))
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    wh = hi - lo + 1.0
+    centre = (lo + hi) / 2.0 + shift * wh.max()
+    wh = wh * scale
+    bbox = np.r_[centre - (wh - 1) / 2.0, wh]
+    bc = bbox_crop(K_src, bbox, size, q["bbox_scale"])
+    return R, t, bc.K_crop, inplane_of(K_src, R, t, size)
+
+
+def _random_quat(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    return q / np.linalg.norm(q)
+
+
+def sample_distractors(rng, q: dict, R, t, K, size: int, target_radius_mm: float,
+                       pool_radii: list[float]) -> list[dict]:
+    """Placements {pool, location_mm (object / world frame), quat, radius_mm}."""
+    n_occ = 0 if rng.random() < q["p_no_occluder"] else int(rng.integers(q["occluders"][0],
+                                                                         q["occluders"][1] + 1))
+    n_clut = int(rng.integers(q["clutter"][0], q["clutter"][1] + 1))
+    pool = rng.permutation(len(pool_radii))[:n_occ + n_clut]
+    d = float(t[2])
+    centre = project(K, t[None])[0]
+    fx = K[0, 0]
+    Kinv = np.linalg.inv(K)
+    out = []
+    for k, index in enumerate(pool.tolist()):
+        radius = rng.uniform(*q["occluder_radius_mm"])
+        if k < n_occ:
+            z_hi = d - target_radius_mm - radius
+            z_lo = max(0.4 * d, radius + 60.0)
+            z = rng.uniform(z_lo, max(z_hi, z_lo + 1.0))
+            reach = fx * target_radius_mm / d + fx * radius / z
+            offset = rng.uniform(*q["occluder_overlap"]) * reach
+            a = rng.uniform(0, 2 * np.pi)
+            uv = centre + offset * np.array([np.cos(a), np.sin(a)])
+        else:
+            z = rng.uniform(d + target_radius_mm + radius, d + target_radius_mm + radius + 400)
+            uv = rng.uniform(-0.1 * size, 1.1 * size, 2)
+        X = z * (Kinv @ np.r_[uv, 1.0])
+        world = R.T @ (X - t)
+        out.append({"pool": int(index), "location_mm": world.tolist(),
+                    "quat": _random_quat(rng).tolist(), "radius_mm": float(radius)})
+    return out
+
+
+def sample_lights(rng, q: dict, R, t) -> list[dict]:
+    import colorsys
+
+    cam_dir = -R.T @ t
+    cam_dir = cam_dir / np.linalg.norm(cam_dir)
+    out = []
+    for _ in range(int(rng.integers(q["lights"][0], q["lights"][1] + 1))):
+        direction = cam_dir + rng.normal(size=3) * 0.9
+        direction /= np.linalg.norm(direction)
+        dist = rng.uniform(*q["light_distance_mm"])
+        colour = colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, q["light_saturation_max"]),
+                                     1.0)
+        out.append({"location_mm": (direction * dist).tolist(),
+                    "energy_w": float(rng.uniform(*q["light_energy_w"]) * (dist / 2000.0) ** 2),
+                    "colour": list(colour), "radius_mm": float(rng.uniform(20, 200))})
+    return out
+
+
+def measure_visibility(mask: np.ndarray, target_depth_mm: np.ndarray,
+                       scene_depth_m: np.ndarray, eps_mm: float) -> tuple[np.ndarray, float]:
+    """(mask_visib uint8, visib_fract) from the target-only and the full-scene depth passes."""
+    hit = (scene_depth_m > 0) & (scene_depth_m < NO_HIT_M)
+    scene_mm = np.where(hit, scene_depth_m * 1000.0, np.inf)
+    occluded = (mask > 0) & (scene_mm < target_depth_mm - eps_mm)
+    visib = ((mask > 0) & ~occluded).astype(np.uint8)
+    n = int(mask.sum())
+    return visib, (float(visib.sum()) / n if n else 0.0)
+
+
+def touches_border(mask: np.ndarray) -> bool:
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+# ---------------------------------------------------------------------- rendering
+class _Backgrounds:
+    def __init__(self, q: dict):
+        from . import backgrounds as bg
+
+        mode = q["backgrounds"]
+        self.photos, self.names, self.hdris = [], [], []
+        if mode == "auto":
+            mode = "photos" if bg.packaged_photos() else "hdri"
+            if mode == "hdri":
+                print("warning: no background photos found in this Python (pip install "
+                      "scikit-image); using Blender's HDRIs as backgrounds", file=sys.stderr)
+        if mode in ("photos", "mixed"):
+            paths = bg.packaged_photos()
+            if not paths and mode == "photos":
+                raise InputError("--backgrounds photos: no photos found (pip install "
+                                 "scikit-image, or pass --backgrounds DIR / hdri / none)")
+            if paths:
+                self.photos, self.names = bg.load_photos(paths)
+        elif mode not in BACKGROUNDS:
+            paths = bg.folder_images(Path(mode))
+            if not paths:
+                raise InputError(f"--backgrounds {mode}: no images in this folder")
+            self.photos, self.names = bg.load_photos(paths)
+        if mode in ("hdri", "mixed"):
+            self.hdris = [str(p) for p in bg.blender_hdris()]
+            if not self.hdris:
+                raise InputError("--backgrounds hdri: this Blender has no "
+                                 "datafiles/studiolights/world/*.exr")
+
+    def draw(self, rng, size: int):
+        """("photo", uint8 image) | ("hdri", path) | ("none", None)."""
+        from .backgrounds import random_crop
+
+        kinds = (["photo"] if self.photos else []) + (["hdri"] if self.hdris else [])
+        if not kinds:
+            return "none", None, ""
+        kind = kinds[int(rng.integers(len(kinds)))]
+        if kind == "photo":
+            i = int(rng.integers(len(self.photos)))
+            return "photo", random_crop(self.photos[i], size, rng), self.names[i]
+        i = int(rng.integers(len(self.hdris)))
+        return "hdri", self.hdris[i], self.hdris[i]
+
+
+def _srgb_to_linear(rgb_uint8: np.ndarray) -> np.ndarray:
+    x = rgb_uint8.astype(np.float32) / 255.0
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def render_scene(qs, bgs: _Backgrounds, loaded, q: dict, cfg: dict, size: int,
+                 rng: np.random.Generator) -> tuple[dict | None, str]:
+    """One attempt at a scene: (row dict, "") or (None, reason to re-sample)."""
+    from .augment import augment
+    from .geometry import diameter
+
+    # background and augmentation draw from their own streams: the geometry of a scene does
+    # not depend on which backgrounds are installed
+    bg_rng = np.random.default_rng(rng.integers(2**63))
+    aug_rng = np.random.default_rng(rng.integers(2**63))
+    R, t, K, inplane_deg = sample_camera(rng, q, size, loaded.vertices_mm)
+    uv = project(K, transform(R, t, loaded.vertices_mm))
+    inside = ((uv >= -0.5) & (uv <= size - 0.5)).all(axis=1).mean()
+    if inside < 0.5:
+        return None, "target mostly outside the crop"
+    radius = float(np.linalg.norm(loaded.vertices_mm, axis=1).max())
+    radius = min(radius, diameter(loaded.vertices_mm) / 2.0 * 1.2)
+    qs.r.set_intrinsics(K, size, size)
+    placements = sample_distractors(rng, q, R, t, K, size, radius,
+                                    [d.radius_mm for d in qs.pool])
+    qs.set_distractors(placements, rng)
+    qs.set_lights(sample_lights(rng, q, R, t))
+    kind, background, bg_name = bgs.draw(bg_rng, size)
+    mean = (_srgb_to_linear(background).reshape(-1, 3).mean(0) if kind == "photo"
+            else np.full(3, 0.3))
+    qs.set_world(mean, rng.uniform(*q["ambient"]), background if kind == "hdri" else None,
+                 bg_rng.uniform(0, 360))
+    qs.perturb_target({"hue": rng.uniform(-q["material_hue"], q["material_hue"]),
+                       "saturation": 1 + rng.uniform(-1, 1) * q["material_saturation"],
+                       "value": 1 + rng.uniform(-1, 1) * q["material_value"],
+                       "roughness": rng.uniform(-1, 1) * q["material_roughness"]})
+    ch_t = qs.render_target(R, t, q["mask_samples"])
+    from .render import _channel
+
+    rgba_t = np.stack([_channel(ch_t, "Combined", c) for c in "RGBA"], axis=-1)
+    target = finalize(rgba_t, _channel(ch_t, "Depth", "Z"), cfg["mask_alpha"])
+    mask = target["mask"]
+    if mask.sum() < q["min_mask_frac"] * size * size:
+        return None, f"target too small ({int(mask.sum())} px)"
+    ch = qs.render_full(R, t, transparent=kind != "hdri")
+    rgba = np.stack([_channel(ch, "Combined", c) for c in "RGBA"], axis=-1)
+    depth = _channel(ch, "Depth", "Z")
+    visib, fract = measure_visibility(mask, target["depth_mm"], depth, q["occlusion_eps_mm"])
+    if fract < q["min_visib"] or not visib.any():
+        return None, f"target too occluded (visib_fract {fract:.2f} < {q['min_visib']})"
+    linear = rgba[..., :3]
+    if kind == "photo":
+        linear = linear + (1.0 - np.clip(rgba[..., 3:], 0, 1)) * _srgb_to_linear(background)
+    rgb = srgb_uint8(linear)
+    if q["augment"]:
+        rgb = augment(rgb, aug_rng, q["augment_params"])
+    row = {"rgb": rgb, "mask": mask, "mask_visib": visib, "depth_mm": target["depth_mm"],
+           "R_m2c": R, "t_m2c": t, "K": K, "view_dir": -R.T @ t / np.linalg.norm(t),
+           "inplane_deg": np.float32(inplane_deg), "visib_fract": np.float32(fract),
+           "crop_flags": np.uint8(CROP_TRUNCATED if touches_border(mask) else 0)}
+    if q["store_index_pass"]:
+        name = "Object Index" if any("Object Index" in k for k in ch) else "IndexOB"
+        row["_index"] = np.rint(_channel(ch, name, "X")).astype(np.int32)
+        row["_background"] = bg_name
+    return row, ""
+
+
+def make_scene(qs, bgs, loaded, q, cfg, size, seed_key) -> tuple[dict, int]:
+    """Draw attempts from ``default_rng(seed_key)`` until one is valid; (row, tries - 1)."""
+    rng = np.random.default_rng(seed_key)
+    reasons = []
+    for _ in range(int(q["max_tries"])):
+        row, reason = render_scene(qs, bgs, loaded, q, cfg, size, rng)
+        if row is not None:
+            return row, len(reasons)
+        reasons.append(reason)
+    common = max(set(reasons), key=reasons.count)
+    raise InputError(f"{loaded.source.label}: could not make a valid query scene after "
+                     f"{q['max_tries']} tries (most often: {common}); lower min_visib / "
+                     f"min_mask_frac or fewer occluders (--set-query KEY=VALUE)")
+
+
+def query_bank_config(job: QueryJob, cfg: dict, q: dict, engine: dict) -> dict:
+    return {"mode": "queries", "render": cfg, "queries": q, "engine": engine,
+            "models": job.models, "obj_ids": [s.obj_id for s in job.sources],
+            "num_queries": job.num_queries, "recenter": job.recenter,
+            "shard": {"num_shards": job.num_shards, "shard_index": job.shard_index}}
+
+
+def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
+    """Render the query set of ``job``; returns the summary (see module docstring)."""
+    from .qscene import QueryScene
+    from .render import Renderer
+    from .training import refuse_test_objects
+
+    refuse_test_objects(job.sources, "query scenes (training data)")
+    q = dict(q)
+    if q["scene_id_offset"] < 0:
+        if len(job.sources) * job.num_queries > SCENES_PER_SEED:
+            raise InputError(f"more than {SCENES_PER_SEED} queries: pass an explicit "
+                             f"--set-query scene_id_offset=N (scene ids must stay unique)")
+        q["scene_id_offset"] = SCENES_PER_SEED * int(q["seed"])
+    needs_pil = q["augment"] or q["backgrounds"] not in ("hdri", "none")
+    if needs_pil and importlib.util.find_spec("PIL") is None:
+        raise InputError(f"this Python ({sys.executable}) has no Pillow, needed for photo "
+                         f"backgrounds and augmentations: pip install Pillow (Debian's Blender: "
+                         f"apt-get install python3-pil), or pass --backgrounds hdri "
+                         f"--no-augment")
+    start = time.perf_counter()
+    size = int(cfg["size_px"])
+    todo_all = plan(len(job.sources), job.num_queries, job.num_shards, job.shard_index)
+    bgs = _Backgrounds(q)
+    renderer = Renderer(cfg, size, size)
+    try:
+        writer = BankWriter(job.out, "queries", (size, size),
+                            config=query_bank_config(job, cfg, q, renderer.engine_info),
+                            producer=PRODUCER, versions={"blender": renderer.engine_info[
+                                "blender"]}, mode="resume" if job.resume else "create",
+                            overwrite=job.overwrite, optional_fields=("depth", "inplane_deg"))
+    except BankError as err:
+        raise InputError(str(err)) from err
+    had_rows = writer.num_rows > 0
+    done = writer.existing("obj_id", "scene_id")
+    done_keys = set(zip(done["obj_id"].tolist(), done["scene_id"].tolist(), strict=True))
+    result = QueryResult(job.out, len(todo_all), 0, 0.0, 0, renderer.engine_info)
+    try:
+        qs = QueryScene(renderer, q["pool_size"], q["lights"][1])
+        obj_ids = [s.obj_id for s in job.sources]
+        todo = [x for x in todo_all
+                if (obj_ids[x[0]], q["scene_id_offset"] + x[2]) not in done_keys]
+        progress = Progress(len(todo_all), len(todo_all) - len(todo), enabled=job.progress)
+        batch = []
+        for obj_index in sorted({x[0] for x in todo}):
+            source = job.sources[obj_index]
+            loaded = renderer.set_object(source, job.recenter)
+            qs.prepare_target()
+            writer.add_object(loaded.info)
+            for _, qi, g in [x for x in todo if x[0] == obj_index]:
+                row, resampled = make_scene(qs, bgs, loaded, q, cfg, size,
+                                            [int(q["seed"]), int(source.obj_id), int(qi)])
+                result.resampled += resampled
+                result.visib.append(float(row["visib_fract"]))
+                row = {k: v for k, v in row.items() if not k.startswith("_")}
+                row.update(obj_id=np.int32(source.obj_id),
+                           scene_id=np.int32(q["scene_id_offset"] + g), im_id=np.int32(0),
+                           inst_id=np.int32(0))
+                batch.append(row)
+                result.rendered += 1
+                progress.update(1)
+                if len(batch) >= int(cfg["batch_rows"]):
+                    writer.append({k: np.stack([r[k] for r in batch]) for k in batch[0]})
+                    batch = []
+            if batch:
+                writer.append({k: np.stack([r[k] for r in batch]) for k in batch[0]})
+                batch = []
+        progress.close()
+        out = writer.close()
+    except InputError:
+        writer.abort()
+        if not had_rows:
+            writer.partial.unlink(missing_ok=True)
+        raise
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        renderer.close()
+    result.seconds = time.perf_counter() - start
+    result.size_bytes = os.path.getsize(out)
+    result.out = out
+    if result.resampled:
+        print(f"note: {result.resampled} scenes were re-sampled (target too small or too "
+              f"occluded)", file=sys.stderr)
+    return result

@@ -1,0 +1,167 @@
+"""Query-scene mode without Blender: plan / shards, crop cameras, visibility measurement,
+training object set and its guard against test objects, procedural shapes, augmentations,
+backgrounds."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from blender_templates.errors import InputError
+from blender_templates.queries import (
+    inplane_of,
+    make_query_config,
+    measure_visibility,
+    plan,
+    sample_camera,
+    touches_border,
+)
+from blender_templates.sources import MeshSource, discover
+from blender_templates.training import is_test_object, load_set, refuse_test_objects
+from template_bank.crops import virtual_box_crop
+from template_bank.poses import project
+
+CUBE = np.array([[x, y, z] for x in (-40, 40) for y in (-30, 30) for z in (-20, 20)], float)
+
+
+def test_plan_shards_tile_the_global_list():
+    full = plan(3, 5)
+    assert [g for _, _, g in full] == list(range(15))
+    parts = [plan(3, 5, 4, i) for i in range(4)]
+    assert sum(parts, []) == full
+    assert all(parts)
+    with pytest.raises(InputError):
+        plan(2, 0)
+    with pytest.raises(InputError):
+        plan(2, 3, 2, 2)
+
+
+@pytest.mark.parametrize("crop", ["virtual", "bbox"])
+def test_crop_camera_sees_the_object_and_records_its_inplane_angle(crop):
+    q = make_query_config({"crop": crop, "inplane_max_deg": 40.0})
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        R, t, K, inplane = sample_camera(rng, q, 64, CUBE)
+        assert np.allclose(R @ R.T, np.eye(3)) and np.linalg.det(R) > 0 and t[2] > 0
+        centre = project(K, t[None])[0]
+        assert (np.abs(centre - 31.5) < 20).all()  # origin near the crop centre (jitter)
+        assert 0.0 <= inplane < 360.0
+        # the in-plane angle is measured relative to the up-aligned virtual crop
+        a = inplane_of(K, R, t, 64)
+        assert min(abs(a - inplane), 360 - abs(a - inplane)) < 1e-6
+        ang = min(inplane, 360 - inplane)
+        assert ang <= 40.0 + 1e-6
+
+
+def test_virtual_crop_without_jitter_is_the_linemod_crop():
+    q = make_query_config({"jitter_shift": 0.0, "jitter_scale": 0.0, "inplane_max_deg": 0.0})
+    R, t, K, inplane = sample_camera(np.random.default_rng(0), q, 64, CUBE)
+    vc = virtual_box_crop(K, R, t, 64, 200.0, align_up=True)
+    assert np.allclose(vc.R_m2c, R, atol=1e-9) and np.allclose(vc.K_crop, K)
+    assert inplane == pytest.approx(0.0, abs=1e-9) or inplane == pytest.approx(360.0)
+
+
+def test_visibility_is_measured_from_the_depth_passes():
+    mask = np.zeros((8, 8), np.uint8)
+    mask[2:6, 2:6] = 1
+    target = np.where(mask > 0, 400.0, 0.0)
+    scene = np.full((8, 8), 1e10, np.float32)
+    scene[mask > 0] = 0.4
+    scene[2:4, 2:6] = 0.3  # an occluder covers the top half
+    visib, fract = measure_visibility(mask, target, scene, 1.0)
+    assert fract == pytest.approx(0.5) and visib[2:4].sum() == 0 and visib[4:6].sum() == 8
+    scene[0, 0] = 0.1  # outside the mask: irrelevant
+    assert measure_visibility(mask, target, scene, 1.0)[1] == pytest.approx(0.5)
+    assert touches_border(np.pad(np.ones((2, 2), np.uint8), ((0, 6), (3, 3))))
+    assert not touches_border(mask)
+
+
+def test_query_config_refuses_unknown_keys_and_values():
+    with pytest.raises(InputError, match="min_visib"):
+        make_query_config({"min_visb": 0.2})
+    with pytest.raises(InputError):
+        make_query_config({"crop": "round"})
+    with pytest.raises(InputError):
+        make_query_config({"backgrounds": "/no/such/folder"})
+
+
+def test_training_set_ids_do_not_collide_and_sources_resolve():
+    data = load_set()
+    ids = [o["obj_id"] for o in data["objects"]]
+    assert min(ids) >= 1000 and len(set(ids)) == len(ids)
+    for o in data["objects"]:
+        assert o["licence"] and o["provenance"]
+    sources = discover("training:procedural")
+    assert len(sources) >= 8 and all(s.builtin.startswith("proc:") for s in sources)
+    assert [s.obj_id for s in discover("training:all", [1000, 1100])] == [1000, 1100]
+    with pytest.raises(InputError, match="no training object"):
+        discover("training:all", [6])
+
+
+def test_training_set_refuses_low_ids(tmp_path):
+    path = tmp_path / "set.json"
+    path.write_text(json.dumps({"objects": [{"obj_id": 6, "name": "cat", "source": "builtin",
+                                             "shape": "suzanne", "licence": "x",
+                                             "provenance": "x"}]}))
+    with pytest.raises(InputError, match="1000"):
+        discover(f"training:{path}")
+
+
+def test_linemod_cat_and_can_are_refused_as_training_objects(tmp_path):
+    folder = tmp_path / "lm" / "models"
+    folder.mkdir(parents=True)
+    for i in (5, 6):
+        (folder / f"obj_{i:06d}.ply").write_text("ply\n")
+        src = MeshSource(i, "cat", folder / f"obj_{i:06d}.ply")
+        assert is_test_object(src)
+        with pytest.raises(InputError, match="test object"):
+            refuse_test_objects([src])
+    path = tmp_path / "set.json"
+    path.write_text(json.dumps({"objects": [{"obj_id": 1500, "name": "cat", "source": "file",
+                                             "file": "lm/models/obj_000006.ply",
+                                             "licence": "x", "provenance": "x"}]}))
+    with pytest.raises(InputError, match="test object"):
+        discover(f"training:{path}")
+    assert not is_test_object(MeshSource(1000, "box", None, "proc:box:0"))
+
+
+def test_procedural_shapes_are_deterministic_and_centred():
+    from blender_templates.procedural import KINDS, make, parse
+
+    for kind in KINDS:
+        v, f, c = make(kind, 0)
+        v2, f2, c2 = make(kind, 0)
+        assert np.array_equal(v, v2) and np.array_equal(f, f2) and np.array_equal(c, c2)
+        extent = v.max(0) - v.min(0)
+        assert 60 <= extent.max() <= 200 and np.allclose(v.min(0) + v.max(0), 0, atol=1e-6)
+        assert f.min() >= 0 and f.max() < len(v) and (c >= 0).all() and (c <= 1).all()
+    assert not np.array_equal(make("box", 0)[0], make("box", 1)[0])
+    with pytest.raises(ValueError):
+        parse("proc:sphere:0")
+
+
+def test_augmentations_are_seeded():
+    from blender_templates.augment import augment
+
+    rgb = np.random.default_rng(0).integers(0, 255, (32, 32, 3), dtype=np.uint8)
+    a = augment(rgb, np.random.default_rng(5))
+    b = augment(rgb, np.random.default_rng(5))
+    assert np.array_equal(a, b) and a.shape == rgb.shape and a.dtype == np.uint8
+    assert not np.array_equal(a, augment(rgb, np.random.default_rng(6)))
+
+
+def test_unreadable_backgrounds_are_named(tmp_path, capsys):
+    from PIL import Image
+
+    from blender_templates.backgrounds import folder_images, load_photos
+
+    (tmp_path / "broken.jpg").write_bytes(b"not a jpeg")
+    Image.new("RGB", (40, 30), (200, 10, 10)).save(tmp_path / "ok.png")
+    images, names = load_photos(folder_images(tmp_path))
+    assert len(images) == 1 and names[0].endswith("ok.png")
+    assert "broken.jpg" in capsys.readouterr().err
+    (tmp_path / "ok.png").unlink()
+    with pytest.raises(InputError, match="broken.jpg"):
+        load_photos(folder_images(tmp_path))
