@@ -64,7 +64,11 @@ def look_at(view_dir: np.ndarray, distance_mm: float = 400.0) -> tuple[np.ndarra
     x = np.cross(z, _UP)
     norm = np.linalg.norm(x, axis=-1, keepdims=True)
     pole = norm < _POLE_EPS
-    x = np.where(pole, _POLE_X, x / np.where(pole, 1.0, norm))
+    # Near a pole, -x of the object made exactly perpendicular to the ray (at the pole itself the
+    # projection changes nothing), so R stays orthonormal for directions within 1e-8 of it.
+    with np.errstate(invalid="ignore", divide="ignore"):  # non-pole rows may divide by 0
+        pole_x = _unit(_POLE_X - np.sum(_POLE_X * z, axis=-1, keepdims=True) * z)
+    x = np.where(pole, pole_x, x / np.where(pole, 1.0, norm))
     y = np.cross(z, x)
     R = np.stack([x, y, z], axis=-2)
     t = np.zeros(view_dir.shape, dtype=np.float64)
