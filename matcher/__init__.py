@@ -14,4 +14,12 @@ Data side (numpy, h5py, Pillow):
 * ``matcher.ply``, ``matcher.silhouette`` -- model reading and silhouettes at a pose;
 * ``matcher.query_camera`` -- the camera a renderer needs to draw a query's GT pose;
 * ``python -m matcher.prepare`` -- BOP folder -> query-set bank (see its ``--help``).
+
+Learning side (torch, torchvision, safetensors, tqdm):
+
+* ``matcher.similarity``, ``matcher.losses`` -- Sim / Sim*, InfoNCE, triplet + pairwise;
+* ``matcher.models`` -- the registry of networks (``build_model(name, **cfg)``, ``MODELS``);
+* ``matcher.data``, ``matcher.augment`` -- (query, nearest template) pairs, augmentations;
+* ``matcher.checkpoint`` -- safetensors weights + config JSON + resumable state;
+* ``python -m matcher.train`` -- the training loop (single process or torchrun; ``--help``).
 """

@@ -1,0 +1,99 @@
+"""Training configuration: one commented default dict, merged with a JSON file then key=value.
+
+Unknown keys are rejected (a typo never silently trains with a default). Values given as
+``key=value`` are parsed as JSON when they parse (``lr=1e-3``, ``grid=[12,12]``,
+``augment=true``), else kept as strings (``model=resnet18``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+DEFAULTS: dict = {
+    # ---- model (matcher.models registry)
+    "model": "base",            # base | base-global | resnet50[-global] | resnet18[-global]
+    "feature_dim": None,        # C (local) or D (global); None: the model's default (16)
+    "input_size": None,         # square input side; None: model default (64 Base, 224 ResNets)
+    "grid": None,               # [h, w] feature grid; None: the network's natural grid
+    "resize": False,            # resize bank images to input_size (else: size mismatch = error)
+    # ---- data
+    "dataset": None,            # datasets/<name>.json: train on seen objects, validate on unseen
+    "split": None,              # split of that dataset, e.g. split1
+    "max_positive_deg": 5.0,    # positive template accepted only within this view angle
+    "augment": False,           # Pillow-style query augmentations (blur, contrast, brightness,
+    "augment_p": 0.5,           #   colour, sharpness; each with probability augment_p) + noise
+    "noise_std": 0.02,          # std of the additive Gaussian noise (in [0, 1] units) when augment
+    "workers": 0,               # DataLoader worker processes (each opens its own Bank handles)
+    "val_fraction": 0.0,        # without a dataset split: hold out this fraction of query rows
+    "max_val_queries": 2000,    # cap on validation queries (evaluated in order)
+    # ---- optimisation (paper: Adam, 1e-2 Base / 1e-4 ResNet, wd 5e-4, 1000-iteration warm-up)
+    "batch_size": 128,          # pairs per process (in-batch negatives come from the same batch)
+    "epochs": 20,
+    "max_steps": None,          # stop after this many optimiser steps (None: epochs only)
+    "lr": None,                 # None: the model's default
+    "weight_decay": 5e-4,
+    "warmup_iters": 1000,       # linear warm-up from 0
+    "lr_step_iters": 10000,     # step schedule: lr *= lr_gamma every lr_step_iters
+    "lr_gamma": 0.5,
+    "loss": "infonce",          # infonce (local/global) | triplet (global baselines, W&L 2015)
+    "tau": 0.1,                 # InfoNCE temperature
+    "exclude_positive": True,   # True: paper Eq. 3; False: cross-entropy variant (reference code)
+    "score": "sim",             # local score in the loss: sim (Eq. 4) | sim_star (Eq. 6)
+    "triplet_margin": 0.01,
+    "seed": 0,
+    "grad_clip": None,          # max gradient norm, None: no clipping
+    # ---- bookkeeping
+    "checkpoint_every": 0,      # also checkpoint every N steps (0: at the end of each epoch)
+    "log_every": 10,            # steps between metrics.jsonl lines
+    "val_every_epochs": 1,      # validation (Acc15) every N epochs (0: never)
+    "device": "auto",           # auto (CUDA when present) | cpu | cuda
+    "progress": True,           # tqdm progress bar (rank 0)
+    "tensorboard": True,        # write DIR/tb when tensorboard is importable
+}
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def parse_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def merge(base: dict, overrides: dict, source: str) -> dict:
+    unknown = sorted(set(overrides) - set(DEFAULTS))
+    if unknown:
+        raise ConfigError(f"{source}: unknown config key(s) {unknown}; known keys: "
+                          f"{sorted(DEFAULTS)}")
+    return {**base, **overrides}
+
+
+def resolve(config_file: str | None = None, pairs: list[str] = ()) -> dict:
+    """Defaults <- JSON file <- ``key=value`` pairs."""
+    cfg = dict(DEFAULTS)
+    if config_file:
+        try:
+            data = json.loads(Path(config_file).read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ConfigError(f"--config {config_file}: {err}") from err
+        if not isinstance(data, dict):
+            raise ConfigError(f"--config {config_file}: expected a JSON object")
+        data = data.get("train", data)  # a run's config.json holds {"train": ..., "model": ...}
+        cfg = merge(cfg, data, f"--config {config_file}")
+    over = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ConfigError(f"expected key=value, got {pair!r}")
+        key, value = pair.split("=", 1)
+        over[key.strip()] = parse_value(value)
+    return merge(cfg, over, "command line")
+
+
+def describe() -> str:
+    """The defaults with their comments, for ``--help``."""
+    src = Path(__file__).read_text().split("DEFAULTS: dict = {", 1)[1].split("\n}", 1)[0]
+    return "config keys (defaults):" + src

@@ -1,0 +1,188 @@
+"""Training pairs from template banks and query sets (template_bank.Bank, lazy and fork-safe).
+
+Positive pair (Sec. 3.2): a query and the template of the same object whose viewpoint is
+nearest (``template_bank.sphere.nearest_view`` on ``view_dir``), accepted only within
+``max_positive_deg`` (5 deg). In-plane: a query without ``inplane_deg`` (or with 0, LINEMOD's
+up-aligned crops) is matched to templates with ``inplane_deg == 0``; a query with a non-zero
+in-plane angle is matched to the nearest (view, in-plane) template. Queries without a positive
+are counted and dropped.
+
+Self-pairs: ``--queries`` may be a *template* bank; a query is then an (augmented) template and
+its positive the nearest OTHER template of the same object and in-plane angle within 5 deg, or
+the template itself when there is none (the only mode available without a query set).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from template_bank import Bank
+from template_bank.sphere import nearest_view
+
+
+class DataError(ValueError):
+    pass
+
+
+@dataclass
+class TemplateIndex:
+    """Flat index of every template row of several banks."""
+
+    banks: list[Bank]
+    bank: np.ndarray
+    row: np.ndarray
+    obj: np.ndarray
+    dirs: np.ndarray
+    inplane: np.ndarray
+    symmetry: dict = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, banks: list[Bank]) -> TemplateIndex:
+        parts = {k: [] for k in ("bank", "row", "obj", "dirs", "inplane")}
+        symmetry = {}
+        for b, bank in enumerate(banks):
+            if bank.kind != "templates":
+                raise DataError(f"{bank.path}: --templates needs template banks, this one holds "
+                                f"{bank.kind}")
+            n = len(bank)
+            parts["bank"].append(np.full(n, b))
+            parts["row"].append(np.arange(n))
+            parts["obj"].append(bank.read("obj_id").astype(np.int64))
+            parts["dirs"].append(bank.read("view_dir"))
+            parts["inplane"].append(bank.read("inplane_deg").astype(np.float64))
+            for o in bank.objects:
+                symmetry.setdefault(o.obj_id, o.symmetry)
+        cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in parts.items()}
+        return cls(banks, cat["bank"].astype(np.int64), cat["row"].astype(np.int64),
+                   cat["obj"].astype(np.int64), cat["dirs"].reshape(-1, 3), cat["inplane"],
+                   symmetry)
+
+    def select(self, obj_ids) -> np.ndarray:
+        return np.flatnonzero(np.isin(self.obj, list(obj_ids)))
+
+
+def _circ(a, b):
+    d = np.abs(np.asarray(a) - np.asarray(b)) % 360.0
+    return np.minimum(d, 360.0 - d)
+
+
+def pair_queries(qbank: Bank, index: TemplateIndex, rows: np.ndarray, max_deg: float,
+                 self_bank: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Positive template (index into ``index``) for each query row in ``rows``.
+
+    Returns (kept query rows, their positive template ids, counts). ``self_bank``: the template
+    bank number that ``qbank`` is (self-pairs), so a template is not its own first choice.
+    """
+    q_obj = qbank.read("obj_id").astype(np.int64)[rows]
+    q_dir = qbank.read("view_dir")[rows]
+    q_inp = (qbank.read("inplane_deg").astype(np.float64)[rows]
+             if "inplane_deg" in qbank.fields else np.zeros(len(rows)))
+    positive = np.full(len(rows), -1, np.int64)
+    no_object = no_positive = 0
+    for obj in np.unique(q_obj):
+        cand = np.flatnonzero(index.obj == obj)
+        sel = np.flatnonzero(q_obj == obj)
+        if not len(cand):
+            no_object += len(sel)
+            continue
+        for i in sel:
+            c = cand
+            if q_inp[i] == 0 or self_bank is not None:
+                same = c[_circ(index.inplane[c], q_inp[i]) < 1e-3]
+                c = same if len(same) else c
+            own = None
+            if self_bank is not None:
+                mine = (index.bank[c] == self_bank) & (index.row[c] == rows[i])
+                own = c[mine]
+                c = c[~mine]
+            best = -1
+            if len(c):
+                j, ang = nearest_view(index.dirs[c], q_dir[i])
+                if ang[0] <= max_deg:
+                    # Among templates of that view (all in-plane variants), nearest in-plane.
+                    view = c[np.linalg.norm(index.dirs[c] - index.dirs[c[j[0]]], axis=1) < 1e-6]
+                    best = int(view[np.argmin(_circ(index.inplane[view], q_inp[i]))])
+            if best < 0 and own is not None and len(own):
+                best = int(own[0])
+            if best < 0:
+                no_positive += 1
+            positive[i] = best
+    keep = positive >= 0
+    counts = {"queries": int(len(rows)), "no_object": int(no_object),
+              "no_positive": int(no_positive), "pairs": int(keep.sum())}
+    return rows[keep], positive[keep], counts
+
+
+def to_tensor(rgb: np.ndarray) -> torch.Tensor:
+    arr = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb
+    return torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1)
+
+
+def fit(image: torch.Tensor, size: int, mode: str = "bilinear") -> torch.Tensor:
+    if image.shape[-1] == size and image.shape[-2] == size:
+        return image
+    kw = {"align_corners": False, "antialias": True} if mode == "bilinear" else {}
+    return F.interpolate(image[None], size=(size, size), mode=mode, **kw)[0]
+
+
+def check_size(bank: Bank, size: int, resize: bool) -> None:
+    if tuple(bank.image_size) != (size, size) and not resize:
+        raise DataError(f"{bank.path}: images are {bank.image_size[0]}x{bank.image_size[1]} but "
+                        f"the model takes {size}x{size}; crop the bank at the model's size "
+                        f"(as the paper), set input_size={bank.image_size[0]}, or set "
+                        f"resize=true")
+
+
+class PairDataset(torch.utils.data.Dataset):
+    """(query image, template image, template mask) per pair; banks opened lazily per worker."""
+
+    def __init__(self, qbanks: list[Bank], pairs: np.ndarray, index: TemplateIndex, size: int,
+                 augment: bool = False, seed: int = 0, augment_p: float = 0.5,
+                 noise_std: float = 0.02):
+        self.qbanks, self.pairs, self.index, self.size = qbanks, pairs, index, size
+        self.augment, self.seed = augment, seed
+        self.augment_p, self.noise_std = augment_p, noise_std
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self):
+        return len(self.pairs)
+
+    def __getitem__(self, i):
+        qb, qrow, t = (int(v) for v in self.pairs[i])
+        rgb = self.qbanks[qb].read("rgb", qrow)
+        if self.augment:
+            from .augment import augment_rgb
+
+            rng = np.random.default_rng([self.seed, self.epoch, i])
+            rgb = augment_rgb(rgb, rng, self.augment_p, self.noise_std)
+        tbank = self.index.banks[self.index.bank[t]]
+        trow = int(self.index.row[t])
+        q = fit(to_tensor(rgb), self.size)
+        timg = fit(to_tensor(tbank.read("rgb", trow)), self.size)
+        tmask = fit(torch.from_numpy(tbank.read("mask", trow).astype(np.float32))[None],
+                    self.size, "nearest")[0]
+        return q, timg, tmask, t
+
+
+class TemplateDataset(torch.utils.data.Dataset):
+    def __init__(self, index: TemplateIndex, ids: np.ndarray, size: int):
+        self.index, self.ids, self.size = index, ids, size
+
+    def __len__(self):
+        return len(self.ids)
+
+    def __getitem__(self, i):
+        t = int(self.ids[i])
+        bank = self.index.banks[self.index.bank[t]]
+        row = int(self.index.row[t])
+        img = fit(to_tensor(bank.read("rgb", row)), self.size)
+        mask = fit(torch.from_numpy(bank.read("mask", row).astype(np.float32))[None],
+                   self.size, "nearest")[0]
+        return img, mask

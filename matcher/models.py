@@ -1,0 +1,244 @@
+"""Feature networks of the paper, as a registry of named builders (Sec. 3, supplementary).
+
+``build_model(name, **cfg)`` builds one of ``MODELS``; a checkpoint records the name and the
+config (``model.config``), never a pickled module, so ``build_model(**config)`` rebuilds it.
+
+Input layout of every model: float32 ``(B, 3, H, W)``, RGB in [0, 1]; the ImageNet mean / std
+normalisation happens inside the model (``Normalize`` below), so callers never normalise.
+
+Outputs: local models give feature maps ``(B, C, h, w)`` (C = ``feature_dim``, the grid
+``(h, w)`` = ``model.grid``); global models (``*-global``) give descriptors ``(B, D)``,
+D = ``feature_dim``.
+
+* ``base`` (64 -> 25x25x16): conv 8x8/2 (3->16), ReLU, conv 5x5 (16->7), ReLU, 1x1 7->256,
+  ReLU, 1x1 256->C (the paper's Base network).
+* ``base-global`` (64 -> D): Wohlhart & Lepetit's network: conv 8x8/2, ReLU, max-pool 2,
+  conv 5x5, ReLU, max-pool 2, FC 256, ReLU, FC D.
+* ``resnet50`` (224 -> 28x28x16): torchvision ResNet50, no max-pool, layer4 stride 1
+  (stride 8), no avg-pool / FC; head ReLU, 1x1 2048->256, ReLU, 1x1 256->C.
+* ``resnet18`` (224 -> 28x28x16): the CPU-friendly backbone: ResNet18 stopped after layer2
+  (conv1 /2, max-pool /2, layer2 /2: stride 8, 128 channels; layer3-4 dropped); head ReLU,
+  1x1 128->256, ReLU, 1x1 256->C.
+* ``resnet50-global``, ``resnet18-global`` (224 -> D): the trunk, ReLU, global average pool,
+  FC 256, ReLU, FC D.
+
+Deviation: the paper initialises ResNet50 from MoCo v2; no pretrained weights can be downloaded
+here, so ResNets start from random weights (``weights=None``).
+
+``grid`` (optional): a feature grid different from the network's natural one; the output is then
+area-resized to it (``adaptive_avg_pool2d``). Template masks are mapped to the grid with
+``matcher.similarity.grid_mask`` (one rule for training and search).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class Normalize(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1),
+                             persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1),
+                             persistent=False)
+
+    def forward(self, x):
+        return (x - self.mean) / self.std
+
+
+def _conv_out(size: int, k: int, s: int = 1, p: int = 0) -> int:
+    return (size + 2 * p - k) // s + 1
+
+
+class FeatureNet(nn.Module):
+    """Common frame: normalise, trunk, head; checks the input layout."""
+
+    name = "?"
+    is_global = False
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = dict(config)
+        self.input_size = int(config["input_size"])
+        self.normalize = Normalize()
+
+    def natural_grid(self) -> tuple[int, int]:
+        raise NotImplementedError
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        g = self.config.get("grid")
+        return tuple(g) if g else self.natural_grid()
+
+    def check_input(self, x: torch.Tensor) -> None:
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise ValueError(f"{self.name}: expected float (B, 3, H, W) RGB in [0, 1], got shape "
+                             f"{tuple(x.shape)}")
+        if not x.is_floating_point():
+            raise TypeError(f"{self.name}: expected a float tensor in [0, 1], got {x.dtype} "
+                            f"(divide uint8 images by 255)")
+        if tuple(x.shape[2:]) != (self.input_size, self.input_size):
+            raise ValueError(f"{self.name}: built for {self.input_size}x{self.input_size} inputs, "
+                             f"got {x.shape[2]}x{x.shape[3]} (set input_size or resize)")
+
+    def features(self, x):
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.check_input(x)
+        # channels_last: about 2x faster convolutions on CPU (oneDNN) and on CUDA.
+        x = self.normalize(x).contiguous(memory_format=torch.channels_last)
+        out = self.features(x)
+        if not self.is_global and self.config.get("grid"):
+            out = F.adaptive_avg_pool2d(out, self.grid)
+        return out
+
+
+def _head(in_ch: int, c: int) -> nn.Sequential:
+    return nn.Sequential(nn.ReLU(inplace=False), nn.Conv2d(in_ch, 256, 1), nn.ReLU(),
+                         nn.Conv2d(256, c, 1))
+
+
+class Base(FeatureNet):
+    name = "base"
+
+    def __init__(self, config):
+        super().__init__(config)
+        c = int(config["feature_dim"])
+        self.body = nn.Sequential(nn.Conv2d(3, 16, 8, stride=2), nn.ReLU(), nn.Conv2d(16, 7, 5),
+                                  nn.ReLU(), nn.Conv2d(7, 256, 1), nn.ReLU(), nn.Conv2d(256, c, 1))
+
+    def natural_grid(self):
+        s = _conv_out(_conv_out(self.input_size, 8, 2), 5)
+        return (s, s)
+
+    def features(self, x):
+        return self.body(x)
+
+
+class BaseGlobal(FeatureNet):
+    name = "base-global"
+    is_global = True
+
+    def __init__(self, config):
+        super().__init__(config)
+        d = int(config["feature_dim"])
+        self.body = nn.Sequential(nn.Conv2d(3, 16, 8, stride=2), nn.ReLU(), nn.MaxPool2d(2),
+                                  nn.Conv2d(16, 7, 5), nn.ReLU(), nn.MaxPool2d(2),
+                                  nn.AdaptiveAvgPool2d(5), nn.Flatten(),
+                                  nn.Linear(7 * 25, 256), nn.ReLU(), nn.Linear(256, d))
+
+    def features(self, x):
+        return self.body(x)
+
+
+def _resnet_trunk(arch: str) -> tuple[nn.Module, int]:
+    import torchvision
+
+    if arch == "resnet50":
+        net = torchvision.models.resnet50(weights=None)
+        # layer4 stride 1 (no dilation, as the reference): conv2 of the first block and its
+        # downsample shortcut.
+        net.layer4[0].conv2.stride = (1, 1)
+        net.layer4[0].downsample[0].stride = (1, 1)
+        # No max-pool: conv1 /2, layer2 /2, layer3 /2 -> stride 8.
+        trunk = nn.Sequential(net.conv1, net.bn1, net.relu, net.layer1, net.layer2,
+                              net.layer3, net.layer4)
+        return trunk, 2048
+    if arch == "resnet18":
+        net = torchvision.models.resnet18(weights=None)
+        # conv1 /2, max-pool /2, layer2 /2 -> stride 8; layer3-4 dropped (CPU-friendly).
+        trunk = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2)
+        return trunk, 128
+    raise ValueError(arch)
+
+
+class ResNetLocal(FeatureNet):
+    arch = "resnet50"
+
+    def __init__(self, config):
+        super().__init__(config)
+        self.trunk, ch = _resnet_trunk(self.arch)
+        self.head = _head(ch, int(config["feature_dim"]))
+
+    def natural_grid(self):
+        s = _conv_out(self.input_size, 7, 2, 3)
+        if self.arch == "resnet18":
+            s = _conv_out(s, 3, 2, 1)
+            s = _conv_out(s, 3, 2, 1)  # layer2
+        else:
+            s = _conv_out(s, 3, 2, 1)  # layer2
+            s = _conv_out(s, 3, 2, 1)  # layer3
+        return (s, s)
+
+    def features(self, x):
+        return self.head(self.trunk(x))
+
+
+class ResNetGlobal(ResNetLocal):
+    is_global = True
+
+    def __init__(self, config):
+        super().__init__(config)
+        ch = self.head[1].in_channels
+        self.head = nn.Sequential(nn.ReLU(), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
+                                  nn.Linear(ch, 256), nn.ReLU(),
+                                  nn.Linear(256, int(config["feature_dim"])))
+
+
+def _subclass(parent, name, arch, **attrs):
+    return type(f"{parent.__name__}_{arch}", (parent,), {"name": name, "arch": arch, **attrs})
+
+
+MODELS: dict[str, type] = {
+    "base": Base,
+    "base-global": BaseGlobal,
+    "resnet50": _subclass(ResNetLocal, "resnet50", "resnet50"),
+    "resnet50-global": _subclass(ResNetGlobal, "resnet50-global", "resnet50"),
+    "resnet18": _subclass(ResNetLocal, "resnet18", "resnet18"),
+    "resnet18-global": _subclass(ResNetGlobal, "resnet18-global", "resnet18"),
+}
+
+# name -> defaults (input size, C, learning rate of the paper).
+MODEL_DEFAULTS: dict[str, dict] = {
+    "base": {"input_size": 64, "feature_dim": 16, "lr": 1e-2},
+    "base-global": {"input_size": 64, "feature_dim": 16, "lr": 1e-2},
+    "resnet50": {"input_size": 224, "feature_dim": 16, "lr": 1e-4},
+    "resnet50-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-4},
+    "resnet18": {"input_size": 224, "feature_dim": 16, "lr": 1e-4},
+    "resnet18-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-4},
+}
+
+
+def model_config(name: str, **cfg) -> dict:
+    """The resolved architecture config: ``{"name", "input_size", "feature_dim", "grid", ...}``."""
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; known: {sorted(MODELS)}")
+    defaults = MODEL_DEFAULTS[name]
+    out = {"name": name,
+           "input_size": int(cfg.get("input_size") or defaults["input_size"]),
+           "feature_dim": int(cfg.get("feature_dim") or defaults["feature_dim"]),
+           "grid": list(cfg["grid"]) if cfg.get("grid") else None}
+    unknown = set(cfg) - set(out)
+    if unknown:
+        raise ValueError(f"model {name!r}: unknown options {sorted(unknown)}; known: "
+                         f"{sorted(set(out) - {'name'})}")
+    if out["input_size"] < 16:
+        raise ValueError(f"model {name!r}: input_size {out['input_size']} is too small (>= 16)")
+    if out["feature_dim"] < 1:
+        raise ValueError(f"model {name!r}: feature_dim must be >= 1")
+    return out
+
+
+def build_model(name: str, **cfg) -> FeatureNet:
+    """Build the named network (random weights) from its config (see ``model_config``)."""
+    config = model_config(name, **cfg)
+    model = MODELS[name](config).to(memory_format=torch.channels_last)
+    model.config = config
+    return model
