@@ -61,6 +61,9 @@ class FeatureNet(nn.Module):
 
     name = "?"
     is_global = False
+    # channels_last: about 2x faster ResNet convolutions on CPU (oneDNN) and on CUDA; the tiny
+    # Base network is faster in the default layout (357 vs 330 pairs/s measured on 2 cores).
+    memory_format = torch.channels_last
 
     def __init__(self, config: dict):
         super().__init__()
@@ -92,8 +95,7 @@ class FeatureNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         self.check_input(x)
-        # channels_last: about 2x faster convolutions on CPU (oneDNN) and on CUDA.
-        x = self.normalize(x).contiguous(memory_format=torch.channels_last)
+        x = self.normalize(x).contiguous(memory_format=self.memory_format)
         out = self.features(x)
         if not self.is_global and self.config.get("grid"):
             out = F.adaptive_avg_pool2d(out, self.grid)
@@ -107,6 +109,7 @@ def _head(in_ch: int, c: int) -> nn.Sequential:
 
 class Base(FeatureNet):
     name = "base"
+    memory_format = torch.contiguous_format
 
     def __init__(self, config):
         super().__init__(config)
@@ -239,6 +242,7 @@ def model_config(name: str, **cfg) -> dict:
 def build_model(name: str, **cfg) -> FeatureNet:
     """Build the named network (random weights) from its config (see ``model_config``)."""
     config = model_config(name, **cfg)
-    model = MODELS[name](config).to(memory_format=torch.channels_last)
+    model = MODELS[name](config)
+    model = model.to(memory_format=model.memory_format)
     model.config = config
     return model
