@@ -9,17 +9,12 @@ hidden per scene, so that no mesh is created per scene.
 
 from __future__ import annotations
 
-import os
-
 import bpy
 import mathutils
 import numpy as np
 
 from . import procedural
 from .camera import MM_TO_SCENE, apply_pose
-from .errors import RenderError
-from .exr import read_exr
-from .quiet import quiet_stdout
 
 POOL_KINDS = procedural.KINDS
 TARGET_PASS_INDEX = 1  # meshes.load_object sets it; distractors get 2, 3, ...
@@ -170,20 +165,7 @@ class QueryScene:
 
     # ------------------------------------------------------------------ render
     def _render(self) -> dict:
-        path = self.r._path
-        try:
-            os.unlink(path)
-        except FileNotFoundError:
-            pass
-        try:
-            with quiet_stdout():
-                bpy.ops.render.render(write_still=True)
-        except RuntimeError as err:
-            raise RenderError(f"Blender failed to render a query scene of "
-                              f"{self.r.loaded.source.label}: {err}") from err
-        if not os.path.exists(path):
-            raise RenderError(f"Blender wrote no image (expected {path})")
-        return read_exr(path)
+        return self.r.render_scene(f"a query scene of {self.r.loaded.source.label}")
 
     def render_target(self, R, t, mask_samples: int) -> dict:
         """The target alone (distractors hidden), transparent film, only its projected box."""

@@ -146,6 +146,15 @@ class Renderer:
             self._light_roll = light_roll_deg
         if self.cfg["render_region"]:
             self._set_region(R_m2c, t_m2c)
+        channels = self.render_scene(self.loaded.source.label)
+        rgba = np.stack([_channel(channels, "Combined", c) for c in "RGBA"], axis=-1)
+        depth = _channel(channels, "Depth", "Z")
+        if rgba.shape[:2] != self.size:
+            raise RenderError(f"render is {rgba.shape[:2]}, expected {self.size}")
+        return RawRender(rgba=rgba, depth_m=depth)
+
+    def render_scene(self, what: str) -> dict[str, np.ndarray]:
+        """Render the scene as it is now; the EXR channels by name (``what`` names it in errors)."""
         try:
             os.unlink(self._path)
         except FileNotFoundError:
@@ -154,17 +163,10 @@ class Renderer:
             with quiet_stdout():
                 bpy.ops.render.render(write_still=True)
         except RuntimeError as err:
-            raise RenderError(f"Blender failed to render {self.loaded.source.label}: "
-                              f"{err}") from err
+            raise RenderError(f"Blender failed to render {what}: {err}") from err
         if not os.path.exists(self._path):
-            raise RenderError(f"Blender wrote no image for {self.loaded.source.label} "
-                              f"(expected {self._path})")
-        channels = read_exr(self._path)
-        rgba = np.stack([_channel(channels, "Combined", c) for c in "RGBA"], axis=-1)
-        depth = _channel(channels, "Depth", "Z")
-        if rgba.shape[:2] != self.size:
-            raise RenderError(f"render is {rgba.shape[:2]}, expected {self.size}")
-        return RawRender(rgba=rgba, depth_m=depth)
+            raise RenderError(f"Blender wrote no image for {what} (expected {self._path})")
+        return read_exr(self._path)
 
     def _set_region(self, R_m2c: np.ndarray, t_m2c: np.ndarray) -> None:
         """Render only the projected bounding box of the mesh (+ margin); the rest stays 0.
