@@ -48,6 +48,7 @@ DEFAULTS: dict = {
     "log_every": 10,            # steps between metrics.jsonl lines
     "val_every_epochs": 1,      # validation (Acc15) every N epochs (0: never)
     "device": "auto",           # auto (CUDA when present) | cpu | cuda
+    "amp": False,               # bf16 autocast of the network's forward (2x on AVX512-BF16 CPUs)
     "progress": True,           # tqdm progress bar (rank 0)
     "tensorboard": True,        # write DIR/tb when tensorboard is importable
 }

@@ -211,6 +211,7 @@ def run(args) -> int:
     device = torch.device(f"cuda:{local}" if want_cuda else "cpu")
     if want_cuda:
         torch.cuda.set_device(device)
+    amp = bool(cfg["amp"])
     master = rank == 0
 
     # ---- data
@@ -361,7 +362,11 @@ def run(args) -> int:
         t0, seen, losses = time.perf_counter(), 0, []
         for q, t, tmask, _ in bar:
             q, t, tmask = q.to(device), t.to(device), tmask.to(device)
-            feats = net(torch.cat([q, t]))
+            # bf16 autocast (cfg "amp"): about 2x faster convolutions on CPUs with AVX512-BF16
+            # and on CUDA; weights, optimiser and the similarity / loss stay float32.
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                feats = net(torch.cat([q, t]))
+            feats = feats.float()
             fq, ft = feats[:len(q)], feats[len(q):]
             if cfg["loss"] == "triplet":
                 loss = triplet_pairwise(fq, ft, ft.roll(1, 0), cfg["triplet_margin"])

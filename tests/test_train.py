@@ -215,7 +215,8 @@ def test_self_pairs_and_global_triplet(tmp_path, tiny):
 
 
 # ------------------------------------------------------------------ learning
-def test_training_lowers_loss_and_raises_acc15_on_unseen_objects(tmp_path):
+@pytest.mark.parametrize("amp", ["false", "true"])  # float32, and bf16 autocast
+def test_training_lowers_loss_and_raises_acc15_on_unseen_objects(tmp_path, amp):
     """LINEMOD split1: objects 6, 8, 9 train (seen), 1 and 2 validate (unseen)."""
     objs = (1, 2, 6, 8, 9)
     t = trainbanks.write(tmp_path / "t.h5", objs, 32, level=2)
@@ -225,7 +226,7 @@ def test_training_lowers_loss_and_raises_acc15_on_unseen_objects(tmp_path):
     assert main(["--templates", str(t), "--queries", str(q), "--out", str(out),
                  "--dataset", "lm", "--split", "split1", "input_size=32", "batch_size=32",
                  "warmup_iters=5", "lr=1e-3", "epochs=3", "progress=false", "log_every=1",
-                 "augment=true", "seed=0"]) == 0
+                 "augment=true", "seed=0", f"amp={amp}"]) == 0
     m = read_metrics(out)
     assert m[0]["train_objects"] == [6, 8, 9] and m[0]["val_objects"] == [1, 2]
     vals = [r["acc15"] for r in m if "acc15" in r]
