@@ -89,20 +89,32 @@ def _check_type(key: str, value, default) -> object:
         return value
     if isinstance(default, list) and isinstance(value, list | tuple):
         return list(value)
-    raise ValueError(f"config {key!r}: expected {type(default).__name__} like {default!r}, "
+    if isinstance(default, dict) and isinstance(value, dict):
+        return dict(value)
+    raise ValueError(f"{key!r}: expected {type(default).__name__} like {default!r}, "
                      f"got {value!r}")
+
+
+def merge_config(defaults: dict, overrides: dict | None, what: str = "config",
+                 error: type[Exception] = ValueError) -> dict:
+    """A deep copy of ``defaults`` updated with ``overrides``; unknown keys and values of the
+    wrong type raise ``error`` (``what`` names the config in the message)."""
+    config = copy.deepcopy(defaults)
+    for key, value in (overrides or {}).items():
+        if key not in defaults:
+            near = difflib.get_close_matches(key, defaults, n=3)
+            hint = f"; did you mean {', '.join(near)}?" if near else ""
+            raise error(f"unknown {what} key {key!r}{hint} (known keys: {', '.join(defaults)})")
+        try:
+            config[key] = _check_type(key, value, defaults[key])
+        except ValueError as err:
+            raise error(f"{what} {err}") from None
+    return config
 
 
 def make_config(overrides: dict | None = None) -> dict:
     """The default config updated with ``overrides`` (a deep copy; unknown keys are refused)."""
-    config = copy.deepcopy(DEFAULT_CONFIG)
-    for key, value in (overrides or {}).items():
-        if key not in DEFAULT_CONFIG:
-            near = difflib.get_close_matches(key, DEFAULT_CONFIG, n=3)
-            hint = f"; did you mean {', '.join(near)}?" if near else ""
-            raise ValueError(f"unknown config key {key!r}{hint} (known keys: "
-                             f"{', '.join(DEFAULT_CONFIG)})")
-        config[key] = _check_type(key, value, DEFAULT_CONFIG[key])
+    config = merge_config(DEFAULT_CONFIG, overrides)
     for key, allowed in CHOICES.items():
         if config[key] not in allowed:
             raise ValueError(f"config {key!r}: {config[key]!r} is not one of {allowed}")

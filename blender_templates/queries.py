@@ -32,8 +32,6 @@ written (row key (obj_id, scene_id, im_id = 0, inst_id = 0)).
 
 from __future__ import annotations
 
-import copy
-import difflib
 import importlib.util
 import os
 import sys
@@ -49,7 +47,7 @@ from template_bank.poses import apply_inplane, look_at, project, transform
 from template_bank.schema import CROP_TRUNCATED
 
 from . import __version__
-from .config import LINEMOD_K
+from .config import LINEMOD_K, merge_config
 from .errors import InputError
 from .job import JobResult
 from .outputs import NO_HIT_M, finalize, srgb_uint8
@@ -101,22 +99,7 @@ QUERY_DEFAULTS: dict = {
 
 
 def make_query_config(overrides: dict | None = None) -> dict:
-    cfg = copy.deepcopy(QUERY_DEFAULTS)
-    for key, value in (overrides or {}).items():
-        if key not in QUERY_DEFAULTS:
-            near = difflib.get_close_matches(key, QUERY_DEFAULTS, n=3)
-            hint = f"; did you mean {', '.join(near)}?" if near else ""
-            raise InputError(f"unknown query config key {key!r}{hint}")
-        default = QUERY_DEFAULTS[key]
-        if isinstance(default, float) and isinstance(value, int | float):
-            value = float(value)
-        elif isinstance(default, list) and isinstance(value, list | tuple):
-            value = list(value)
-        elif type(default) is not type(value) and not (isinstance(default, str)
-                                                       and isinstance(value, str)):
-            raise InputError(f"query config {key!r}: expected {type(default).__name__} like "
-                             f"{default!r}, got {value!r}")
-        cfg[key] = value
+    cfg = merge_config(QUERY_DEFAULTS, overrides, "query config", InputError)
     if cfg["crop"] not in CROPS:
         raise InputError(f"--crop {cfg['crop']!r}: expected one of {CROPS}")
     bg = cfg["backgrounds"]

@@ -51,7 +51,7 @@ class DatasetDef:
         """An ``ObjectInfo`` from the definition (mesh checksum etc. given by the caller)."""
         obj = self.objects[int(obj_id)]
         values = {"obj_id": obj_id, "name": obj.get("name", f"obj_{obj_id:06d}"),
-                  "diameter_mm": obj.get("diameter_mm", 0.0) or overrides.get("diameter_mm"),
+                  "diameter_mm": obj.get("diameter_mm", 0.0),
                   "symmetry": obj.get("symmetry", {})}
         return ObjectInfo(**{**values, **overrides})
 
