@@ -25,6 +25,10 @@ D = ``feature_dim``.
 Deviation: the paper initialises ResNet50 from MoCo v2; no pretrained weights can be downloaded
 here, so ResNets start from random weights (``weights=None``).
 
+The 1x1 head (``1x1 -> 256, ReLU, 1x1 -> C``) of the local models is ``PointwiseMLP``: the
+same layers, computed cache-blocked on CPU (3.4x faster training of that head; see
+``matcher/pointwise.py``).
+
 ``grid`` (optional): a feature grid different from the network's natural one; the output is then
 area-resized to it (``adaptive_avg_pool2d``). Template masks are mapped to the grid with
 ``matcher.similarity.grid_mask`` (one rule for training and search).
@@ -35,6 +39,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from .pointwise import PointwiseMLP
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -103,8 +109,7 @@ class FeatureNet(nn.Module):
 
 
 def _head(in_ch: int, c: int) -> nn.Sequential:
-    return nn.Sequential(nn.ReLU(inplace=False), nn.Conv2d(in_ch, 256, 1), nn.ReLU(),
-                         nn.Conv2d(256, c, 1))
+    return nn.Sequential(nn.ReLU(inplace=False), PointwiseMLP(in_ch, 256, c))
 
 
 class Base(FeatureNet):
@@ -115,7 +120,7 @@ class Base(FeatureNet):
         super().__init__(config)
         c = int(config["feature_dim"])
         self.body = nn.Sequential(nn.Conv2d(3, 16, 8, stride=2), nn.ReLU(), nn.Conv2d(16, 7, 5),
-                                  nn.ReLU(), nn.Conv2d(7, 256, 1), nn.ReLU(), nn.Conv2d(256, c, 1))
+                                  nn.ReLU(), PointwiseMLP(7, 256, c))
 
     def natural_grid(self):
         s = _conv_out(_conv_out(self.input_size, 8, 2), 5)
@@ -189,7 +194,7 @@ class ResNetGlobal(ResNetLocal):
 
     def __init__(self, config):
         super().__init__(config)
-        ch = self.head[1].in_channels
+        ch = self.head[1].fc1.in_channels
         self.head = nn.Sequential(nn.ReLU(), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
                                   nn.Linear(ch, 256), nn.ReLU(),
                                   nn.Linear(256, int(config["feature_dim"])))

@@ -43,7 +43,7 @@ def test_base_shape_paper():
     m = build_model("base")
     assert m(torch.rand(2, 3, 64, 64)).shape == (2, 16, 25, 25)
     assert m.grid == (25, 25)
-    convs = [x for x in m.body if isinstance(x, torch.nn.Conv2d)]
+    convs = [x for x in m.body.modules() if isinstance(x, torch.nn.Conv2d)]
     assert [(c.in_channels, c.out_channels, c.kernel_size, c.stride) for c in convs] == [
         (3, 16, (8, 8), (2, 2)), (16, 7, (5, 5), (1, 1)), (7, 256, (1, 1), (1, 1)),
         (256, 16, (1, 1), (1, 1))]
@@ -63,7 +63,7 @@ def test_resnet50_structure():
     m = build_model("resnet50", input_size=32)
     assert not any(isinstance(x, torch.nn.MaxPool2d) for x in m.trunk)
     assert m.trunk[-1][0].conv2.stride == (1, 1)
-    assert m.head[1].in_channels == 2048 and m.head[3].out_channels == 16
+    assert m.head[1].fc1.in_channels == 2048 and m.head[1].fc2.out_channels == 16
 
 
 @pytest.mark.parametrize("name,size", [("base-global", 64), ("resnet18-global", 64)])
