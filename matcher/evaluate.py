@@ -1,0 +1,219 @@
+"""Evaluation core: features of banks and queries, search, poses, per-query errors.
+
+``Evaluation`` loads one checkpoint and one or more template banks (their ``/features``, computed
+by ``matcher.index`` when absent), then ``run(query_bank, variant)`` retrieves the best template
+of every query and returns per-query predictions and errors. Used by ``python -m matcher.eval``
+(``matcher/eval.py``), which writes the reports.
+
+Search protocol (FACTS / paper Sec. 4): by default over the templates of *all* objects of the
+banks (the test group), so recognition is part of the task; ``known_object=True`` restricts the
+search to the query's own object (the T-LESS protocol of the paper). Rotation = the retrieved
+template's ``R_m2c``; translation by projective distance (``matcher.pose``) from the query's
+ground-truth box (its full mask, as the paper's GT-box protocol) and the template's mask box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from template_bank import Bank, BankError
+
+from .checkpoint import load_model
+from .data import fit, to_tensor
+from .index import checkpoint_sha, index_bank
+from .metrics import query_errors
+from .pose import bbox_of_mask, projective_translation
+from .search import SearchIndex
+
+
+class EvalError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A scoring variant: the paper's Sim* (default) and its ablations."""
+
+    name: str = "Sim* (M, O)"
+    use_mask: bool = True
+    use_occlusion: bool = True
+    delta: float = 0.2
+
+    def kwargs(self) -> dict:
+        return {"use_mask": self.use_mask, "use_occlusion": self.use_occlusion,
+                "delta": self.delta}
+
+
+def ablation_variants(deltas=(0.0, 0.1, 0.3, 0.4)) -> list[Variant]:
+    """The paper's ablations: without O (Sim, Eq. 4), without M, without both, a delta sweep."""
+    out = [Variant(), Variant("no O (Sim)", use_occlusion=False),
+           Variant("no M", use_mask=False), Variant("no M, no O", False, False)]
+    out += [Variant(f"delta={d:g}", delta=float(d)) for d in deltas if abs(d - 0.2) > 1e-9]
+    return out
+
+
+@dataclass
+class TemplateTable:
+    """Per-row data of every template of the index (rows across banks, in bank order)."""
+
+    banks: list[Bank]
+    bank: np.ndarray
+    row: np.ndarray
+    obj: np.ndarray
+    view_dir: np.ndarray
+    R_m2c: np.ndarray
+    t_m2c: np.ndarray
+    K: np.ndarray
+    symmetry: dict = field(default_factory=dict)
+    names: dict = field(default_factory=dict)
+
+    def image(self, i: int, name: str = "rgb") -> np.ndarray:
+        return self.banks[self.bank[i]].read(name, int(self.row[i]))
+
+
+def _features(model, sha: str, path: str, reindex: bool, progress: bool):
+    bank = Bank(path)
+    if bank.kind != "templates":
+        raise EvalError(f"{path}: holds {bank.kind}; --bank needs a template bank")
+    if not len(bank):
+        raise EvalError(f"{path}: the template bank is empty")
+    fs = bank.features
+    if fs is None or (not fs.complete and fs.checkpoint_sha256 == sha):
+        bank.close()
+        return index_bank(model, sha, path, progress=progress)
+    if fs.checkpoint_sha256 != sha or not fs.complete:
+        if not reindex:
+            fs.require(sha)  # raises, naming the checkpoint that made them
+        bank.close()
+        return index_bank(model, sha, path, progress=progress)
+    return fs
+
+
+class Evaluation:
+    def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
+                 progress: bool = True, batch: int = 64):
+        self.device = device
+        self.model = load_model(checkpoint, map_location=device).to(device)
+        self.sha = checkpoint_sha(checkpoint)
+        self.batch = batch
+        self.progress = progress
+        maps, masks, parts = [], [], []
+        for b, path in enumerate(bank_paths):
+            fs = _features(self.model, self.sha, str(path), reindex, progress)
+            maps.append(fs.maps())
+            masks.append(fs.masks())
+            parts.append((b, Bank(path)))
+        self.templates = self._table(parts)
+        cat = np.concatenate(maps)
+        if self.model.is_global:
+            self.index = SearchIndex(cat[:, :, 0, 0], None, self.templates.obj, device=device)
+        else:
+            self.index = SearchIndex(cat, np.concatenate(masks), self.templates.obj,
+                                     device=device)
+
+    @staticmethod
+    def _table(parts) -> TemplateTable:
+        cols = {k: [] for k in ("bank", "row", "obj", "view_dir", "R_m2c", "t_m2c", "K")}
+        symmetry, names = {}, {}
+        for b, bank in parts:
+            n = len(bank)
+            cols["bank"].append(np.full(n, b))
+            cols["row"].append(np.arange(n))
+            cols["obj"].append(bank.read("obj_id").astype(np.int64))
+            for k in ("view_dir", "R_m2c", "t_m2c", "K"):
+                cols[k].append(bank.read(k))
+            for o in bank.objects:
+                symmetry.setdefault(o.obj_id, o.symmetry)
+                names.setdefault(o.obj_id, o.name)
+        cat = {k: np.concatenate(v) for k, v in cols.items()}
+        return TemplateTable([bank for _, bank in parts], symmetry=symmetry, names=names, **cat)
+
+    # ------------------------------------------------------------------ queries
+    @torch.no_grad()
+    def query_features(self, qbank: Bank, rows: np.ndarray) -> np.ndarray:
+        from tqdm import tqdm
+
+        size, out = self.model.input_size, []
+        for s in tqdm(range(0, len(rows), self.batch), desc=f"queries {qbank.path.name}",
+                      disable=not self.progress):
+            imgs = torch.stack([fit(to_tensor(qbank.read("rgb", int(r))), size)
+                                for r in rows[s:s + self.batch]])
+            out.append(self.model(imgs.to(self.device)).float().cpu().numpy())
+        return np.concatenate(out) if out else np.zeros((0,))
+
+    def select_queries(self, qbank: Bank, objects=None) -> tuple[np.ndarray, dict]:
+        """Query rows whose object has templates (and is in ``objects`` when given)."""
+        if qbank.kind != "queries":
+            raise EvalError(f"{qbank.path}: holds {qbank.kind}; --queries needs a query set")
+        q_obj = qbank.read("obj_id").astype(np.int64)
+        have = set(self.templates.obj.tolist())
+        want = have if objects is None else have & {int(o) for o in objects}
+        common = want & set(q_obj.tolist())
+        if not common:
+            raise EvalError(f"{qbank.path}: no object in common with the template banks (queries"
+                            f": {sorted(set(q_obj.tolist()))}, templates: {sorted(have)}"
+                            + (f", requested {sorted(objects)}" if objects else "") + ")")
+        rows = np.flatnonzero(np.isin(q_obj, sorted(common)))
+        return rows, {"queries_in_file": int(len(q_obj)), "evaluated": int(len(rows)),
+                      "skipped_no_templates": int((~np.isin(q_obj, sorted(have))).sum())}
+
+    def search(self, feats, q_obj, variant: Variant, known_object: bool):
+        if not known_object:
+            hits = self.index.topk(feats, 1, **variant.kwargs())
+            return hits.rows[:, 0], hits.scores[:, 0]
+        best = np.empty(len(feats), np.int64)
+        score = np.empty(len(feats), np.float32)
+        for obj in np.unique(q_obj):
+            sel = np.flatnonzero(q_obj == obj)
+            hits = self.index.topk(feats[sel], 1, rows=self.index.rows_of([obj]),
+                                   **variant.kwargs())
+            best[sel], score[sel] = hits.rows[:, 0], hits.scores[:, 0]
+        return best, score
+
+    def translations(self, qbank: Bank, rows: np.ndarray, best: np.ndarray) -> np.ndarray:
+        t = self.templates
+        out = np.full((len(rows), 3), np.nan)
+        for i, (r, b) in enumerate(zip(rows, best, strict=True)):
+            try:
+                bb_q = bbox_of_mask(qbank.read("mask", int(r)))
+                bb_t = bbox_of_mask(t.image(int(b), "mask"))
+            except ValueError:
+                continue
+            out[i] = projective_translation(t.t_m2c[b], t.K[b], bb_t, qbank.read("K", int(r)),
+                                            bb_q)
+        return out
+
+    def run(self, qbank: Bank, rows: np.ndarray, feats: np.ndarray, variant: Variant,
+            known_object: bool = False, with_translation: bool = True) -> dict:
+        """Per-query predictions and errors of one variant (arrays, aligned with ``rows``)."""
+        q_obj = qbank.read("obj_id").astype(np.int64)[rows]
+        best, score = self.search(feats, q_obj, variant, known_object)
+        t = self.templates
+        e = query_errors(t.obj[best], t.view_dir[best], q_obj, qbank.read("view_dir")[rows],
+                         t.symmetry)
+        out = {"row": rows, "obj_id": q_obj, "pred_template": best, "score": score,
+               "pred_obj": t.obj[best], **e}
+        if with_translation:
+            out["pred_t_m2c"] = self.translations(qbank, rows, best)
+            out["pred_R_m2c"] = t.R_m2c[best]
+        return out
+
+    def gt_template(self, view_dir: np.ndarray, obj: int) -> int:
+        """The template of ``obj`` nearest to a ground-truth viewing direction."""
+        rows = np.flatnonzero(self.templates.obj == obj)
+        return int(rows[np.argmax(self.templates.view_dir[rows] @ view_dir)])
+
+
+def open_query_bank(path) -> Bank:
+    try:
+        return Bank(path)
+    except (OSError, BankError) as err:
+        raise EvalError(f"cannot read query set {path}: {err}") from err
+
+
+def label_of(path) -> str:
+    return Path(path).stem

@@ -1,0 +1,123 @@
+"""Feature banks: template features of a checkpoint, stored in the bank's ``/features`` group.
+
+    python -m matcher.index --checkpoint runs/base --bank bank.h5 [--batch 64] [--dtype float16]
+
+Writes ``/features/maps`` (N, C, h, w) float16 (default) and ``/features/masks`` (N, h, w) uint8
+(the template mask mapped to the grid by ``matcher.similarity.grid_mask``, mask_rule below), keyed
+by the sha256 of ``model.safetensors``: features of another checkpoint are stale and are
+replaced; an interrupted run resumes at ``rows_committed``. Global models store their
+descriptor as (N, D, 1, 1) with mask_rule ``"global"``. Template images are fed as RGB in
+[0, 1] at the model's input size (resized when the bank was rendered at another size).
+
+Exit codes: 0 done, 2 bad input (named file and cause).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from template_bank import Bank, BankError, FeatureSet
+from template_bank.features import FeatureWriter
+
+from .checkpoint import CheckpointError, load_model, sha256_file
+from .data import fit, to_tensor
+from .similarity import grid_mask
+
+MASK_RULE = ("image mask resized (nearest) to the model input, then area-pooled to the grid, "
+             "cell kept when > 0 (matcher.similarity.grid_mask)")
+
+
+def checkpoint_sha(run_dir) -> str:
+    path = Path(run_dir) / "model.safetensors"
+    if not path.is_file():
+        raise CheckpointError(f"{run_dir}: no model.safetensors (not a training run directory)")
+    return sha256_file(path)
+
+
+def template_batch(bank: Bank, rows: range, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """RGB (B, 3, size, size) float in [0, 1] and masks (B, size, size) float of bank rows."""
+    imgs, masks = [], []
+    for r in rows:
+        imgs.append(fit(to_tensor(bank.read("rgb", r)), size))
+        m = torch.from_numpy(bank.read("mask", r).astype(np.float32))[None]
+        masks.append(fit(m, size, "nearest")[0])
+    return torch.stack(imgs), torch.stack(masks)
+
+
+@torch.no_grad()
+def features_of(model, images: torch.Tensor, masks: torch.Tensor | None):
+    """Model features and grid masks of a batch: local (B, C, h, w) + (B, h, w), or global
+    (B, D, 1, 1) + ones (B, 1, 1)."""
+    f = model(images).float()
+    if model.is_global:
+        return f[:, :, None, None], torch.ones(len(f), 1, 1)
+    grid = tuple(f.shape[-2:])
+    return f.contiguous(), (grid_mask(masks, grid) if masks is not None else None)
+
+
+def index_bank(model, sha: str, bank_path, *, batch: int = 64, dtype: str = "float16",
+               device: str = "cpu", progress: bool = True) -> FeatureSet:
+    """Compute (or finish) the features of every template of ``bank_path``; returns them."""
+    from tqdm import tqdm
+
+    bank = Bank(bank_path)
+    if bank.kind != "templates":
+        raise BankError(f"{bank_path}: holds {bank.kind}, not templates")
+    n, size = len(bank), model.input_size
+    probe, _ = features_of(model, torch.zeros(1, 3, size, size, device=device), None)
+    channels, grid = probe.shape[1], tuple(probe.shape[2:])
+    rule = "global" if model.is_global else MASK_RULE
+    bank.close()
+    writer = FeatureWriter(bank_path, extractor=model.config["name"], checkpoint_sha256=sha,
+                           channels=channels, grid=grid, mask_rule=rule, dtype=dtype)
+    start = writer.rows_committed
+    reader = Bank(bank_path)  # a second handle for the images (HDF5 allows r + r+ in-process)
+    try:
+        bar = tqdm(total=n, initial=start, desc=f"features {Path(bank_path).name}", unit="tpl",
+                   disable=not progress)
+        for s in range(start, n, batch):
+            imgs, masks = template_batch(reader, range(s, min(n, s + batch)), size)
+            f, m = features_of(model, imgs.to(device), masks.to(device))
+            writer.write(s, f.cpu().numpy().astype(dtype), m.cpu().numpy().astype(np.uint8))
+            bar.update(len(f))
+        bar.close()
+    finally:
+        reader.close()
+    writer.close()
+    return FeatureSet.from_bank(Bank(bank_path))
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m matcher.index", description=__doc__.split(
+        "\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="training run directory")
+    ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
+    ap.add_argument("--batch", type=int, default=64, help="templates per forward (default 64)")
+    ap.add_argument("--dtype", default="float16", choices=["float16", "float32"])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        model = load_model(args.checkpoint, map_location=args.device).to(args.device)
+        sha = checkpoint_sha(args.checkpoint)
+        for path in args.bank:
+            fs = index_bank(model, sha, path, batch=args.batch, dtype=args.dtype,
+                            device=args.device)
+            print(f"{path}: features {fs.shape} {fs.dtype} of {fs.extractor} "
+                  f"(checkpoint {sha[:12]})")
+    except (BankError, CheckpointError, OSError, ValueError) as err:
+        print(f"matcher.index: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,141 @@
+"""Report files of an evaluation: metrics.json, CSVs, Markdown tables and figures.
+
+``write_report(results, out_dir)`` writes, into ``out_dir``:
+
+* ``metrics.json`` -- everything: for each query set and variant the summary of
+  ``matcher.metrics.summarize`` (``acc15``, ``mean_pose_error_deg``, ``recognition`` overall and
+  per object, ...); the top-level ``acc15`` / ``mean_pose_error_deg`` / ``recognition`` are those of
+  the first query set with the default variant (Sim*);
+* ``metrics.csv`` -- one line per (query set, variant, object or "all");
+* ``predictions.csv`` -- one line per query of the default variant (retrieved template, score,
+  errors, predicted translation);
+* ``table2.md`` -- laid out like the paper's Table 2: one row per variant, one column per query
+  set, Acc15 in %;
+* ``report.md`` -- the run, the tables, the per-object numbers and the figures;
+* ``figures/qualitative_<set>.png`` and ``figures/per_object_acc15_<set>.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def _deg(x) -> str:
+    return "-" if x is None else f"{x:.1f}"
+
+
+def table2(results: dict) -> str:
+    sets = list(results["sets"])
+    variants = list(results["sets"][sets[0]]["variants"])
+    head = "| method | " + " | ".join(sets) + " |"
+    lines = [head, "|" + "---|" * (len(sets) + 1)]
+    for v in variants:
+        cells = [_pct(results["sets"][s]["variants"].get(v, {}).get("acc15")) for s in sets]
+        lines.append(f"| {results['method']}, {v} | " + " | ".join(cells) + " |")
+    return ("Acc15 (%): pose error < 15 deg and correct object "
+            f"({results['protocol']}).\n\n" + "\n".join(lines) + "\n")
+
+
+def _per_object_table(summary: dict, names: dict) -> str:
+    lines = ["| object | queries | Acc15 (%) | recognition (%) | mean pose error (deg) | "
+             "median (deg) |" + (" VSD recall (%) |" if "vsd_recall" in summary else ""),
+             "|---|---|---|---|---|---|" + ("---|" if "vsd_recall" in summary else "")]
+    rows = list(summary["per_object"].items()) + [("all", summary)]
+    for obj, s in rows:
+        label = "**all**" if obj == "all" else f"{obj} {names.get(int(obj), '')}".strip()
+        rec = s["recognition"] if obj != "all" else s["recognition"]["overall"]
+        line = (f"| {label} | {s['queries']} | {_pct(s['acc15'])} | {_pct(rec)} | "
+                f"{_deg(s['mean_pose_error_deg'])} | {_deg(s['median_pose_error_deg'])} |")
+        if "vsd_recall" in summary:
+            line += f" {_pct(s.get('vsd_recall'))} |"
+        lines.append(line)
+    return "\n".join(lines) + "\n"
+
+
+def _csv_rows(results: dict):
+    for qs, entry in results["sets"].items():
+        for v, s in entry["variants"].items():
+            items = [("all", s)] + list(s["per_object"].items())
+            for obj, x in items:
+                rec = x["recognition"]["overall"] if obj == "all" else x.get("recognition")
+                yield {"query_set": qs, "variant": v, "object": obj, "queries": x["queries"],
+                       "acc15": x.get("acc15"), "recognition": rec,
+                       "mean_pose_error_deg": x.get("mean_pose_error_deg"),
+                       "median_pose_error_deg": x.get("median_pose_error_deg"),
+                       "vsd_recall": x.get("vsd_recall")}
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        path.write_text("")
+        return
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def predictions_rows(qs: str, pred: dict) -> list[dict]:
+    rows = []
+    for i in range(len(pred["row"])):
+        t = pred.get("pred_t_m2c", np.full((len(pred["row"]), 3), np.nan))[i]
+        rows.append({"query_set": qs, "query_row": int(pred["row"][i]),
+                     "obj_id": int(pred["obj_id"][i]), "pred_obj_id": int(pred["pred_obj"][i]),
+                     "pred_template": int(pred["pred_template"][i]),
+                     "score": round(float(pred["score"][i]), 5),
+                     "pose_error_deg": round(float(pred["pose_error_deg"][i]), 3),
+                     "acc15": bool(pred["acc15"][i]),
+                     "vsd_error": (round(float(pred["vsd_error"][i]), 4)
+                                   if "vsd_error" in pred else ""),
+                     "pred_t_m2c_mm": " ".join(f"{v:.1f}" for v in t)})
+    return rows
+
+
+def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> None:
+    """``results``: JSON-ready dict (see module doc); ``predictions``: set -> default-variant
+    per-query arrays; ``figures``: set -> {"qualitative": path, "bars": path} (relative)."""
+    out.mkdir(parents=True, exist_ok=True)
+    first = next(iter(results["sets"].values()))["variants"]
+    main = next(iter(first.values()))
+    results = {**results, "acc15": main["acc15"],
+               "mean_pose_error_deg": main["mean_pose_error_deg"],
+               "recognition": main["recognition"]}
+    (out / "metrics.json").write_text(json.dumps(results, indent=1) + "\n")
+    _write_csv(out / "metrics.csv", list(_csv_rows(results)))
+    _write_csv(out / "predictions.csv",
+               [r for qs, p in predictions.items() for r in predictions_rows(qs, p)])
+    t2 = table2(results)
+    (out / "table2.md").write_text(t2)
+    names = {int(k): v for k, v in results.get("object_names", {}).items()}
+    md = [f"# Evaluation: {results['method']}", "",
+          f"- checkpoint: `{results['checkpoint']}` (sha256 {results['checkpoint_sha256'][:12]}, "
+          f"model `{results['model']}`)",
+          f"- template banks: {', '.join(f'`{b}`' for b in results['banks'])} "
+          f"({results['templates']} templates, objects {results['template_objects']})",
+          f"- protocol: {results['protocol']}", ""]
+    for qs, entry in results["sets"].items():
+        fig = figures.get(qs, {})
+        main_s = next(iter(entry["variants"].values()))
+        md += [f"## Query set `{qs}`", "",
+               f"{entry['counts']['evaluated']} queries evaluated "
+               f"({entry['counts']['skipped_no_templates']} skipped: object without templates).",
+               ""]
+        if fig.get("qualitative"):
+            md += [f"![qualitative results]({fig['qualitative']})", "",
+                   "Columns: query, ground-truth template (nearest view of the right object), "
+                   "retrieved template (green frame: Acc15 correct), per-cell similarity of the "
+                   "retrieved template (grey: outside its mask).", ""]
+        md += ["### Per object (default variant: Sim*, delta = 0.2)", "",
+               _per_object_table(main_s, names), ""]
+        if fig.get("bars"):
+            md += [f"![per-object Acc15]({fig['bars']})", ""]
+    md += ["## Table 2 layout", "", t2, ""]
+    (out / "report.md").write_text("\n".join(md))

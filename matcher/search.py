@@ -1,0 +1,197 @@
+"""Template retrieval: top-k templates by Sim* (or Sim, or global cosine) over a whole bank.
+
+``SearchIndex`` holds the features of every template of one or more banks in memory:
+
+* local features: ``maps (N, C, h, w)`` float (any float dtype), ``masks (N, h, w)`` 0/1 on the
+  same grid (``matcher.similarity.grid_mask``'s rule); cells are unit-normalised at build time.
+* global descriptors (``*-global`` models): ``maps (N, D)``; the score is the cosine.
+
+Queries are given in the same layout as the templates, ``(Q, C, h, w)`` (or ``(Q, D)``), any
+float dtype, unnormalised. Scores follow ``matcher.similarity`` exactly (Eq. 4 / Eq. 6, ablation
+switches ``use_mask``, ``use_occlusion``, ``delta``); template ids are row numbers of the index.
+
+Backends: ``"numba"`` (CPU: one fused pass, bf16 cell store; ``matcher/search_kernels.py``) and
+``"torch"`` (any device, float16 on CUDA / float32 on CPU; ``matcher.similarity``, blocked over
+templates). ``"auto"`` picks numba on CPU when installed. Memory is bounded by the store plus
+``Q x block`` scores: queries are processed in batches of ``batch`` (default 64).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from . import search_kernels as K
+from .similarity import DEFAULT_DELTA, similarity
+
+
+@dataclass
+class Hits:
+    """Top-k of each query: ``rows`` (Q, k) int64 index rows, ``scores`` (Q, k) float32."""
+
+    rows: np.ndarray
+    scores: np.ndarray
+
+
+def _np(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().float().cpu().numpy()
+    return np.asarray(x, np.float32)
+
+
+def _unit_cells(maps: np.ndarray) -> np.ndarray:
+    """(N, C, h, w) -> (N, C, h*w) float32, unit norm along C (zero cells stay zero)."""
+    x = np.ascontiguousarray(maps, np.float32).reshape(len(maps), maps.shape[1], -1)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
+
+
+class SearchIndex:
+    def __init__(self, maps, masks=None, obj_ids=None, *, backend: str = "auto",
+                 device: str | torch.device = "cpu", batch: int = 64):
+        maps = _np(maps)
+        self.is_global = maps.ndim == 2
+        if maps.ndim not in (2, 4):
+            raise ValueError(f"template features must be (N, C, h, w) or (N, D), got "
+                             f"{maps.shape}")
+        n = len(maps)
+        if n == 0:
+            raise ValueError("the template bank is empty: nothing to search")
+        self.obj_ids = (np.zeros(n, np.int64) if obj_ids is None
+                        else np.asarray(obj_ids, np.int64).reshape(-1))
+        if len(self.obj_ids) != n:
+            raise ValueError(f"{len(self.obj_ids)} object ids for {n} templates")
+        self.device = torch.device(device)
+        if backend == "auto":
+            backend = "numba" if K.HAVE_NUMBA and self.device.type == "cpu" else "torch"
+        if backend not in ("numba", "torch"):
+            raise ValueError(f"backend must be 'auto', 'numba' or 'torch', not {backend!r}")
+        if backend == "numba" and not K.HAVE_NUMBA:
+            raise ValueError("backend 'numba' needs numba installed")
+        self.backend = "torch" if self.is_global else backend
+        self.batch = int(batch)
+        if self.is_global:
+            d = torch.from_numpy(maps)
+            self._desc = torch.nn.functional.normalize(d, dim=1).to(self.device)
+            self.grid, self.channels = (1, 1), maps.shape[1]
+            return
+        if masks is None:
+            raise ValueError("local features need template masks (N, h, w)")
+        masks = (np.asarray(masks) > 0).astype(np.uint8)
+        if masks.shape != (n, *maps.shape[2:]):
+            raise ValueError(f"masks {masks.shape} do not match features {maps.shape}")
+        self.channels, self.grid = maps.shape[1], tuple(maps.shape[2:])
+        self._build_local(maps, masks)
+
+    def _build_local(self, maps: np.ndarray, masks: np.ndarray) -> None:
+        n = len(maps)
+        cells = _unit_cells(maps)
+        self._mask = masks.reshape(n, -1)
+        self._count = self._mask.sum(1).astype(np.float32)
+        if self.backend == "numba":
+            self._bits = K.to_bf16_bits(cells)
+            flat = self._mask.astype(bool)
+            any_cell = flat.any(1)
+            hw = flat.shape[1]
+            self._lo = np.where(any_cell, flat.argmax(1), 0).astype(np.int64)
+            self._hi = np.where(any_cell, hw - flat[:, ::-1].argmax(1), 0).astype(np.int64)
+            self._full_lo = np.zeros(n, np.int64)
+            self._full_hi = np.full(n, hw, np.int64)
+            self._ones = np.ones_like(self._mask)
+        else:
+            dtype = torch.float16 if self.device.type == "cuda" else torch.float32
+            self._cells = torch.from_numpy(cells.reshape(n, self.channels, *self.grid)).to(
+                self.device, dtype)
+            self._tmask = torch.from_numpy(masks).to(self.device, dtype)
+
+    @classmethod
+    def from_feature_set(cls, fs, obj_ids, **kw) -> SearchIndex:
+        """From a bank's ``/features`` group (``template_bank.FeatureSet``)."""
+        maps, masks = fs.maps(), fs.masks()
+        if maps.shape[2:] == (1, 1) and fs.mask_rule == "global":
+            return cls(maps[:, :, 0, 0], None, obj_ids, **kw)
+        return cls(maps, masks, obj_ids, **kw)
+
+    def __len__(self) -> int:
+        return len(self.obj_ids)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the template store (what a search reads)."""
+        if self.is_global:
+            return self._desc.numel() * self._desc.element_size()
+        if self.backend == "numba":
+            return self._bits.nbytes + self._mask.nbytes
+        return (self._cells.numel() * self._cells.element_size()
+                + self._tmask.numel() * self._tmask.element_size())
+
+    def rows_of(self, obj_ids) -> np.ndarray:
+        rows = np.flatnonzero(np.isin(self.obj_ids, list(obj_ids)))
+        if not len(rows):
+            raise ValueError(f"no template of objects {sorted(obj_ids)} in the index (it holds "
+                             f"{sorted(set(self.obj_ids.tolist()))})")
+        return rows
+
+    # ----------------------------------------------------------------- scoring
+    def _check_queries(self, q: np.ndarray) -> np.ndarray:
+        want = (self.channels,) if self.is_global else (self.channels, *self.grid)
+        if q.ndim != len(want) + 1 or tuple(q.shape[1:]) != want:
+            raise ValueError(f"query features {tuple(q.shape)} do not match the index "
+                             f"(Q, {', '.join(map(str, want))})")
+        return q
+
+    def scores(self, queries, rows=None, *, use_mask: bool = True, use_occlusion: bool = True,
+               delta: float = DEFAULT_DELTA) -> np.ndarray:
+        """``(Q, R)`` float32 scores of every query against templates ``rows`` (default all)."""
+        q = self._check_queries(_np(queries))
+        rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
+        out = np.empty((len(q), len(rows)), np.float32)
+        for s in range(0, len(q), self.batch):
+            out[s:s + self.batch] = self._score_block(q[s:s + self.batch], rows, use_mask,
+                                                      use_occlusion, delta)
+        return out
+
+    def _score_block(self, q, rows, use_mask, use_occlusion, delta) -> np.ndarray:
+        if self.is_global:
+            qd = torch.nn.functional.normalize(torch.from_numpy(q).to(self.device), dim=1)
+            return (qd @ self._desc[torch.from_numpy(rows).to(self.device)].T).cpu().numpy()
+        if self.backend == "torch":
+            r = torch.from_numpy(rows).to(self.device)
+            qt = torch.from_numpy(q).to(self.device, self._cells.dtype)
+            s = similarity(qt, self._cells[r], self._tmask[r], use_mask=use_mask,
+                           use_occlusion=use_occlusion, delta=delta)
+            return s.float().cpu().numpy()
+        d = delta if use_occlusion else K.SIM_NO_THRESHOLD
+        if use_mask:
+            mask, lo, hi = self._mask, self._lo, self._hi
+            inv = np.where(self._count > 0, 1.0 / np.maximum(self._count, 1), 0.0)
+        else:
+            mask, lo, hi = self._ones, self._full_lo, self._full_hi
+            inv = np.full(len(self), 1.0 / self._mask.shape[1])
+        return K.sim_star_cpu(self._bits, mask, lo, hi, inv.astype(np.float32), rows,
+                              _unit_cells(q), d)
+
+    def topk(self, queries, k: int = 1, rows=None, **kw) -> Hits:
+        """Best ``k`` templates per query (highest score first) among ``rows`` (default all)."""
+        rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
+        s = self.scores(queries, rows, **kw)
+        k = min(int(k), s.shape[1])
+        part = np.argpartition(-s, k - 1, axis=1)[:, :k]
+        order = np.argsort(-np.take_along_axis(s, part, 1), axis=1, kind="stable")
+        best = np.take_along_axis(part, order, 1)
+        return Hits(rows[best], np.take_along_axis(s, best, 1))
+
+    def cell_similarity(self, query, row: int) -> np.ndarray:
+        """Per-cell cosine ``(h, w)`` of one query ``(C, h, w)`` against template ``row``, NaN
+        outside the template mask (the heat map of the paper's figures)."""
+        if self.is_global:
+            raise ValueError("global descriptors have no cells")
+        q = _unit_cells(_np(query)[None])[0]
+        if self.backend == "numba":
+            t = K.from_bf16_bits(self._bits[row])
+        else:
+            t = self._cells[row].float().cpu().numpy().reshape(self.channels, -1)
+        s = (q * t).sum(0)
+        s[self._mask[row] == 0] = np.nan
+        return s.reshape(self.grid)

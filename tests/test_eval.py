@@ -1,0 +1,116 @@
+"""matcher.index and matcher.eval end to end on tiny banks: files, numbers, bad input."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+pytest.importorskip("tqdm")
+pytest.importorskip("PIL")
+
+import trainbanks  # noqa: E402
+
+from matcher import checkpoint as ckpt  # noqa: E402
+from matcher.eval import main as eval_main  # noqa: E402
+from matcher.index import main as index_main  # noqa: E402
+from matcher.models import build_model  # noqa: E402
+from template_bank import Bank  # noqa: E402
+
+
+def _run_dir(path, name="base", seed=0):
+    torch.manual_seed(seed)
+    model = build_model(name, input_size=32, feature_dim=8)
+    ckpt.save(path, model, {"banks": {}, "step": 0, "epoch": 0})
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("eval")
+    bank = trainbanks.write(d / "t.h5", (1, 2), 32, level=1)
+    q = trainbanks.write(d / "q.h5", (1, 2), 32, level=1, queries=True, seed=3)
+    other = trainbanks.write(d / "q_other.h5", (7,), 32, level=1, queries=True, seed=4)
+    return d, str(bank), str(q), str(other), _run_dir(d / "run")
+
+
+def test_index_writes_fresh_features_and_detects_stale(setup, tmp_path):
+    d, bank, q, other, run = setup
+    local = tmp_path / "t.h5"
+    local.write_bytes(Path(bank).read_bytes())
+    assert index_main(["--checkpoint", run, "--bank", str(local), "--batch", "7"]) == 0
+    with Bank(local) as b:
+        fs = b.features
+        assert fs.complete and fs.shape == (len(b), 8, 9, 9) and fs.dtype == "float16"
+        assert fs.checkpoint_sha256 == ckpt.sha256_file(Path(run) / "model.safetensors")
+        maps = fs.maps()
+    model = ckpt.load_model(run)
+    with Bank(local) as b, torch.no_grad():
+        img = torch.from_numpy(b.read("rgb", 3)).permute(2, 0, 1).float()[None] / 255
+        np.testing.assert_allclose(maps[3], model(img)[0].numpy(), atol=2e-3, rtol=2e-3)
+    other_run = _run_dir(tmp_path / "run2", seed=1)
+    out = tmp_path / "ev"
+    args = ["--checkpoint", other_run, "--bank", str(local), "--queries", q, "--out", str(out),
+            "--no-progress", "--figures", "0"]
+    assert eval_main(args) == 2  # stale features: refused, no report
+    assert not out.exists()
+    assert eval_main(args + ["--reindex"]) == 0
+    with Bank(local) as b:
+        assert b.features.checkpoint_sha256 == ckpt.sha256_file(
+            Path(other_run) / "model.safetensors")
+
+
+def test_eval_report_files_and_numbers(setup, tmp_path):
+    d, bank, q, other, run = setup
+    local = tmp_path / "t.h5"
+    local.write_bytes(Path(bank).read_bytes())
+    out = tmp_path / "report"
+    assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
+                      str(out), "--ablations", "--no-progress", "--figures", "4"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("acc15", "mean_pose_error_deg", "recognition"):
+        assert key in m
+    assert set(m["recognition"]["per_object"]) == {"1", "2"}
+    variants = m["sets"]["q"]["variants"]
+    assert list(variants)[:4] == ["Sim* (M, O)", "no O (Sim)", "no M", "no M, no O"]
+    assert "delta=0.4" in variants
+    # the numbers agree with predictions.csv
+    lines = (out / "predictions.csv").read_text().splitlines()
+    with Bank(q) as qb:
+        assert len(lines) == 1 + len(qb)
+    acc = np.mean([x.split(",")[7] == "True" for x in lines[1:]])
+    assert acc == pytest.approx(m["acc15"])
+    for name in ("metrics.csv", "table2.md", "report.md", "figures/qualitative_q.png",
+                 "figures/per_object_acc15_q.png"):
+        assert (out / name).is_file(), name
+    assert "| base, Sim* (M, O) |" in (out / "table2.md").read_text()
+    assert "![qualitative results](figures/qualitative_q.png)" in (out / "report.md").read_text()
+
+
+def test_eval_known_object_restricts_search(setup, tmp_path):
+    d, bank, q, other, run = setup
+    local = tmp_path / "t.h5"
+    local.write_bytes(Path(bank).read_bytes())
+    out = tmp_path / "r"
+    assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
+                      str(out), "--known-object", "--no-progress", "--figures", "0"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["recognition"]["overall"] == 1.0
+
+
+def test_eval_bad_input(setup, tmp_path, capsys):
+    d, bank, q, other, run = setup
+    local = tmp_path / "t.h5"
+    local.write_bytes(Path(bank).read_bytes())
+    base = ["--checkpoint", run, "--bank", str(local), "--no-progress", "--out"]
+    assert eval_main(base + [str(tmp_path / "a"), "--queries", other]) == 2
+    assert "no object in common" in capsys.readouterr().err
+    assert eval_main(base + [str(tmp_path / "b"), "--queries", q, "--protocol", "bop"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert eval_main(base + [str(tmp_path / "c"), "--queries", str(local)]) == 2
+    assert "needs a query set" in capsys.readouterr().err
+    assert eval_main(base + [str(tmp_path / "d"), "--queries", str(tmp_path / "none.h5")]) == 2
+    assert "none.h5" in capsys.readouterr().err
+    assert not any((tmp_path / x).exists() for x in "abcd")
