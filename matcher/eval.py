@@ -28,8 +28,7 @@ import torch
 from template_bank import BankError
 
 from .checkpoint import CheckpointError, read_config
-from .evaluate import (EvalError, Evaluation, Variant, ablation_variants, label_of,
-                       open_query_bank)
+from .evaluate import EvalError, Evaluation, Variant, ablation_variants, label_of, open_query_bank
 from .metrics import summarize
 
 PROTOCOLS = {"all-objects": "search over the templates of all objects of the banks",
@@ -44,8 +43,9 @@ def parse_args(argv=None):
     ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
     ap.add_argument("--queries", required=True, nargs="+", help="query set(s) (.h5)")
     ap.add_argument("--out", required=True, help="report folder (replaced when complete)")
-    ap.add_argument("--objects", help="comma-separated object ids to evaluate (default: all "
-                                      "objects that have templates)")
+    ap.add_argument("--objects", help="comma-separated object ids: the test group (queries "
+                                      "of and search over these objects; default: all objects "
+                                      "of the banks)")
     ap.add_argument("--protocol", default="all-objects", help=f"one of {sorted(PROTOCOLS)}")
     ap.add_argument("--known-object", action="store_true", help="= --protocol known-object")
     ap.add_argument("--ablations", action="store_true",
@@ -142,7 +142,7 @@ def evaluate(args) -> Path:
     qbanks = [open_query_bank(p) for p in args.queries]
     t0 = time.perf_counter()
     ev = Evaluation(args.checkpoint, args.bank, device=args.device, reindex=args.reindex,
-                    progress=not args.no_progress, batch=args.batch)
+                    progress=not args.no_progress, batch=args.batch, objects=objects)
     out = Path(args.out)
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -188,7 +188,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         out = evaluate(args)
-    except (EvalError, BankError, CheckpointError, OSError) as err:
+    except (EvalError, BankError, CheckpointError, OSError, ValueError) as err:
         print(f"matcher.eval: error: {err}", file=sys.stderr)
         return 2
     print(f"report: {out / 'report.md'}")

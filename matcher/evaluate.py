@@ -95,7 +95,7 @@ def _features(model, sha: str, path: str, reindex: bool, progress: bool):
 
 class Evaluation:
     def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
-                 progress: bool = True, batch: int = 64):
+                 progress: bool = True, batch: int = 64, objects=None):
         self.device = device
         self.model = load_model(checkpoint, map_location=device).to(device)
         self.sha = checkpoint_sha(checkpoint)
@@ -114,6 +114,8 @@ class Evaluation:
         else:
             self.index = SearchIndex(cat, np.concatenate(masks), self.templates.obj,
                                      device=device)
+        # --objects: the test group; queries and searched templates are those objects only.
+        self.search_rows = None if objects is None else self.index.rows_of(objects)
 
     @staticmethod
     def _table(parts) -> TemplateTable:
@@ -163,7 +165,7 @@ class Evaluation:
 
     def search(self, feats, q_obj, variant: Variant, known_object: bool):
         if not known_object:
-            hits = self.index.topk(feats, 1, **variant.kwargs())
+            hits = self.index.topk(feats, 1, rows=self.search_rows, **variant.kwargs())
             return hits.rows[:, 0], hits.scores[:, 0]
         best = np.empty(len(feats), np.int64)
         score = np.empty(len(feats), np.float32)

@@ -56,7 +56,7 @@ def test_scores_match_brute_force(backend, flags):
 def test_top1_equals_brute_force_on_random_banks(backend):
     rng = np.random.default_rng(1)
     agree = total = 0
-    for trial in range(5):
+    for _ in range(5):
         t, m, qs = random_bank(rng, n=200, c=16, h=8, w=8, q=8)
         index = SearchIndex(t, m, backend=backend)
         hits = index.topk(qs, k=3)
