@@ -142,7 +142,8 @@ def evaluate(args) -> Path:
     qbanks = [open_query_bank(p) for p in args.queries]
     t0 = time.perf_counter()
     ev = Evaluation(args.checkpoint, args.bank, device=args.device, reindex=args.reindex,
-                    progress=not args.no_progress, batch=args.batch, objects=objects)
+                    progress=not args.no_progress, batch=args.batch, objects=objects,
+                    unmasked=args.ablations)
     out = Path(args.out)
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)

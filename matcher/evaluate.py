@@ -95,7 +95,8 @@ def _features(model, sha: str, path: str, reindex: bool, progress: bool):
 
 class Evaluation:
     def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
-                 progress: bool = True, batch: int = 64, objects=None):
+                 progress: bool = True, batch: int = 64, objects=None,
+                 unmasked: bool = False):
         self.device = device
         self.model = load_model(checkpoint, map_location=device).to(device)
         self.sha = checkpoint_sha(checkpoint)
@@ -113,7 +114,7 @@ class Evaluation:
             self.index = SearchIndex(cat[:, :, 0, 0], None, self.templates.obj, device=device)
         else:
             self.index = SearchIndex(cat, np.concatenate(masks), self.templates.obj,
-                                     device=device)
+                                     device=device, unmasked=unmasked)
         # --objects: the test group; queries and searched templates are those objects only.
         self.search_rows = None if objects is None else self.index.rows_of(objects)
 

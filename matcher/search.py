@@ -12,8 +12,10 @@ switches ``use_mask``, ``use_occlusion``, ``delta``); template ids are row numbe
 
 Backends: ``"numba"`` (CPU: one fused pass, bf16 cell store; ``matcher/search_kernels.py``) and
 ``"torch"`` (any device, float16 on CUDA / float32 on CPU; ``matcher.similarity``, blocked over
-templates). ``"auto"`` picks numba on CPU when installed. Memory is bounded by the store plus
-``Q x block`` scores: queries are processed in batches of ``batch`` (default 64).
+templates). ``"auto"`` picks numba on CPU when installed. The numba store keeps each template's
+mask span only; ``unmasked=True`` also keeps every cell, which the "without M" ablation needs.
+Memory is bounded by the store plus ``Q x block`` scores: queries are processed in batches of
+``batch`` (default 64).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ def _unit_cells(maps: np.ndarray) -> np.ndarray:
 
 class SearchIndex:
     def __init__(self, maps, masks=None, obj_ids=None, *, backend: str = "auto",
-                 device: str | torch.device = "cpu", batch: int = 64):
+                 device: str | torch.device = "cpu", batch: int = 64, unmasked: bool = False):
         maps = _np(maps)
         self.is_global = maps.ndim == 2
         if maps.ndim not in (2, 4):
@@ -71,6 +73,7 @@ class SearchIndex:
             raise ValueError("backend 'numba' needs numba installed")
         self.backend = "torch" if self.is_global else backend
         self.batch = int(batch)
+        self.unmasked = bool(unmasked)
         if self.is_global:
             d = torch.from_numpy(maps)
             self._desc = torch.nn.functional.normalize(d, dim=1).to(self.device)
@@ -90,15 +93,10 @@ class SearchIndex:
         self._mask = masks.reshape(n, -1)
         self._count = self._mask.sum(1).astype(np.float32)
         if self.backend == "numba":
-            self._bits = K.to_bf16_bits(cells)
-            flat = self._mask.astype(bool)
-            any_cell = flat.any(1)
-            hw = flat.shape[1]
-            self._lo = np.where(any_cell, flat.argmax(1), 0).astype(np.int64)
-            self._hi = np.where(any_cell, hw - flat[:, ::-1].argmax(1), 0).astype(np.int64)
-            self._full_lo = np.zeros(n, np.int64)
-            self._full_hi = np.full(n, hw, np.int64)
-            self._ones = np.ones_like(self._mask)
+            self._store = K.CellStore.build(cells, self._mask, masked=True)
+            # every cell, for the "without M" ablation only (twice the memory otherwise unused)
+            self._full = K.CellStore.build(cells, self._mask, masked=False) if self.unmasked \
+                else None
         else:
             dtype = torch.float16 if self.device.type == "cuda" else torch.float32
             self._cells = torch.from_numpy(cells.reshape(n, self.channels, *self.grid)).to(
@@ -122,7 +120,7 @@ class SearchIndex:
         if self.is_global:
             return self._desc.numel() * self._desc.element_size()
         if self.backend == "numba":
-            return self._bits.nbytes + self._mask.nbytes
+            return self._store.nbytes + (self._full.nbytes if self._full is not None else 0)
         return (self._cells.numel() * self._cells.element_size()
                 + self._tmask.numel() * self._tmask.element_size())
 
@@ -163,14 +161,13 @@ class SearchIndex:
                            use_occlusion=use_occlusion, delta=delta)
             return s.float().cpu().numpy()
         d = delta if use_occlusion else K.SIM_NO_THRESHOLD
-        if use_mask:
-            mask, lo, hi = self._mask, self._lo, self._hi
-            inv = np.where(self._count > 0, 1.0 / np.maximum(self._count, 1), 0.0)
-        else:
-            mask, lo, hi = self._ones, self._full_lo, self._full_hi
-            inv = np.full(len(self), 1.0 / self._mask.shape[1])
-        return K.sim_star_cpu(self._bits, mask, lo, hi, inv.astype(np.float32), rows,
-                              _unit_cells(q), d)
+        store = self._store
+        if not use_mask:
+            if self._full is None:
+                raise ValueError("use_mask=False needs the unmasked cells: build the index "
+                                 "with unmasked=True")
+            store = self._full
+        return K.sim_star_cpu(store, rows, _unit_cells(q), d)
 
     def topk(self, queries, k: int = 1, rows=None, **kw) -> Hits:
         """Best ``k`` templates per query (highest score first) among ``rows`` (default all)."""
@@ -189,7 +186,7 @@ class SearchIndex:
             raise ValueError("global descriptors have no cells")
         q = _unit_cells(_np(query)[None])[0]
         if self.backend == "numba":
-            t = K.from_bf16_bits(self._bits[row])
+            t = self._store.cells(row, self.channels, self._mask.shape[1])
         else:
             t = self._cells[row].float().cpu().numpy().reshape(self.channels, -1)
         s = (q * t).sum(0)

@@ -44,7 +44,8 @@ def random_bank(rng, n=40, c=8, h=6, w=7, q=5):
 def test_scores_match_brute_force(backend, flags):
     rng = np.random.default_rng(0)
     t, m, qs = random_bank(rng)
-    index = SearchIndex(t, m, np.arange(len(t)) // 10, backend=backend, batch=2)
+    index = SearchIndex(t, m, np.arange(len(t)) // 10, backend=backend, batch=2,
+                        unmasked=flags.get("use_mask") is False)
     got = index.scores(qs, **flags)
     ref = brute(qs, t, m, **flags)
     tol = 1e-2 if backend == "numba" else 1e-5  # bf16 cell store
@@ -123,5 +124,8 @@ def test_bad_input():
     index = SearchIndex(t, m)
     with pytest.raises(ValueError, match="do not match the index"):
         index.scores(qs[:, :4])
+    if index.backend == "numba":
+        with pytest.raises(ValueError, match="unmasked=True"):
+            index.scores(qs, use_mask=False)
     with pytest.raises(ValueError, match="backend"):
         SearchIndex(t, m, backend="faiss")

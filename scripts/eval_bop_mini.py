@@ -1,0 +1,70 @@
+"""The whole chain on real photographs: BOP frames -> query sets, CAD -> templates, evaluation.
+
+    python scripts/eval_bop_mini.py --checkpoint out/demo/run_local --out out/real \
+        [--bop ../shared/data/bop_mini] [--global-checkpoint out/demo/run_global]
+
+The LINEMOD cat (obj 6, 3 frames) and the Occlusion-LINEMOD can and cat (obj 5, 6, one frame) of
+the small BOP sample are unseen objects for a network trained on the synthetic training set only
+(``scripts/demo.py``). The script crops the real frames as the protocol does (LINEMOD virtual
+box, ``python -m matcher.prepare``), renders 301 templates per object at the network's input size
+(``scripts/render.py``), and evaluates with ``python -m matcher.eval`` (search over the
+templates of both objects: recognition is part of the task). Report: ``OUT/report/report.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(cmd) -> None:
+    shown = " ".join(str(c) for c in cmd).replace(sys.executable, "python")
+    print(f"$ {shown}", flush=True)
+    if subprocess.call([str(c) for c in cmd], cwd=ROOT) != 0:
+        sys.exit(f"eval_bop_mini: failed: {shown}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--bop", default=str(ROOT.parent / "shared" / "data" / "bop_mini"))
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--global-checkpoint", help="also evaluate this (global) checkpoint")
+    ap.add_argument("--out", default="out/real")
+    args = ap.parse_args(argv)
+    bop, out, py = Path(args.bop), Path(args.out), sys.executable
+    if not (bop / "lm" / "models").is_dir():
+        sys.exit(f"eval_bop_mini: {bop} is not the bop_mini folder (no lm/models)")
+    cfg = json.loads((Path(args.checkpoint) / "config.json").read_text())
+    size = str(cfg["model"]["input_size"])
+    out.mkdir(parents=True, exist_ok=True)
+    models = bop / "lm" / "models"
+    lm_q, lmo_q, bank = out / "lm_cat.h5", out / "lmo_can_cat.h5", out / f"lm_bank_{size}.h5"
+    if not lm_q.exists():  # cat is an unseen object of LINEMOD split2
+        run([py, "-m", "matcher.prepare", "--dataset", "lm", "--root", bop / "lm", "--split",
+             "split2", "--test-set", "unseen", "--obj-ids", "6", "--size", size, "--out", lm_q])
+    if not lmo_q.exists():
+        run([py, "-m", "matcher.prepare", "--dataset", "lmo", "--root", bop / "lmo", "--models",
+             models, "--split", "split1", "--test-set", "all", "--obj-ids", "5,6", "--size",
+             size, "--out", lmo_q])
+    if not bank.exists():
+        run([py, ROOT / "scripts" / "render.py", "--models", models, "--obj-ids", "5,6",
+             "--preset", "lm", "--size", size, "--out", bank])
+    ev = [py, "-m", "matcher.eval", "--bank", bank, "--queries", lm_q, lmo_q, "--figures", "8"]
+    run([*ev, "--checkpoint", args.checkpoint, "--ablations", "--out", out / "report"])
+    if args.global_checkpoint:
+        run([*ev, "--checkpoint", args.global_checkpoint, "--ablations", "--deltas", "",
+             "--out", out / "report_global"])
+        run([py, "-m", "matcher.compare", out / "report" / "metrics.json",
+             out / "report_global" / "metrics.json", "--append-to",
+             out / "report" / "report.md"])
+    print(f"report: {out / 'report' / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
