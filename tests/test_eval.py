@@ -114,3 +114,33 @@ def test_eval_bad_input(setup, tmp_path, capsys):
     assert eval_main(base + [str(tmp_path / "d"), "--queries", str(tmp_path / "none.h5")]) == 2
     assert "none.h5" in capsys.readouterr().err
     assert not any((tmp_path / x).exists() for x in "abcd")
+
+
+def test_compare_local_and_global_reports(setup, tmp_path):
+    from matcher.compare import main as compare_main
+
+    d, bank, q, other, run = setup
+    local = tmp_path / "t.h5"
+    local.write_bytes(Path(bank).read_bytes())
+    glob_run = tmp_path / "g"
+    torch.manual_seed(0)
+    ckpt.save(glob_run, build_model("base-global", input_size=32, feature_dim=8),
+              {"banks": {}, "step": 0, "epoch": 0})
+    g_bank = tmp_path / "tg.h5"
+    g_bank.write_bytes(Path(bank).read_bytes())
+    common = ["--queries", q, "--no-progress", "--figures", "2"]
+    assert eval_main(["--checkpoint", run, "--bank", str(local), "--out",
+                      str(tmp_path / "L"), "--ablations", *common]) == 0
+    assert eval_main(["--checkpoint", str(glob_run), "--bank", str(g_bank), "--out",
+                      str(tmp_path / "G"), "--label", "global", *common]) == 0
+    g = json.loads((tmp_path / "G" / "metrics.json").read_text())
+    assert g["model"]["name"] == "base-global" and 0 <= g["acc15"] <= 1
+    md = tmp_path / "L" / "report.md"
+    assert compare_main([str(tmp_path / "L" / "metrics.json"), str(tmp_path / "G" /
+                                                                  "metrics.json"),
+                         "--append-to", str(md)]) == 0
+    text = (tmp_path / "L" / "comparison.md").read_text()
+    assert "| global | Sim* (M, O) |" in text and "| base | no M, no O |" in text
+    assert "Local vs global" in md.read_text()
+    assert (tmp_path / "L" / "figures" / "comparison.png").is_file()
+    assert compare_main([str(tmp_path / "nope.json")]) == 2

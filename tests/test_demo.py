@@ -1,0 +1,74 @@
+"""The one-command demo, reduced (4 training and 2 test objects, few scenes): real Blender renders,
+real training, evaluation and the report; and training on those rendered scenes raises Acc15."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("bpy")
+torch = pytest.importorskip("torch")
+pytest.importorskip("numba")
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = [pytest.mark.slow, pytest.mark.render]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    cmd = [sys.executable, "scripts/demo.py", "--out", str(out),
+           "--train-objects", "1000,1002,1005,1100", "--test-objects", "1008,1009",
+           "--train-queries", "40", "--test-queries", "8", "--epochs", "2"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1500)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out, proc.stdout
+
+
+def test_demo_writes_a_complete_report(demo):
+    out, stdout = demo
+    report = out / "report"
+    assert f"report: {report / 'report.md'}" in stdout
+    m = json.loads((report / "metrics.json").read_text())
+    assert m["template_objects"] == [1008, 1009] and m["templates"] == 2 * 301
+    assert set(m["recognition"]["per_object"]) == {"1008", "1009"}
+    assert 0.0 <= m["acc15"] <= 1.0 and m["sets"]["queries_test"]["counts"]["evaluated"] == 16
+    md = (report / "report.md").read_text()
+    assert "Local vs global features" in md and "global (base-global)" in md
+    for fig in ("figures/qualitative_queries_test.png", "figures/comparison.png",
+                "figures/per_object_acc15_queries_test.png"):
+        assert (report / fig).is_file() and f"]({fig})" in md
+    from PIL import Image
+
+    with Image.open(report / "figures/qualitative_queries_test.png") as im:
+        assert im.width > 400 and np.asarray(im).std() > 20  # real pictures, not blank
+    stages = json.loads((out / "demo_log.json").read_text())["stages"]
+    assert [s["stage"] for s in stages][:2] == ["templates of the training objects",
+                                                "templates of the unseen test objects"]
+    # a second run resumes: every stage is skipped
+    again = subprocess.run([sys.executable, "scripts/demo.py", "--out", str(out),
+                            "--train-objects", "1000,1002,1005,1100", "--test-objects",
+                            "1008,1009"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and again.stdout.count("done already") == len(stages)
+
+
+def test_training_on_rendered_scenes_raises_acc15(demo, tmp_path):
+    """Seen objects, held-out rendered scenes (val_fraction): the untrained network vs a short
+    fixed-seed training run on the synthetic training set."""
+    from matcher.train import main
+
+    out, _ = demo
+    run = tmp_path / "run"
+    assert main(["--templates", str(out / "templates_train.h5"), "--queries",
+                 str(out / "queries_train.h5"), "--out", str(run), "model=base", "epochs=4",
+                 "batch_size=32", "warmup_iters=20",
+                 "augment=true", "val_fraction=0.3", "seed=0", "progress=false",
+                 "tensorboard=false"]) == 0
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    vals = [x["acc15"] for x in lines if "acc15" in x]
+    losses = [x["loss"] for x in lines if x["kind"] == "epoch"]
+    assert losses[-1] < losses[0] - 0.5, losses
+    assert vals[-1] >= vals[0] + 0.1, vals
