@@ -144,3 +144,36 @@ def test_compare_local_and_global_reports(setup, tmp_path):
     assert "Local vs global" in md.read_text()
     assert (tmp_path / "L" / "figures" / "comparison.png").is_file()
     assert compare_main([str(tmp_path / "nope.json")]) == 2
+
+
+def _octahedron_ply(path, r_mm=40.0):
+    v = [(r_mm, 0, 0), (-r_mm, 0, 0), (0, r_mm, 0), (0, -r_mm, 0), (0, 0, r_mm), (0, 0, -r_mm)]
+    f = [(0, 2, 4), (2, 1, 4), (1, 3, 4), (3, 0, 4), (2, 0, 5), (1, 2, 5), (3, 1, 5), (0, 3, 5)]
+    lines = ["ply", "format ascii 1.0", f"element vertex {len(v)}", "property float x",
+             "property float y", "property float z", f"element face {len(f)}",
+             "property list uchar int vertex_indices", "end_header"]
+    lines += [" ".join(map(str, p)) for p in v] + [f"3 {a} {b} {c}" for a, b, c in f]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_eval_vsd_with_predicted_translation(setup, tmp_path):
+    d, bank, q, other, run = setup
+    local = tmp_path / "t.h5"
+    local.write_bytes(Path(bank).read_bytes())
+    models = tmp_path / "models"
+    models.mkdir()
+    for obj in (1, 2):
+        _octahedron_ply(models / f"obj_{obj:06d}.ply")
+    out = tmp_path / "v"
+    assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
+                      str(out), "--known-object", "--vsd", "--no-progress", "--figures", "0"]) == 2
+    assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
+                      str(out), "--known-object", "--vsd", "--models", str(models),
+                      "--no-progress", "--figures", "0"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    s = m["sets"]["q"]["variants"]["Sim* (M, O)"]
+    assert 0.0 <= s["vsd_recall"] <= 1.0
+    lines = (out / "predictions.csv").read_text().splitlines()[1:]
+    vsd = np.array([float(x.split(",")[8]) for x in lines])
+    assert ((vsd >= 0) & (vsd <= 1)).all()
+    assert s["vsd_recall"] == pytest.approx((vsd < 0.3).mean())
