@@ -177,3 +177,30 @@ def test_eval_vsd_with_predicted_translation(setup, tmp_path):
     vsd = np.array([float(x.split(",")[8]) for x in lines])
     assert ((vsd >= 0) & (vsd <= 1)).all()
     assert s["vsd_recall"] == pytest.approx((vsd < 0.3).mean())
+
+
+def test_pose_estimator_api_matches_eval(setup, tmp_path):
+    from matcher.estimator import PoseEstimator
+    from matcher.pose import bbox_of_mask
+
+    d, bank, q, other, run = setup
+    local = tmp_path / "t.h5"
+    local.write_bytes(Path(bank).read_bytes())
+    out = tmp_path / "r"
+    assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
+                      str(out), "--no-progress", "--figures", "0"]) == 0
+    pred = (out / "predictions.csv").read_text().splitlines()[1:4]
+    est = PoseEstimator(run, [local])
+    with Bank(q) as qb:
+        for line in pred:
+            cols = line.split(",")
+            row = qb.row(int(cols[1]))
+            hyps = est.estimate(row["rgb"], row["K"], bbox_of_mask(row["mask"]), k=3)
+            assert len(hyps) == 3 and hyps[0].score >= hyps[1].score >= hyps[2].score
+            assert hyps[0].template == int(cols[4]) and hyps[0].obj_id == int(cols[3])
+            t_csv = np.array([float(v) for v in cols[9].split()])
+            np.testing.assert_allclose(hyps[0].t_m2c, t_csv, atol=0.06)
+            only = est.estimate(row["rgb"], obj_id=2)
+            assert only[0].obj_id == 2 and only[0].t_m2c is None
+    with pytest.raises(ValueError, match="RGB"):
+        est.estimate(np.zeros((8, 8)))

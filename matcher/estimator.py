@@ -1,0 +1,72 @@
+"""Pose of an object in one image crop: the programmatic entry point for applications.
+
+    from matcher.estimator import PoseEstimator
+    est = PoseEstimator("runs/base", ["bank.h5"])          # features from the banks (or computed)
+    hyps = est.estimate(crop_rgb, K_crop, box_xywh, k=5)    # best first
+    hyps[0].obj_id, hyps[0].R_m2c, hyps[0].t_m2c, hyps[0].score
+
+Input: ``crop_rgb`` uint8 (H, W, 3) RGB (or float in [0, 1]), the query crop made with the same
+geometry as the templates (``template_bank.crops``: virtual box or box crop); ``K_crop`` (3, 3)
+its intrinsics in px; ``box_xywh`` the object's box in the crop in px (integer pixel centres;
+e.g. from a detector's mask via ``matcher.pose.bbox_of_mask``). Output: ``Hypothesis`` list,
+``R_m2c`` (3, 3) and ``t_m2c`` (3,) mm in the crop camera (OpenCV), object to camera; ``t_m2c``
+by projective distance (supplementary Eqs. 8-10).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .data import fit, to_tensor
+from .evaluate import Evaluation
+from .pose import bbox_of_mask, projective_translation
+
+
+@dataclass
+class Hypothesis:
+    obj_id: int
+    template: int  # row of the search index (banks concatenated in the order given)
+    score: float
+    R_m2c: np.ndarray  # (3, 3)
+    t_m2c: np.ndarray | None  # (3,) mm, None without a box
+    view_dir: np.ndarray  # (3,) unit, object frame
+
+
+class PoseEstimator:
+    def __init__(self, checkpoint, banks, *, device: str = "cpu", objects=None):
+        self._ev = Evaluation(checkpoint, [str(b) for b in banks], device=device,
+                              progress=False, objects=objects)
+        self._box_cache: dict[int, np.ndarray] = {}
+
+    def features(self, crop_rgb: np.ndarray) -> np.ndarray:
+        model = self._ev.model
+        if crop_rgb.ndim != 3 or crop_rgb.shape[2] != 3:
+            raise ValueError(f"crop_rgb must be (H, W, 3) RGB, got {crop_rgb.shape}")
+        with torch.no_grad():
+            x = fit(to_tensor(crop_rgb), model.input_size)[None].to(self._ev.device)
+            return model(x).float().cpu().numpy()
+
+    def _template_box(self, row: int) -> np.ndarray:
+        if row not in self._box_cache:
+            self._box_cache[row] = bbox_of_mask(self._ev.templates.image(row, "mask"))
+        return self._box_cache[row]
+
+    def estimate(self, crop_rgb: np.ndarray, K_crop: np.ndarray | None = None,
+                 box_xywh=None, k: int = 1, obj_id: int | None = None) -> list[Hypothesis]:
+        """Top-``k`` pose hypotheses; ``obj_id`` restricts the search to one object."""
+        ev = self._ev
+        rows = ev.index.rows_of([obj_id]) if obj_id is not None else ev.search_rows
+        hits = ev.index.topk(self.features(crop_rgb), k, rows=rows)
+        t = ev.templates
+        out = []
+        for row, score in zip(hits.rows[0], hits.scores[0], strict=True):
+            trans = None
+            if box_xywh is not None and K_crop is not None:
+                trans = projective_translation(t.t_m2c[row], t.K[row], self._template_box(row),
+                                               K_crop, box_xywh)
+            out.append(Hypothesis(int(t.obj[row]), int(row), float(score), t.R_m2c[row].copy(),
+                                  trans, t.view_dir[row].copy()))
+        return out
