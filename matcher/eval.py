@@ -65,7 +65,9 @@ def parse_args(argv=None):
     return ap.parse_args(argv)
 
 
-def _variants(args) -> list[Variant]:
+def _variants(args, is_global: bool) -> list[Variant]:
+    if is_global:  # one cosine per pair: the mask / occlusion switches do not apply
+        return [Variant("cosine (global)")]
     if not args.ablations:
         return [Variant(delta=args.delta)]
     deltas = [float(x) for x in args.deltas.split(",") if x.strip()]
@@ -161,7 +163,7 @@ def evaluate(args) -> Path:
         rows, counts = ev.select_queries(qbank, objects)
         feats = ev.query_features(qbank, rows)
         entry = {"file": str(qbank.path), "counts": counts, "variants": {}}
-        for k, variant in enumerate(_variants(args)):
+        for k, variant in enumerate(_variants(args, ev.model.is_global)):
             ts = time.perf_counter()
             pred = ev.run(qbank, rows, feats, variant, protocol == "known-object",
                           with_translation=k == 0)

@@ -96,10 +96,11 @@ def main(argv=None) -> int:
         stage(f"train {model} ({name} features)", [*train, "--out", run, f"model={model}", *fit],
               run / "model.safetensors", log)
     report = out / "report"
-    ev = [py, "-m", "matcher.eval", "--bank", t_test, "--queries", q_test, "--objects", test_obj]
+    # --reindex: both checkpoints evaluate the same bank, whose /features hold one checkpoint's
+    ev = [py, "-m", "matcher.eval", "--bank", t_test, "--queries", q_test, "--objects", test_obj,
+          "--reindex"]
     stage("evaluate the global baseline", [*ev, "--checkpoint", out / "run_global", "--label",
-                                           "global (base-global)", "--ablations", "--deltas", "",
-                                           "--out", out / "report_global"],
+                                           "global (base-global)", "--out", out / "report_global"],
           out / "report_global" / "metrics.json", log)
     stage("evaluate local features + ablations", [*ev, "--checkpoint", out / "run_local",
                                                   "--label", "local (base)", "--ablations",

@@ -54,11 +54,12 @@ def main(argv=None) -> int:
     if not bank.exists():
         run([py, ROOT / "scripts" / "render.py", "--models", models, "--obj-ids", "5,6",
              "--preset", "lm", "--size", size, "--out", bank])
-    ev = [py, "-m", "matcher.eval", "--bank", bank, "--queries", lm_q, lmo_q, "--figures", "8"]
+    # --reindex: the checkpoints share the bank, whose /features hold one checkpoint's at a time
+    ev = [py, "-m", "matcher.eval", "--bank", bank, "--queries", lm_q, lmo_q, "--figures", "8",
+          "--reindex"]
     run([*ev, "--checkpoint", args.checkpoint, "--ablations", "--out", out / "report"])
     if args.global_checkpoint:
-        run([*ev, "--checkpoint", args.global_checkpoint, "--ablations", "--deltas", "",
-             "--out", out / "report_global"])
+        run([*ev, "--checkpoint", args.global_checkpoint, "--out", out / "report_global"])
         run([py, "-m", "matcher.compare", out / "report" / "metrics.json",
              out / "report_global" / "metrics.json", "--append-to",
              out / "report" / "report.md"])

@@ -140,7 +140,7 @@ def test_compare_local_and_global_reports(setup, tmp_path):
                                                                   "metrics.json"),
                          "--append-to", str(md)]) == 0
     text = (tmp_path / "L" / "comparison.md").read_text()
-    assert "| global | Sim* (M, O) |" in text and "| base | no M, no O |" in text
+    assert "| global | cosine (global) |" in text and "| base | no M, no O |" in text
     assert "Local vs global" in md.read_text()
     assert (tmp_path / "L" / "figures" / "comparison.png").is_file()
     assert compare_main([str(tmp_path / "nope.json")]) == 2
