@@ -5,8 +5,8 @@ For banks of 1,204 (LINEMOD: 4 objects x 301) and 21,672 (T-LESS: 602 x 36) temp
 * ``ms/query batched``: 64 queries per call;
 * ``reference``: a straightforward per-query search like the reference code: the query repeated
   over the bank (an N x C x H x W copy), float32 cosine per cell, threshold, masked mean;
-* ``read floor``: the time to read the stored cells once from memory (a parallel pass that sums
-  every stored 16-bit word): no search can be faster than this on this machine;
+* ``read floor``: the time to read the stored cells once from memory (a vectorised, threaded
+  max over every stored 16-bit word): no single-query search can be faster on this machine;
 * memory of the template store; top-1 agreement of the bf16 store with float32 (torch backend);
 * feature creation: templates/s of the networks on this machine and the time it implies.
 
@@ -75,19 +75,10 @@ def reference_search(bank: torch.Tensor, masks: torch.Tensor, q: torch.Tensor, d
     return kept.flatten(1).sum(1) / masks.flatten(1).sum(1).clamp(min=1)
 
 
-if K.HAVE_NUMBA:
-    from numba import njit, prange
-
-    @njit(parallel=True, cache=True)
-    def _read_all(bits):  # pragma: no cover
-        total = np.zeros(bits.shape[0], np.uint64)
-        for n in prange(bits.shape[0]):
-            acc = np.uint64(0)
-            row = bits[n].ravel()
-            for i in range(row.shape[0]):
-                acc += row[i]
-            total[n] = acc
-        return total.sum()
+def read_floor_ms(bits: np.ndarray, repeats: int) -> float:
+    """One pass over the stored 16-bit words (a max-reduction: vectorised, all threads)."""
+    words = torch.from_numpy(bits.view(np.int16))
+    return median_ms(lambda: words.max(), repeats)
 
 
 def feature_rate(name: str, n_img: int = 32, batch: int = 16) -> float:
@@ -123,8 +114,8 @@ def bench_size(n: int, repeats: int, n_single: int, rng) -> dict:
     qt = torch.from_numpy(qs)
     res["ms_reference"] = median_ms(lambda: reference_search(bank, tm, qt[0]), max(1, repeats // 2))
     res["reference_MB"] = 2 * bank.numel() * 4 / 1e6  # the bank + the per-query copy, fp32
-    if K.HAVE_NUMBA:
-        res["ms_read_floor"] = median_ms(lambda: _read_all(index._bits), repeats)
+    if index.backend == "numba":
+        res["ms_read_floor"] = read_floor_ms(index._store.bits, repeats)
     return res
 
 

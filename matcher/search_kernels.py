@@ -52,29 +52,32 @@ if HAVE_NUMBA:
         # Template n's cells [lo[n], lo[n] + span[n]) are stored channel-major at
         # bits[off[n]:off[n] + C * span[n]] (bf16 bit patterns), its mask at
         # mask[moff[n]:moff[n] + span[n]]; q (Q, C, HW) float32 unit cells; out (Q, R) float32.
+        # Offsets are unsigned on purpose: a signed index (possibly negative, so wrapped around)
+        # keeps LLVM from vectorising the loops (5x slower, measured).
         c_dim = q.shape[1]
         n_q = q.shape[0]
         for k in prange(rows.shape[0]):  # pragma: no cover - compiled
             n = rows[k]
-            a, length, o = lo[n], span[n], off[n]
+            length = span[n]
+            a, o = np.uint64(lo[n]), np.uint64(off[n])
             if length <= 0:
                 for j in range(n_q):
                     out[j, k] = 0.0
                 continue
             t = np.empty((c_dim, length), np.uint32)
             for c in range(c_dim):
+                base = o + np.uint64(c * length)
                 for i in range(length):
-                    t[c, i] = np.uint32(bits[o + c * length + i]) << 16
+                    t[c, i] = np.uint32(bits[base + np.uint64(i)]) << 16
             tf = t.view(np.float32)
             m = mask[moff[n]:moff[n] + length]
             s = np.empty(length, np.float32)
             for j in range(n_q):
-                qj = q[j]
                 for i in range(length):
-                    s[i] = tf[0, i] * qj[0, a + i]
+                    s[i] = tf[0, i] * q[j, 0, a + np.uint64(i)]
                 for c in range(1, c_dim):
                     for i in range(length):
-                        s[i] += tf[c, i] * qj[c, a + i]
+                        s[i] += tf[c, i] * q[j, c, a + np.uint64(i)]
                 acc = np.float32(0.0)
                 for i in range(length):
                     v = s[i]
