@@ -33,7 +33,7 @@ def load(paths) -> list[dict]:
 def table(reports: list[dict]) -> tuple[str, dict]:
     sets = list(dict.fromkeys(s for r in reports for s in r["sets"]))
     lines = ["| method | variant | " + " | ".join(f"{s} Acc15 (%)" for s in sets)
-             + " | recognition (%) | mean pose error (deg) |",
+             + f" | {sets[0]} recognition (%) | {sets[0]} mean pose error (deg) |",
              "|---|---|" + "---|" * (len(sets) + 2)]
     bars = {}
     for r in reports:
