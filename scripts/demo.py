@@ -105,12 +105,12 @@ def main(argv=None) -> int:
     stage("evaluate local features + ablations", [*ev, "--checkpoint", out / "run_local",
                                                   "--label", "local (base)", "--ablations",
                                                   "--out", report], report / "metrics.json", log)
-    total = time.perf_counter() - t0
-    (out / "demo_log.json").write_text(json.dumps({"stages": log, "seconds": total}, indent=1))
     stage("local vs global comparison", [py, "-m", "matcher.compare", report / "metrics.json",
                                          out / "report_global" / "metrics.json",
                                          "--append-to", report / "report.md"],
           report / "comparison.md", log)
+    total = time.perf_counter() - t0
+    (out / "demo_log.json").write_text(json.dumps({"stages": log, "seconds": total}, indent=1))
     print(f"\ndemo finished in {total / 60:.1f} min; report: {report / 'report.md'}")
     return 0
 
