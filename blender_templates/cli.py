@@ -144,6 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "visible (default 0.3)")
     g.add_argument("--scene-seed", type=int, help="seed of the scene randomization (default 0)")
     g.add_argument("--no-augment", action="store_true", help="no Pillow augmentations")
+    g.add_argument("--test-set", action="store_true",
+                   help="a synthetic test set: test objects (LM / O-LM / T-LESS models) allowed, "
+                        "the file is marked purpose=test and matcher.train refuses it")
     g.add_argument("--set-query", type=_key_value, action="append", default=[],
                    metavar="KEY=VALUE",
                    help="override a key of blender_templates.queries.QUERY_DEFAULTS")
@@ -209,6 +212,8 @@ def _query_overrides(args) -> dict:
             over[key] = value
     if args.no_augment:
         over["augment"] = False
+    if args.test_set:
+        over["purpose"] = "test"
     over.update(dict(args.set_query))
     return over
 
@@ -232,7 +237,7 @@ def make_job(args):
         qcfg = make_query_config(_query_overrides(args))
     elif _query_overrides(args) or args.num_queries != 10:
         raise InputError("--num-queries, --crop, --backgrounds, --min-visib, --scene-seed, "
-                         "--no-augment and --set-query go with --mode queries")
+                         "--no-augment, --test-set and --set-query go with --mode queries")
     viewpoints = _viewpoints(args) if args.mode == "templates" else None
     if args.resume and args.overwrite:
         raise InputError("--resume and --overwrite contradict each other")
@@ -257,7 +262,9 @@ def make_job(args):
         from .queries import QueryJob, plan
         from .training import refuse_test_objects
 
-        refuse_test_objects(sources, "query scenes (training data)")
+        if qcfg["purpose"] == "training":
+            refuse_test_objects(sources, "query scenes (training data); a synthetic test set "
+                                         "takes --test-set")
         plan(len(sources), args.num_queries, args.num_shards, args.shard_index)
         return QueryJob(sources, out, args.num_queries, models, args.recenter, args.num_shards,
                         args.shard_index, args.resume, args.overwrite, not args.quiet), \

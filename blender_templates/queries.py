@@ -95,6 +95,8 @@ QUERY_DEFAULTS: dict = {
     "mask_samples": 8,  # Cycles samples of the target-only render (mask, depth)
     "occlusion_eps_mm": 1.0,
     "store_index_pass": False,  # tests: keep the object-index pass of the full render
+    "purpose": "training",  # "training": test objects (LM / O-LM / T-LESS) refused; "test": a
+    # synthetic test set, any object allowed, and matcher.train refuses the file
 }
 
 
@@ -419,7 +421,12 @@ def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
     from .render import Renderer
     from .training import refuse_test_objects
 
-    refuse_test_objects(job.sources, "query scenes (training data)")
+    if q["purpose"] not in ("training", "test"):
+        raise InputError(f"query config purpose must be 'training' or 'test', not "
+                         f"{q['purpose']!r}")
+    if q["purpose"] == "training":
+        refuse_test_objects(job.sources, "query scenes (training data); a synthetic test "
+                                         "set takes --test-set")
     q = dict(q)
     if q["scene_id_offset"] < 0:
         if len(job.sources) * job.num_queries > SCENES_PER_SEED:

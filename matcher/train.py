@@ -217,6 +217,10 @@ def run(args) -> int:
     # ---- data
     tbanks = open_banks(args.templates)
     qbanks = open_banks(args.queries)
+    for b in qbanks:  # synthetic test sets (scripts/render.py --test-set) are never trained on
+        if (b.config.get("queries") or {}).get("purpose") == "test":
+            raise DataError(f"{b.path} is a test set (rendered with --test-set): it can be "
+                            f"--val-queries or evaluated, not trained on")
     vbanks = open_banks(args.val_queries)
     index = TemplateIndex.build(tbanks)
     model_cfg = {"input_size": cfg["input_size"], "feature_dim": cfg["feature_dim"],

@@ -9,6 +9,11 @@ the small BOP sample are unseen objects for a network trained on the synthetic t
 box, ``python -m matcher.prepare``), renders 301 templates per object at the network's input size
 (``scripts/render.py``), and evaluates with ``python -m matcher.eval`` (search over the
 templates of both objects: recognition is part of the task). Report: ``OUT/report/report.md``.
+
+``--tless``: the T-LESS protocol (602 x 36 templates per object, box crops, search within the
+known object, VSD recall with the projective-distance translation) on synthetic scenes of the two
+T-LESS models of bop_mini (rendered with ``--test-set``: never trained on), report
+``OUT/report_tless/report.md``.
 """
 
 from __future__ import annotations
@@ -35,6 +40,11 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--global-checkpoint", help="also evaluate this (global) checkpoint")
     ap.add_argument("--out", default="out/real")
+    ap.add_argument("--tless", action="store_true",
+                    help="also the T-LESS protocol on synthetic scenes of the T-LESS models "
+                         "(bop_mini has no T-LESS images with ground truth): 602 x 36 templates "
+                         "per object, box crops, search within the known object, VSD")
+    ap.add_argument("--tless-queries", type=int, default=20, help="scenes per T-LESS object")
     args = ap.parse_args(argv)
     bop, out, py = Path(args.bop), Path(args.out), sys.executable
     if not (bop / "lm" / "models").is_dir():
@@ -63,8 +73,25 @@ def main(argv=None) -> int:
         run([py, "-m", "matcher.compare", out / "report" / "metrics.json",
              out / "report_global" / "metrics.json", "--append-to",
              out / "report" / "report.md"])
+    if args.tless:
+        tless(bop / "tless" / "models", out, size, args)
     print(f"report: {out / 'report' / 'report.md'}")
     return 0
+
+
+def tless(models: Path, out: Path, size: str, args) -> None:
+    """T-LESS protocol (paper Sec. 4.4) on synthetic box-cropped scenes of the T-LESS models."""
+    py, render = sys.executable, ROOT / "scripts" / "render.py"
+    bank, queries = out / f"tless_bank_{size}.h5", out / "tless_synthetic.h5"
+    if not bank.exists():
+        run([py, render, "--models", models, "--preset", "tless", "--size", size, "--out", bank])
+    if not queries.exists():
+        run([py, render, "--mode", "queries", "--test-set", "--models", models, "--crop",
+             "bbox", "--set-query", "hemisphere=full", "--num-queries",
+             args.tless_queries, "--scene-seed", "7", "--size", size, "--out", queries])
+    run([py, "-m", "matcher.eval", "--bank", bank, "--queries", queries, "--known-object",
+         "--vsd", "--models", models, "--figures", "8", "--reindex", "--checkpoint",
+         args.checkpoint, "--out", out / "report_tless"])
 
 
 if __name__ == "__main__":

@@ -159,6 +159,14 @@ def test_linemod_test_objects_are_refused(tmp_path):
     proc = run_render(["--mode", "queries", "--models", folder, "--obj-ids", "6", "--size",
                        "48", "--out", tmp_path / "q.h5"])
     assert proc.returncode == 2 and "test object" in proc.stderr, proc.stderr
+    assert "--test-set" in proc.stderr
+    out = tmp_path / "test_q.h5"  # a synthetic test set of a test object is allowed, marked
+    proc = run_render(["--mode", "queries", "--models", folder, "--obj-ids", "6", "--size",
+                       "48", "--samples", "4", "--num-queries", "1", "--backgrounds", "none",
+                       "--test-set", "--quiet", "--out", out])
+    assert proc.returncode == 0, proc.stderr
+    with Bank(out) as bank:
+        assert bank.config["queries"]["purpose"] == "test" and bank.read("obj_id").tolist() == [6]
 
 
 def test_shards_merge_into_the_single_run_set(tmp_path, query_set, tiny):

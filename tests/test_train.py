@@ -297,3 +297,16 @@ def test_resume_mid_epoch_equals_uninterrupted(tmp_path, tiny):
         fb = ckpt.load_model(tmp_path / "b")(x)
     assert torch.allclose(fa, fb, atol=1e-5)
     assert torch.load(tmp_path / "b" / "state.pt", weights_only=True)["step"] == 8
+
+
+def test_synthetic_test_sets_are_refused_for_training(tmp_path, tiny, capsys):
+    _, t, _ = tiny
+    rows = trainbanks.render_rows((1, 2), 32, level=1, queries=True, seed=3)
+    q = save_bank(tmp_path / "test_q.h5", "queries", bankgen.objects((1, 2)), rows,
+                  config={"mode": "queries", "queries": {"purpose": "test"}},
+                  producer="test", overwrite=True)
+    assert main(["--templates", t, "--queries", str(q), "--out", str(tmp_path / "o"),
+                 *FAST]) == 2
+    assert "is a test set" in capsys.readouterr().err
+    assert main(["--templates", t, "--queries", t, "--val-queries", str(q), "--out",
+                 str(tmp_path / "v"), *FAST, "epochs=1"]) == 0  # validation is fine
