@@ -115,12 +115,22 @@ def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> 
     t2 = table2(results)
     (out / "table2.md").write_text(t2)
     names = {int(k): v for k, v in results.get("object_names", {}).items()}
-    md = [f"# Evaluation: {results['method']}", "",
-          f"- checkpoint: `{results['checkpoint']}` (sha256 {results['checkpoint_sha256'][:12]}, "
-          f"model `{results['model']}`)",
-          f"- template banks: {', '.join(f'`{b}`' for b in results['banks'])} "
-          f"({results['templates']} templates, objects {results['template_objects']})",
-          f"- protocol: {results['protocol']}", ""]
+    first_set = next(iter(results["sets"]))
+    first_fig = figures.get(first_set, {}).get("qualitative")
+    arch = results["model"]
+    md = [f"# Evaluation: {results['method']}", ""]
+    if first_fig:  # the report opens with pictures: query | GT | retrieved | similarity
+        md += [f"![qualitative results, {first_set}]({first_fig})", ""]
+    md += [f"**{first_set}: Acc15 {_pct(main['acc15'])} %, recognition "
+           f"{_pct(main['recognition']['overall'])} %, mean pose error "
+           f"{_deg(main['mean_pose_error_deg'])} deg** ({main['queries']} queries; Sim*, "
+           f"delta = 0.2).", "",
+           f"- checkpoint: `{results['checkpoint']}` (sha256 {results['checkpoint_sha256'][:12]}, "
+           f"model `{arch.get('name')}`, input {arch.get('input_size')} px, C = "
+           f"{arch.get('feature_dim')})",
+           f"- template banks: {', '.join(f'`{b}`' for b in results['banks'])} "
+           f"({results['templates']} templates, objects {results['template_objects']})",
+           f"- protocol: {results['protocol']}", ""]
     for qs, entry in results["sets"].items():
         fig = figures.get(qs, {})
         main_s = next(iter(entry["variants"].values()))
@@ -128,11 +138,13 @@ def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> 
                f"{entry['counts']['evaluated']} queries evaluated "
                f"({entry['counts']['skipped_no_templates']} skipped: object without templates).",
                ""]
+        if fig.get("qualitative") and qs != first_set:
+            md += [f"![qualitative results]({fig['qualitative']})", ""]
         if fig.get("qualitative"):
-            md += [f"![qualitative results]({fig['qualitative']})", "",
-                   "Columns: query, ground-truth template (nearest view of the right object), "
-                   "retrieved template (green frame: Acc15 correct), per-cell similarity of the "
-                   "retrieved template (grey: outside its mask).", ""]
+            md += ["Qualitative grid (above for the first query set): query, ground-truth "
+                   "template (nearest view of the right object), retrieved template (green "
+                   "frame: Acc15 correct), per-cell similarity of the retrieved template "
+                   "(darkened: outside its mask).", ""]
         md += ["### Per object (default variant: Sim*, delta = 0.2)", "",
                _per_object_table(main_s, names), ""]
         if fig.get("bars"):

@@ -86,7 +86,9 @@ def test_eval_report_files_and_numbers(setup, tmp_path):
                  "figures/per_object_acc15_q.png"):
         assert (out / name).is_file(), name
     assert "| base, Sim* (M, O) |" in (out / "table2.md").read_text()
-    assert "![qualitative results](figures/qualitative_q.png)" in (out / "report.md").read_text()
+    md = (out / "report.md").read_text()
+    assert md.splitlines()[2] == "![qualitative results, q](figures/qualitative_q.png)"
+    assert f"**q: Acc15 {100 * m['acc15']:.1f} %" in md
 
 
 def test_eval_known_object_restricts_search(setup, tmp_path):
