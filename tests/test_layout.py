@@ -16,7 +16,8 @@ ALLOWED = {
                           "blender_templates", "tqdm", "ray", "PIL",
                           "addon_utils", "bmesh", "_cycles"},  # Blender's own modules
     "matcher": {"numpy", "h5py", "torch", "torchvision", "template_bank", "matcher", "tqdm",
-                "safetensors", "PIL", "cv2", "matplotlib", "tensorboard"},
+                "safetensors", "PIL", "cv2", "matplotlib", "tensorboard",
+                "numba"},  # numba: the CPU search kernel (optional, torch fallback)
 }
 
 
