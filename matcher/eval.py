@@ -31,7 +31,7 @@ from .checkpoint import CheckpointError, read_config
 from .evaluate import EvalError, Evaluation, Variant, ablation_variants, label_of, open_query_bank
 from .metrics import summarize
 
-PROTOCOLS = {"all-objects": "search over the templates of all objects of the banks",
+PROTOCOLS = {"all-objects": "search over the templates of every object of the test group",
              "known-object": "search over the templates of the query's object only"}
 
 
@@ -48,6 +48,9 @@ def parse_args(argv=None):
                                       "of the banks)")
     ap.add_argument("--protocol", default="all-objects", help=f"one of {sorted(PROTOCOLS)}")
     ap.add_argument("--known-object", action="store_true", help="= --protocol known-object")
+    ap.add_argument("--group", default="queries", choices=["queries", "banks"],
+                    help="all-objects test group: the objects of each query set (default; a "
+                         "protocol test set holds its whole group) or every object of the banks")
     ap.add_argument("--ablations", action="store_true",
                     help="also without M, without O, both, and a delta sweep")
     ap.add_argument("--deltas", default="0,0.1,0.3,0.4", help="delta sweep of --ablations")
@@ -153,7 +156,9 @@ def evaluate(args) -> Path:
     results = {"method": args.label or ev.model.config["name"], "model": ev.model.config,
                "checkpoint": str(args.checkpoint), "checkpoint_sha256": ev.sha,
                "trained_on": cfg.get("banks", {}), "banks": [str(b) for b in args.bank],
-               "templates": len(ev.index), "protocol": f"{protocol}: {PROTOCOLS[protocol]}",
+               "templates": len(ev.index), "protocol": f"{protocol}: {PROTOCOLS[protocol]}"
+               + ("" if protocol == "known-object" else
+                  f" ({'--objects' if objects else args.group})"),
                "template_objects": sorted(set(ev.templates.obj.tolist())),
                "object_names": {str(k): v for k, v in ev.templates.names.items()},
                "search_backend": ev.index.backend, "sets": {}}
@@ -166,7 +171,7 @@ def evaluate(args) -> Path:
         for k, variant in enumerate(_variants(args, ev.model.is_global)):
             ts = time.perf_counter()
             pred = ev.run(qbank, rows, feats, variant, protocol == "known-object",
-                          with_translation=k == 0)
+                          with_translation=k == 0, group=args.group)
             if k == 0 and args.vsd:
                 pred["vsd_error"] = _vsd_errors(ev, qbank, pred, Path(args.models))
             s = summarize(pred, pred["obj_id"])

@@ -5,8 +5,10 @@ by ``matcher.index`` when absent), then ``run(query_bank, variant)`` retrieves t
 of every query and returns per-query predictions and errors. Used by ``python -m matcher.eval``
 (``matcher/eval.py``), which writes the reports.
 
-Search protocol (FACTS / paper Sec. 4): by default over the templates of *all* objects of the
-banks (the test group), so recognition is part of the task; ``known_object=True`` restricts the
+Search protocol (FACTS / paper Sec. 4): over the templates of all objects of the test group, so
+recognition is part of the task; the group is, by default, the objects of the query set (a
+protocol's test set holds every object of its group), or every object of the banks
+(``group="banks"``), or ``objects``; ``known_object=True`` restricts the
 search to the query's own object (the T-LESS protocol of the paper). Rotation = the retrieved
 template's ``R_m2c``; translation by projective distance (``matcher.pose``) from the query's
 ground-truth box (its full mask, as the paper's GT-box protocol) and the template's mask box.
@@ -164,9 +166,21 @@ class Evaluation:
         return rows, {"queries_in_file": int(len(q_obj)), "evaluated": int(len(rows)),
                       "skipped_no_templates": int((~np.isin(q_obj, sorted(have))).sum())}
 
-    def search(self, feats, q_obj, variant: Variant, known_object: bool):
+    def group_rows(self, q_obj: np.ndarray, group: str):
+        """Templates searched for a query set: ``--objects`` when given, else the objects of the
+        query set (``group="queries"``: the protocol's test group) or of the banks."""
+        if self.search_rows is not None:
+            return self.search_rows
+        if group == "banks":
+            return None
+        if group != "queries":
+            raise EvalError(f"--group must be 'queries' or 'banks', not {group!r}")
+        return self.index.rows_of(sorted(set(q_obj.tolist())))
+
+    def search(self, feats, q_obj, variant: Variant, known_object: bool, group: str = "queries"):
         if not known_object:
-            hits = self.index.topk(feats, 1, rows=self.search_rows, **variant.kwargs())
+            hits = self.index.topk(feats, 1, rows=self.group_rows(q_obj, group),
+                                   **variant.kwargs())
             return hits.rows[:, 0], hits.scores[:, 0]
         best = np.empty(len(feats), np.int64)
         score = np.empty(len(feats), np.float32)
@@ -191,10 +205,11 @@ class Evaluation:
         return out
 
     def run(self, qbank: Bank, rows: np.ndarray, feats: np.ndarray, variant: Variant,
-            known_object: bool = False, with_translation: bool = True) -> dict:
+            known_object: bool = False, with_translation: bool = True,
+            group: str = "queries") -> dict:
         """Per-query predictions and errors of one variant (arrays, aligned with ``rows``)."""
         q_obj = qbank.read("obj_id").astype(np.int64)[rows]
-        best, score = self.search(feats, q_obj, variant, known_object)
+        best, score = self.search(feats, q_obj, variant, known_object, group)
         t = self.templates
         e = query_errors(t.obj[best], t.view_dir[best], q_obj, qbank.read("view_dir")[rows],
                          t.symmetry)

@@ -65,8 +65,9 @@ def main(argv=None) -> int:
         run([py, ROOT / "scripts" / "render.py", "--models", models, "--obj-ids", "5,6",
              "--preset", "lm", "--size", size, "--out", bank])
     # --reindex: the checkpoints share the bank, whose /features hold one checkpoint's at a time
+    # --group banks: the cat frames are searched over can and cat templates (recognition counts)
     ev = [py, "-m", "matcher.eval", "--bank", bank, "--queries", lm_q, lmo_q, "--figures", "8",
-          "--reindex"]
+          "--reindex", "--group", "banks"]
     run([*ev, "--checkpoint", args.checkpoint, "--ablations", "--out", out / "report"])
     if args.global_checkpoint:
         run([*ev, "--checkpoint", args.global_checkpoint, "--out", out / "report_global"])

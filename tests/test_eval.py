@@ -206,3 +206,22 @@ def test_pose_estimator_api_matches_eval(setup, tmp_path):
             assert only[0].obj_id == 2 and only[0].t_m2c is None
     with pytest.raises(ValueError, match="RGB"):
         est.estimate(np.zeros((8, 8)))
+
+
+def test_test_group_is_the_query_set_objects_or_the_banks(setup, tmp_path):
+    d, bank, q, other, run = setup
+    local = tmp_path / "t.h5"
+    local.write_bytes(Path(bank).read_bytes())
+    q1 = trainbanks.write(tmp_path / "q1.h5", (1,), 32, level=1, queries=True, seed=9,
+                          noise=0.6)
+    preds = {}
+    for group in ("queries", "banks"):
+        out = tmp_path / group
+        assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", str(q1),
+                          "--out", str(out), "--group", group, "--no-progress",
+                          "--figures", "0"]) == 0
+        lines = (out / "predictions.csv").read_text().splitlines()[1:]
+        preds[group] = {int(x.split(",")[3]) for x in lines}
+        assert f"({group})" in json.loads((out / "metrics.json").read_text())["protocol"]
+    assert preds["queries"] == {1}  # searched only object 1's templates
+    assert preds["banks"] == {1, 2}  # the untrained network confuses the objects
