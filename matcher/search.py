@@ -38,9 +38,11 @@ class Hits:
 
 
 def _np(x) -> np.ndarray:
+    """numpy view of features; float16 stays float16 (converted block by block later)."""
     if isinstance(x, torch.Tensor):
         return x.detach().float().cpu().numpy()
-    return np.asarray(x, np.float32)
+    x = np.asarray(x)
+    return x if x.dtype in (np.float16, np.float32) else x.astype(np.float32)
 
 
 def _unit_cells(maps: np.ndarray) -> np.ndarray:
@@ -75,7 +77,7 @@ class SearchIndex:
         self.batch = int(batch)
         self.unmasked = bool(unmasked)
         if self.is_global:
-            d = torch.from_numpy(maps)
+            d = torch.from_numpy(maps.astype(np.float32))
             self._desc = torch.nn.functional.normalize(d, dim=1).to(self.device)
             self.grid, self.channels = (1, 1), maps.shape[1]
             return
@@ -89,15 +91,17 @@ class SearchIndex:
 
     def _build_local(self, maps: np.ndarray, masks: np.ndarray) -> None:
         n = len(maps)
-        cells = _unit_cells(maps)
         self._mask = masks.reshape(n, -1)
         self._count = self._mask.sum(1).astype(np.float32)
         if self.backend == "numba":
-            self._store = K.CellStore.build(cells, self._mask, masked=True)
+            # normalised block by block inside build: no float32 copy of the whole bank
+            raw = maps.reshape(n, self.channels, -1)
+            self._store = K.CellStore.build(raw, self._mask, masked=True, normalize=_unit_cells)
             # every cell, for the "without M" ablation only (twice the memory otherwise unused)
-            self._full = K.CellStore.build(cells, self._mask, masked=False) if self.unmasked \
-                else None
+            self._full = (K.CellStore.build(raw, self._mask, masked=False, normalize=_unit_cells)
+                          if self.unmasked else None)
         else:
+            cells = _unit_cells(maps)
             dtype = torch.float16 if self.device.type == "cuda" else torch.float32
             self._cells = torch.from_numpy(cells.reshape(n, self.channels, *self.grid)).to(
                 self.device, dtype)
@@ -152,7 +156,8 @@ class SearchIndex:
 
     def _score_block(self, q, rows, use_mask, use_occlusion, delta) -> np.ndarray:
         if self.is_global:
-            qd = torch.nn.functional.normalize(torch.from_numpy(q).to(self.device), dim=1)
+            qd = torch.nn.functional.normalize(
+                torch.from_numpy(q.astype(np.float32)).to(self.device), dim=1)
             return (qd @ self._desc[torch.from_numpy(rows).to(self.device)].T).cpu().numpy()
         if self.backend == "torch":
             r = torch.from_numpy(rows).to(self.device)

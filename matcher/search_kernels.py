@@ -104,8 +104,10 @@ class CellStore:
     inv_count: np.ndarray  # (N,) float32, 1 / |M| (0 for an empty mask)
 
     @classmethod
-    def build(cls, cells: np.ndarray, mask: np.ndarray, masked: bool = True) -> CellStore:
-        """``cells (N, C, HW)`` float32 unit cells, ``mask (N, HW)`` uint8."""
+    def build(cls, cells: np.ndarray, mask: np.ndarray, masked: bool = True,
+              normalize=None) -> CellStore:
+        """``cells (N, C, HW)`` float cells (unit norm along C, or made so block by block by
+        ``normalize``), ``mask (N, HW)`` uint8."""
         n, c, hw = cells.shape
         flat = mask.astype(bool)
         if masked:
@@ -126,7 +128,8 @@ class CellStore:
         mflat = np.empty(int(span.sum()), np.uint8)
         block = 4096  # convert in blocks: bounded float32 temporaries
         for s in range(0, n, block):
-            b16 = to_bf16_bits(cells[s:s + block])
+            part = cells[s:s + block]
+            b16 = to_bf16_bits(normalize(part) if normalize is not None else part)
             for k in range(len(b16)):
                 i = s + k
                 a, length = lo[i], span[i]
