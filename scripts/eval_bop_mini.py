@@ -83,9 +83,13 @@ def main(argv=None) -> int:
 def tless(models: Path, out: Path, size: str, args) -> None:
     """T-LESS protocol (paper Sec. 4.4) on synthetic box-cropped scenes of the T-LESS models."""
     py, render = sys.executable, ROOT / "scripts" / "render.py"
-    bank, queries = out / f"tless_bank_{size}.h5", out / "tless_synthetic.h5"
-    if not bank.exists():
-        run([py, render, "--models", models, "--preset", "tless", "--size", size, "--out", bank])
+    big, bank = out / f"tless_render_{2 * int(size)}.h5", out / f"tless_bank_{size}.h5"
+    queries = out / "tless_synthetic.h5"
+    if not bank.exists():  # rendered at twice the size, then cropped by each template's box
+        if not big.exists():
+            run([py, render, "--models", models, "--preset", "tless", "--size",
+                 str(2 * int(size)), "--out", big])
+        run([py, "-m", "matcher.recrop", big, bank, "--size", size])
     if not queries.exists():
         run([py, render, "--mode", "queries", "--test-set", "--models", models, "--crop",
              "bbox", "--set-query", "hemisphere=full", "--num-queries",
