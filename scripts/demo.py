@@ -1,4 +1,4 @@
-"""The whole system on an embedded default, in one command (about 10 minutes on 2 CPU cores).
+"""The whole system on an embedded default, in one command (about 9 minutes on 2 CPU cores).
 
     python scripts/demo.py --out out/demo
 
