@@ -113,7 +113,8 @@ def _figures(ev: Evaluation, qbank, feats, pred, out: Path, label: str, n: int) 
         rows = []
         for i in pick:
             r, b = int(pred["row"][i]), int(pred["pred_template"][i])
-            gt = ev.gt_template(qbank.read("view_dir", r), int(pred["obj_id"][i]))
+            gt = ev.gt_template(qbank.read("view_dir", r), int(pred["obj_id"][i]),
+                                qbank.read("R_m2c", r))
             heat = (np.full((1, 1), np.nan) if ev.model.is_global
                     else ev.index.cell_similarity(feats[i], b))
             rows.append({"query": qbank.read("rgb", r), "gt_template": t.image(gt),

@@ -70,6 +70,7 @@ class TemplateTable:
     R_m2c: np.ndarray
     t_m2c: np.ndarray
     K: np.ndarray
+    inplane_deg: np.ndarray
     symmetry: dict = field(default_factory=dict)
     names: dict = field(default_factory=dict)
 
@@ -122,14 +123,15 @@ class Evaluation:
 
     @staticmethod
     def _table(parts) -> TemplateTable:
-        cols = {k: [] for k in ("bank", "row", "obj", "view_dir", "R_m2c", "t_m2c", "K")}
+        cols = {k: [] for k in ("bank", "row", "obj", "view_dir", "R_m2c", "t_m2c", "K",
+                                "inplane_deg")}
         symmetry, names = {}, {}
         for b, bank in parts:
             n = len(bank)
             cols["bank"].append(np.full(n, b))
             cols["row"].append(np.arange(n))
             cols["obj"].append(bank.read("obj_id").astype(np.int64))
-            for k in ("view_dir", "R_m2c", "t_m2c", "K"):
+            for k in ("view_dir", "R_m2c", "t_m2c", "K", "inplane_deg"):
                 cols[k].append(bank.read(k))
             for o in bank.objects:
                 symmetry.setdefault(o.obj_id, o.symmetry)
@@ -220,9 +222,15 @@ class Evaluation:
             out["pred_R_m2c"] = t.R_m2c[best]
         return out
 
-    def gt_template(self, view_dir: np.ndarray, obj: int) -> int:
-        """The template of ``obj`` nearest to a ground-truth viewing direction."""
+    def gt_template(self, view_dir: np.ndarray, obj: int, R_m2c: np.ndarray | None = None) -> int:
+        """The template of ``obj`` nearest to the ground truth: by rotation (geodesic, so the
+        in-plane variant matches too) when the object has in-plane variants and ``R_m2c`` is
+        given, else by viewing direction (LINEMOD-style banks: in-plane removed)."""
         rows = np.flatnonzero(self.templates.obj == obj)
+        variants = len(np.unique(self.templates.inplane_deg[rows])) > 1
+        if R_m2c is not None and variants:  # max trace(R_t^T R) = min geodesic angle
+            return int(rows[np.argmax(np.einsum("nij,ij->n", self.templates.R_m2c[rows],
+                                                np.asarray(R_m2c)))])
         return int(rows[np.argmax(self.templates.view_dir[rows] @ view_dir)])
 
 

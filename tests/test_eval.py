@@ -225,3 +225,22 @@ def test_test_group_is_the_query_set_objects_or_the_banks(setup, tmp_path):
         assert f"({group})" in json.loads((out / "metrics.json").read_text())["protocol"]
     assert preds["queries"] == {1}  # searched only object 1's templates
     assert preds["banks"] == {1, 2}  # the untrained network confuses the objects
+
+
+def test_ground_truth_template_matches_the_inplane_variant():
+    from types import SimpleNamespace
+
+    from matcher.evaluate import Evaluation
+    from template_bank.poses import look_at, rot_z
+
+    R0, _ = look_at(np.array([0.0, 0.0, 1.0]))
+    R1, _ = look_at(np.array([0.0, np.sin(0.3), np.cos(0.3)]))
+    Rs = np.stack([rot_z(-a) @ R for R in (R0, R1) for a in (0.0, 90.0, 180.0)])
+    dirs = np.array([[0, 0, 1.0]] * 3 + [[0, np.sin(0.3), np.cos(0.3)]] * 3)
+    table = SimpleNamespace(obj=np.ones(6, np.int64), R_m2c=Rs, view_dir=dirs,
+                            inplane_deg=np.array([0, 90, 180] * 2, float))
+    ev = SimpleNamespace(templates=table)
+    assert Evaluation.gt_template(ev, dirs[4], 1, rot_z(-95.0) @ R1) == 4
+    assert Evaluation.gt_template(ev, dirs[4], 1) == 3  # by view: the first of that view
+    table.inplane_deg = np.zeros(6)  # no in-plane variants: by viewing direction only
+    assert Evaluation.gt_template(ev, dirs[0], 1, rot_z(-95.0) @ R1) == 0
