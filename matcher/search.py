@@ -91,14 +91,13 @@ class SearchIndex:
 
     def _build_local(self, maps: np.ndarray, masks: np.ndarray) -> None:
         n = len(maps)
-        self._mask = masks.reshape(n, -1)
-        self._count = self._mask.sum(1).astype(np.float32)
+        flat = masks.reshape(n, -1)
         if self.backend == "numba":
             # normalised block by block inside build: no float32 copy of the whole bank
             raw = maps.reshape(n, self.channels, -1)
-            self._store = K.CellStore.build(raw, self._mask, masked=True, normalize=_unit_cells)
+            self._store = K.CellStore.build(raw, flat, masked=True, normalize=_unit_cells)
             # every cell, for the "without M" ablation only (twice the memory otherwise unused)
-            self._full = (K.CellStore.build(raw, self._mask, masked=False, normalize=_unit_cells)
+            self._full = (K.CellStore.build(raw, flat, masked=False, normalize=_unit_cells)
                           if self.unmasked else None)
         else:
             cells = _unit_cells(maps)
@@ -106,14 +105,6 @@ class SearchIndex:
             self._cells = torch.from_numpy(cells.reshape(n, self.channels, *self.grid)).to(
                 self.device, dtype)
             self._tmask = torch.from_numpy(masks).to(self.device, dtype)
-
-    @classmethod
-    def from_feature_set(cls, fs, obj_ids, **kw) -> SearchIndex:
-        """From a bank's ``/features`` group (``template_bank.FeatureSet``)."""
-        maps, masks = fs.maps(), fs.masks()
-        if maps.shape[2:] == (1, 1) and fs.mask_rule == "global":
-            return cls(maps[:, :, 0, 0], None, obj_ids, **kw)
-        return cls(maps, masks, obj_ids, **kw)
 
     def __len__(self) -> int:
         return len(self.obj_ids)
@@ -190,10 +181,13 @@ class SearchIndex:
         if self.is_global:
             raise ValueError("global descriptors have no cells")
         q = _unit_cells(_np(query)[None])[0]
+        hw = q.shape[1]
         if self.backend == "numba":
-            t = self._store.cells(row, self.channels, self._mask.shape[1])
+            t = self._store.cells(row, self.channels, hw)
+            mask = self._store.mask_of(row, hw)
         else:
             t = self._cells[row].float().cpu().numpy().reshape(self.channels, -1)
+            mask = self._tmask[row].cpu().numpy().reshape(-1)
         s = (q * t).sum(0)
-        s[self._mask[row] == 0] = np.nan
+        s[mask == 0] = np.nan
         return s.reshape(self.grid)

@@ -142,6 +142,13 @@ class CellStore:
         return sum(x.nbytes for x in (self.bits, self.off, self.mask, self.moff, self.lo,
                                       self.span, self.inv_count))
 
+    def mask_of(self, n: int, hw: int) -> np.ndarray:
+        """Template n's mask ``(HW,)`` uint8 (zeros outside its span)."""
+        out = np.zeros(hw, np.uint8)
+        a, length = self.lo[n], self.span[n]
+        out[a:a + length] = self.mask[self.moff[n]:self.moff[n] + length]
+        return out
+
     def cells(self, n: int, channels: int, hw: int) -> np.ndarray:
         """Template n's stored cells as float32 ``(C, HW)`` (zeros outside its span)."""
         out = np.zeros((channels, hw), np.float32)
