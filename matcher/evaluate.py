@@ -85,15 +85,12 @@ def _features(model, sha: str, path: str, reindex: bool, progress: bool):
     if not len(bank):
         raise EvalError(f"{path}: the template bank is empty")
     fs = bank.features
-    if fs is None or (not fs.complete and fs.checkpoint_sha256 == sha):
-        bank.close()
-        return index_bank(model, sha, path, progress=progress)
-    if fs.checkpoint_sha256 != sha or not fs.complete:
-        if not reindex:
-            fs.require(sha)  # raises, naming the checkpoint that made them
-        bank.close()
-        return index_bank(model, sha, path, progress=progress)
-    return fs
+    if fs is not None and fs.complete and fs.checkpoint_sha256 == sha:
+        return fs
+    if fs is not None and fs.checkpoint_sha256 != sha and not reindex:
+        fs.require(sha)  # raises, naming the checkpoint that made them
+    bank.close()  # none yet, an interrupted run of this checkpoint (resumed), or --reindex
+    return index_bank(model, sha, path, progress=progress)
 
 
 class Evaluation:

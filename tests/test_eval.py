@@ -27,6 +27,13 @@ def _run_dir(path, name="base", seed=0):
     return str(path)
 
 
+def _copy(bank, tmp_path, name="t.h5") -> Path:
+    """A private copy of the shared bank: evaluation writes /features into it."""
+    local = tmp_path / name
+    local.write_bytes(Path(bank).read_bytes())
+    return local
+
+
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     d = tmp_path_factory.mktemp("eval")
@@ -38,8 +45,7 @@ def setup(tmp_path_factory):
 
 def test_index_writes_fresh_features_and_detects_stale(setup, tmp_path):
     d, bank, q, other, run = setup
-    local = tmp_path / "t.h5"
-    local.write_bytes(Path(bank).read_bytes())
+    local = _copy(bank, tmp_path)
     assert index_main(["--checkpoint", run, "--bank", str(local), "--batch", "7"]) == 0
     with Bank(local) as b:
         fs = b.features
@@ -64,8 +70,7 @@ def test_index_writes_fresh_features_and_detects_stale(setup, tmp_path):
 
 def test_eval_report_files_and_numbers(setup, tmp_path):
     d, bank, q, other, run = setup
-    local = tmp_path / "t.h5"
-    local.write_bytes(Path(bank).read_bytes())
+    local = _copy(bank, tmp_path)
     out = tmp_path / "report"
     assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
                       str(out), "--ablations", "--no-progress", "--figures", "4"]) == 0
@@ -93,8 +98,7 @@ def test_eval_report_files_and_numbers(setup, tmp_path):
 
 def test_eval_known_object_restricts_search(setup, tmp_path):
     d, bank, q, other, run = setup
-    local = tmp_path / "t.h5"
-    local.write_bytes(Path(bank).read_bytes())
+    local = _copy(bank, tmp_path)
     out = tmp_path / "r"
     assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
                       str(out), "--known-object", "--no-progress", "--figures", "0"]) == 0
@@ -104,8 +108,7 @@ def test_eval_known_object_restricts_search(setup, tmp_path):
 
 def test_eval_bad_input(setup, tmp_path, capsys):
     d, bank, q, other, run = setup
-    local = tmp_path / "t.h5"
-    local.write_bytes(Path(bank).read_bytes())
+    local = _copy(bank, tmp_path)
     base = ["--checkpoint", run, "--bank", str(local), "--no-progress", "--out"]
     assert eval_main(base + [str(tmp_path / "a"), "--queries", other]) == 2
     assert "no object in common" in capsys.readouterr().err
@@ -122,14 +125,12 @@ def test_compare_local_and_global_reports(setup, tmp_path):
     from matcher.compare import main as compare_main
 
     d, bank, q, other, run = setup
-    local = tmp_path / "t.h5"
-    local.write_bytes(Path(bank).read_bytes())
+    local = _copy(bank, tmp_path)
     glob_run = tmp_path / "g"
     torch.manual_seed(0)
     ckpt.save(glob_run, build_model("base-global", input_size=32, feature_dim=8),
               {"banks": {}, "step": 0, "epoch": 0})
-    g_bank = tmp_path / "tg.h5"
-    g_bank.write_bytes(Path(bank).read_bytes())
+    g_bank = _copy(bank, tmp_path, "tg.h5")
     common = ["--queries", q, "--no-progress", "--figures", "2"]
     assert eval_main(["--checkpoint", run, "--bank", str(local), "--out",
                       str(tmp_path / "L"), "--ablations", *common]) == 0
@@ -160,8 +161,7 @@ def _octahedron_ply(path, r_mm=40.0):
 
 def test_eval_vsd_with_predicted_translation(setup, tmp_path):
     d, bank, q, other, run = setup
-    local = tmp_path / "t.h5"
-    local.write_bytes(Path(bank).read_bytes())
+    local = _copy(bank, tmp_path)
     models = tmp_path / "models"
     models.mkdir()
     for obj in (1, 2):
@@ -186,8 +186,7 @@ def test_pose_estimator_api_matches_eval(setup, tmp_path):
     from matcher.pose import bbox_of_mask
 
     d, bank, q, other, run = setup
-    local = tmp_path / "t.h5"
-    local.write_bytes(Path(bank).read_bytes())
+    local = _copy(bank, tmp_path)
     out = tmp_path / "r"
     assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
                       str(out), "--no-progress", "--figures", "0"]) == 0
@@ -210,8 +209,7 @@ def test_pose_estimator_api_matches_eval(setup, tmp_path):
 
 def test_test_group_is_the_query_set_objects_or_the_banks(setup, tmp_path):
     d, bank, q, other, run = setup
-    local = tmp_path / "t.h5"
-    local.write_bytes(Path(bank).read_bytes())
+    local = _copy(bank, tmp_path)
     q1 = trainbanks.write(tmp_path / "q1.h5", (1,), 32, level=1, queries=True, seed=9,
                           noise=0.6)
     preds = {}
