@@ -3,7 +3,8 @@ perturbation of the target, and the two renders of a scene (target alone, full s
 
 The target object stays at the world origin with the identity transform (world frame = object
 frame, as for templates); the camera is the crop camera. Distractors are procedural shapes
-(``procedural.py``, seeds 500+) created once per job and moved, scaled, recoloured and shown or
+(``procedural.py``; kinds ``distractor_kinds`` of the query config, seeds 500+, see
+``qconfig.distractor_pool``) created once per job and moved, scaled, recoloured and shown or
 hidden per scene, so that no mesh is created per scene.
 """
 
@@ -15,8 +16,8 @@ import numpy as np
 
 from . import procedural
 from .camera import MM_TO_SCENE, apply_pose
+from .qconfig import DEFAULT_DISTRACTOR_KINDS, distractor_pool
 
-POOL_KINDS = procedural.KINDS
 TARGET_PASS_INDEX = 1  # meshes.load_object sets it; distractors get 2, 3, ...
 
 
@@ -26,9 +27,9 @@ def _mix_node(material):
 
 
 class Distractor:
-    def __init__(self, scene, index: int):
-        kind = POOL_KINDS[index % len(POOL_KINDS)]
-        v, f, _ = procedural.make(kind, 500 + index)
+    def __init__(self, scene, index: int, kind: str, seed: int):
+        self.kind = kind
+        v, f, _ = procedural.make(kind, seed)
         v = v * MM_TO_SCENE
         mesh = bpy.data.meshes.new(f"Distractor{index}")
         mesh.from_pydata(v.tolist(), [], f.tolist())
@@ -66,12 +67,17 @@ class Distractor:
 class QueryScene:
     """Scene randomization on top of a :class:`render.Renderer` (its scene, camera, object)."""
 
-    def __init__(self, renderer, pool_size: int, max_lights: int):
+    def __init__(self, renderer, pool: int | list[tuple[str, int]], max_lights: int):
+        """``pool``: (kind, seed) of each distractor (``qconfig.distractor_pool``), or a pool
+        size for the default kinds."""
+        if isinstance(pool, int):
+            pool = distractor_pool({"pool_size": pool, "distractor_kinds":
+                                    DEFAULT_DISTRACTOR_KINDS})
         self.r = renderer
         scene = renderer.scene
         for light in renderer.lights:  # template lights (fixed to the camera) are not used
             light.hide_render = True
-        self.pool = [Distractor(scene, i) for i in range(pool_size)]
+        self.pool = [Distractor(scene, i, kind, seed) for i, (kind, seed) in enumerate(pool)]
         self.lights = []
         for i in range(max_lights):
             data = bpy.data.lights.new(f"QueryLight{i}", type="POINT")

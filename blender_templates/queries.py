@@ -47,74 +47,18 @@ from template_bank.poses import apply_inplane, look_at, project, transform
 from template_bank.schema import CROP_TRUNCATED
 
 from . import __version__
-from .config import LINEMOD_K, merge_config
+from .config import LINEMOD_K
 from .errors import InputError
 from .job import JobResult
 from .outputs import NO_HIT_M, finalize, srgb_uint8
 from .progress import Progress
+from .qconfig import BACKGROUNDS, distractor_pool
+from .qconfig import QUERY_DEFAULTS as QUERY_DEFAULTS  # re-exported (cli, tests)
+from .qconfig import make_query_config as make_query_config
 from .sources import MeshSource
 
 PRODUCER = f"blender_templates {__version__} (queries)"
-BACKGROUNDS = ("auto", "photos", "hdri", "mixed", "none")
-CROPS = ("virtual", "bbox")
 SCENES_PER_SEED = 100_000  # automatic scene ids: seed * this + global query index
-
-QUERY_DEFAULTS: dict = {
-    "seed": 0,  # scene randomization seed (not Cycles' sampling seed)
-    "scene_id_offset": -1,  # scene_id = offset + global query index; -1: 100000 * seed, so
-    # sets made with different seeds merge too
-    "crop": "virtual",  # "virtual": LINEMOD virtual-box crop; "bbox": T-LESS bounding-box crop
-    "box_side_mm": 200.0,  # virtual box side (FACTS: 0.2 m)
-    "bbox_scale": 1.0,  # bbox crop: square side = max(w, h) * this
-    "hemisphere": "upper",  # "upper" (z >= 0 view directions, as the lm banks) or "full"
-    "distance_mm": [350.0, 650.0],  # target distance from the camera
-    "inplane_max_deg": 15.0,  # in-plane angle (virtual) / camera roll (bbox) in +- this
-    "offcentre_deg": 12.0,  # source camera yaw / pitch: object off the source image centre
-    "jitter_shift": 0.04,  # crop jitter: principal point shift, fraction of the crop side
-    "jitter_scale": 0.05,  # crop jitter: focal length scale in 1 +- this
-    "occluders": [1, 3],  # distractors placed in front of the target, min..max
-    "clutter": [0, 3],  # distractors behind / beside it
-    "p_no_occluder": 0.15,  # probability of a scene without occluders
-    "occluder_radius_mm": [25.0, 70.0],
-    "occluder_overlap": [0.35, 1.3],  # centre offset / (target + occluder radius in px)
-    "pool_size": 8,  # distractor meshes in the pool
-    "lights": [1, 4],
-    "light_energy_w": [120.0, 500.0],  # at 2 m; scaled with the squared distance
-    "light_distance_mm": [1000.0, 3000.0],
-    "light_saturation_max": 0.3,  # light colours: HSV saturation in [0, this]
-    "ambient": [0.1, 0.6],  # world strength (colour = mean background colour)
-    "material_hue": 0.02, "material_saturation": 0.2, "material_value": 0.25,
-    "material_roughness": 0.25,
-    "backgrounds": "auto",  # "auto" (photos if any package ships them, else HDRIs), "photos",
-    # "hdri", "mixed", "none", or a folder of images
-    "augment": True,  # Pillow augmentations of the final crop
-    "augment_params": {},  # overrides of augment.DEFAULTS
-    "min_visib": 0.3,  # re-sample scenes whose target is less visible
-    "min_mask_frac": 0.01,  # re-sample scenes whose target mask covers less of the crop
-    "max_tries": 25,  # per scene; then the job fails
-    "mask_samples": 8,  # Cycles samples of the target-only render (mask, depth)
-    "occlusion_eps_mm": 1.0,
-    "store_index_pass": False,  # tests: keep the object-index pass of the full render
-    "purpose": "training",  # "training": test objects (LM / O-LM / T-LESS) refused; "test": a
-    # synthetic test set, any object allowed, and matcher.train refuses the file
-}
-
-
-def make_query_config(overrides: dict | None = None) -> dict:
-    cfg = merge_config(QUERY_DEFAULTS, overrides, "query config", InputError)
-    if cfg["crop"] not in CROPS:
-        raise InputError(f"--crop {cfg['crop']!r}: expected one of {CROPS}")
-    bg = cfg["backgrounds"]
-    if bg not in BACKGROUNDS and not Path(bg).is_dir():
-        raise InputError(f"--backgrounds {bg!r}: expected one of {BACKGROUNDS} or a folder of "
-                         f"images")
-    if not 0.0 <= cfg["min_visib"] <= 1.0:
-        raise InputError(f"min_visib must be in [0, 1], got {cfg['min_visib']}")
-    if cfg["max_tries"] < 1:
-        raise InputError("max_tries must be >= 1")
-    if cfg["occluders"][1] + cfg["clutter"][1] > cfg["pool_size"]:
-        raise InputError("occluders + clutter (max) must not exceed pool_size")
-    return cfg
 
 
 @dataclass
@@ -411,6 +355,7 @@ def make_scene(qs, bgs, loaded, q, cfg, size, seed_key) -> tuple[dict, int]:
 def query_bank_config(job: QueryJob, cfg: dict, q: dict, engine: dict) -> dict:
     return {"mode": "queries", "render": cfg, "queries": q, "engine": engine,
             "models": job.models, "obj_ids": [s.obj_id for s in job.sources],
+            "distractors": [f"proc:{kind}:{seed}" for kind, seed in distractor_pool(q)],
             "num_queries": job.num_queries, "recenter": job.recenter,
             "shard": {"num_shards": job.num_shards, "shard_index": job.shard_index}}
 
@@ -457,7 +402,7 @@ def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
     done_keys = set(zip(done["obj_id"].tolist(), done["scene_id"].tolist(), strict=True))
     result = QueryResult(job.out, len(todo_all), 0, 0.0, 0, renderer.engine_info)
     try:
-        qs = QueryScene(renderer, q["pool_size"], q["lights"][1])
+        qs = QueryScene(renderer, distractor_pool(q), q["lights"][1])
         obj_ids = [s.obj_id for s in job.sources]
         todo = [x for x in todo_all
                 if (obj_ids[x[0]], q["scene_id_offset"] + x[2]) not in done_keys]

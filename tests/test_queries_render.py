@@ -87,6 +87,7 @@ def test_visibility_spans_030_to_100(query_set):
 
 def _scene_tools(size=48, **over):
     from blender_templates.config import make_config
+    from blender_templates.qconfig import distractor_pool
     from blender_templates.qscene import QueryScene
     from blender_templates.queries import _Backgrounds, make_query_config
     from blender_templates.render import Renderer
@@ -95,7 +96,7 @@ def _scene_tools(size=48, **over):
     cfg = make_config({"size_px": size, "samples": 4})
     q = make_query_config({"store_index_pass": True, "backgrounds": BACKGROUNDS, **over})
     r = Renderer(cfg, size, size)
-    qs = QueryScene(r, q["pool_size"], q["lights"][1])
+    qs = QueryScene(r, distractor_pool(q), q["lights"][1])
     loaded = r.set_object(discover("training:all", [1000])[0])
     qs.prepare_target()
     return cfg, q, qs, loaded, _Backgrounds(q)

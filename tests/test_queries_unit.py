@@ -165,3 +165,32 @@ def test_unreadable_backgrounds_are_named(tmp_path, capsys):
     (tmp_path / "ok.png").unlink()
     with pytest.raises(InputError, match="broken.jpg"):
         load_photos(folder_images(tmp_path))
+
+
+# ---------------------------------------------------------------- held-out content (issue #11)
+def test_training_distractor_pool_has_no_test_shape(capsys):
+    """The demo's unseen test objects 1008 (proc:lblock:0) and 1009 (proc:dumbbell:0): no
+    distractor of a training (or test) scene set is an L-block or a dumbbell by default."""
+    from blender_templates.procedural import KINDS
+    from blender_templates.qconfig import RESERVED_TEST_KINDS, distractor_pool
+
+    assert set(RESERVED_TEST_KINDS) == {"lblock", "dumbbell"}
+    for purpose in ("training", "test"):
+        q = make_query_config({"purpose": purpose})
+        pool = distractor_pool(q)
+        assert len(pool) == q["pool_size"]
+        kinds = {kind for kind, _ in pool}
+        assert kinds == set(KINDS) - {"lblock", "dumbbell"}, kinds
+        assert len({seed for _, seed in pool}) == len(pool)
+        assert all(seed >= 500 for _, seed in pool)  # no training object's seed
+    assert capsys.readouterr().err == ""
+    big = distractor_pool(make_query_config({"pool_size": 20, "occluders": [1, 3]}))
+    assert not {k for k, _ in big} & {"lblock", "dumbbell"}
+    # an explicit choice is honoured, with a warning for training scenes
+    q = make_query_config({"distractor_kinds": ["box", "dumbbell"]})
+    assert {k for k, _ in distractor_pool(q)} == {"box", "dumbbell"}
+    assert "dumbbell" in capsys.readouterr().err
+    with pytest.raises(InputError, match="distractor_kinds"):
+        make_query_config({"distractor_kinds": ["sphere"]})
+    with pytest.raises(InputError, match="distractor_kinds"):
+        make_query_config({"distractor_kinds": []})
