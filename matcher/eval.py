@@ -8,17 +8,21 @@
 Template features come from the banks' ``/features`` group (``python -m matcher.index``);
 missing ones are computed and stored first; features of another checkpoint are an error unless
 ``--reindex``. The report (``metrics.json``, ``metrics.csv``, ``predictions.csv``, ``table2.md``,
-``report.md``, ``figures/``; see ``matcher/report.py``) is written to a temporary folder and
-renamed to ``--out`` when complete, so a failed run never leaves a report that looks finished.
+``report.md``, ``figures/``; see ``matcher/report.py``) is written to ``OUT.partial`` and
+renamed to ``--out`` when complete, so a failed or interrupted run never leaves a report that
+looks finished. Every report holds ``eval_report.json`` (the files eval wrote): an existing
+``--out`` is replaced only with ``--overwrite`` and only when it is such a report holding
+nothing else; any other non-empty folder or a file is refused (``matcher/guard.py``). All
+arguments and input files (geometry of every bank, ``--objects``, each query set's objects,
+``--vsd`` meshes) are checked before any compute.
 
-Exit codes: 0 done, 2 bad input (the message names the file or argument).
+Exit codes: 0 done, 2 bad input (the message names the file or argument), 1 a failed run,
+130 interrupted (``OUT.partial`` removed).
 """
 
 from __future__ import annotations
 
 import argparse
-import shutil
-import sys
 import time
 from pathlib import Path
 
@@ -27,9 +31,12 @@ import torch
 
 from template_bank import BankError
 
+from . import guard, inputs
 from .checkpoint import CheckpointError, read_config
-from .evaluate import EvalError, Evaluation, Variant, ablation_variants, label_of, open_query_bank
+from .eval_checks import set_warnings, trained_objects
+from .evaluate import EvalError, Evaluation, Variant, ablation_variants, label_of
 from .metrics import summarize
+from .report import _deg
 
 PROTOCOLS = {"all-objects": "search over the templates of every object of the test group",
              "known-object": "search over the templates of the query's object only"}
@@ -42,7 +49,11 @@ def parse_args(argv=None):
     ap.add_argument("--checkpoint", required=True, help="training run directory")
     ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
     ap.add_argument("--queries", required=True, nargs="+", help="query set(s) (.h5)")
-    ap.add_argument("--out", required=True, help="report folder (replaced when complete)")
+    ap.add_argument("--out", required=True, help="report folder, new or empty (a previous "
+                                                 "report: see --overwrite)")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace a previous report of matcher.eval in --out (never a folder "
+                         "holding files eval did not write)")
     ap.add_argument("--objects", help="comma-separated object ids: the test group (queries "
                                       "of and search over these objects; default: all objects "
                                       "of the banks)")
@@ -110,9 +121,11 @@ def _figures(ev: Evaluation, qbank, feats, pred, out: Path, label: str, n: int) 
     if n > 0 and len(pred["row"]):
         pick = np.unique(np.linspace(0, len(pred["row"]) - 1, min(n, len(pred["row"]))).round()
                          .astype(int))
-        rows = []
+        rows, have = [], set(t.obj.tolist())
         for i in pick:
             r, b = int(pred["row"][i]), int(pred["pred_template"][i])
+            if b < 0 or int(pred["obj_id"][i]) not in have:  # no prediction / no GT template
+                continue
             gt = ev.gt_template(qbank.read("view_dir", r), int(pred["obj_id"][i]),
                                 qbank.read("R_m2c", r))
             heat = (np.full((1, 1), np.nan) if ev.model.is_global
@@ -124,8 +137,10 @@ def _figures(ev: Evaluation, qbank, feats, pred, out: Path, label: str, n: int) 
                                     f"{pred['score'][i]:.2f}",
                          "correct": bool(pred["acc15"][i])})
         name = f"figures/qualitative_{label}.png"
-        qualitative_grid(rows, out / name, title=f"{label}: query | GT | retrieved | similarity")
-        figs["qualitative"] = name
+        if rows:
+            qualitative_grid(rows, out / name,
+                             title=f"{label}: query | GT | retrieved | similarity")
+            figs["qualitative"] = name
     s = summarize({k: pred[k] for k in ("obj_ok", "pose_error_deg", "acc15")}, pred["obj_id"])
     values = {f"obj {o} {t.names.get(int(o), '')}".strip(): 100 * v["acc15"]
               for o, v in s["per_object"].items()}
@@ -144,15 +159,13 @@ def evaluate(args) -> Path:
                         f"{sorted(PROTOCOLS)}")
     if args.vsd and not args.models:
         raise EvalError("--vsd needs --models DIR (the object meshes)")
-    objects = [int(x) for x in args.objects.split(",")] if args.objects else None
-    qbanks = [open_query_bank(p) for p in args.queries]
+    out = Path(args.out)
+    objects, qbanks = _preflight(args, out)  # every argument and input file, before compute
     t0 = time.perf_counter()
     ev = Evaluation(args.checkpoint, args.bank, device=args.device, reindex=args.reindex,
                     progress=not args.no_progress, batch=args.batch, objects=objects,
                     unmasked=args.ablations)
-    out = Path(args.out)
-    tmp = out.with_name(out.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = guard.start_report(out)
     cfg = read_config(args.checkpoint)
     results = {"method": args.label or ev.model.config["name"], "model": ev.model.config,
                "checkpoint": str(args.checkpoint), "checkpoint_sha256": ev.sha,
@@ -162,13 +175,19 @@ def evaluate(args) -> Path:
                   f" ({'--objects' if objects else args.group})"),
                "template_objects": sorted(set(ev.templates.obj.tolist())),
                "object_names": {str(k): v for k, v in ev.templates.names.items()},
-               "search_backend": ev.index.backend, "sets": {}}
+               "search_backend": ev.index.backend, "sets": {},
+               "trained_objects": trained_objects(cfg)}
     predictions, figures = {}, {}
     for qbank in qbanks:
         label = label_of(qbank.path)
         rows, counts = ev.select_queries(qbank, objects)
+        q_obj = qbank.read("obj_id").astype(np.int64)[rows]
+        searched = ev.searched_objects(q_obj, protocol == "known-object", args.group)
         feats = ev.query_features(qbank, rows)
-        entry = {"file": str(qbank.path), "counts": counts, "variants": {}}
+        entry = {"file": str(qbank.path), "counts": counts, "searched_objects": searched,
+                 "warnings": set_warnings(label, q_obj, searched, protocol == "known-object",
+                                          results["trained_objects"]),
+                 "variants": {}}
         for k, variant in enumerate(_variants(args, ev.model.is_global)):
             ts = time.perf_counter()
             pred = ev.run(qbank, rows, feats, variant, protocol == "known-object",
@@ -181,27 +200,54 @@ def evaluate(args) -> Path:
             if k == 0:
                 predictions[label] = pred
                 figures[label] = _figures(ev, qbank, feats, pred, tmp, label, args.figures)
-            print(f"{label} [{variant.name}]: Acc15 {100 * s['acc15']:.1f} %, recognition "
+            print(f"{label} [{variant.name}]: Acc15 {100 * s['acc15']:.1f} +- "
+                  f"{100 * s['acc15_se']:.1f} %, recognition "
                   f"{100 * s['recognition']['overall']:.1f} %, mean pose error "
-                  f"{s['mean_pose_error_deg']:.1f} deg ({s['queries']} queries)")
+                  f"{_deg(s['mean_pose_error_deg'])} deg ({s['queries']} queries, "
+                  f"{s['failures']} without a prediction)")
         results["sets"][label] = entry
     results["seconds"] = time.perf_counter() - t0
     write_report(results, tmp, predictions, figures)
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-    return out
+    return guard.finish_report(tmp, out, args.overwrite)
+
+
+def _preflight(args, out: Path):
+    """Refuse bad arguments and input files before the features and the search are computed:
+    the output folder, the checkpoint, every bank's geometry, --objects, each query set's
+    objects, the --vsd meshes."""
+    guard.check_report_out(out, args.overwrite)
+    read_config(args.checkpoint)
+    objects = inputs.parse_objects(args.objects)
+    have = inputs.bank_objects(inputs.open_banks(args.bank, "--bank"))
+    inputs.check_objects(objects, have, args.bank)
+    qbanks = inputs.open_banks(args.queries, "--queries")
+    for qb in qbanks:
+        inputs.check_query_set(qb, have, objects)
+    if args.vsd:
+        want = have if objects is None else have & set(objects)
+        inputs.check_meshes(args.models, inputs.bank_objects(qbanks) & want)
+    return objects, qbanks
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    try:
-        out = evaluate(args)
-    except (EvalError, BankError, CheckpointError, OSError, ValueError) as err:
-        print(f"matcher.eval: error: {err}", file=sys.stderr)
-        return 2
-    print(f"report: {out / 'report.md'}")
-    return 0
+    done = {}
+
+    def work():
+        done["out"] = evaluate(args)
+
+    def interrupted():
+        guard.drop_partial(Path(args.out))  # a half-written report never stays behind
+        return f"nothing written to {args.out}"
+
+    rc = guard.run_cli("matcher.eval", work, on_interrupt=interrupted, bad_input=(
+        EvalError, BankError, CheckpointError, guard.OutputError, inputs.InputError, OSError,
+        ValueError))
+    if rc == 0:
+        print(f"report: {done['out'] / 'report.md'}")
+    else:
+        guard.drop_partial(Path(args.out))
+    return rc
 
 
 if __name__ == "__main__":

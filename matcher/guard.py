@@ -1,0 +1,142 @@
+"""Exit codes and output guards shared by the matcher commands (train, index, eval, prepare).
+
+One convention for every command: 0 done; 2 bad input or usage (the one-line message names the
+file or argument); 1 a run that failed after its inputs were accepted; 130 interrupted (SIGINT /
+Ctrl-C: what is resumable is kept, half-written outputs are removed).
+
+Output guards: a command never deletes what it did not write. ``matcher.eval`` marks every
+report folder with ``eval_report.json`` (the list of files it wrote) and replaces, with
+``--overwrite``, only a folder that holds nothing else; ``matcher.train`` refuses a run
+directory that holds a checkpoint unless ``--resume`` or ``--overwrite``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+REPORT_MARKER = "eval_report.json"
+RUN_FILES = ("model.safetensors", "state.pt", "config.json", "checkpoint.json")
+
+
+class OutputError(ValueError):
+    """An output path the command must not write to (exit 2)."""
+
+
+def run_cli(prog: str, work, bad_input: tuple, failed: tuple = (), on_interrupt=None) -> int:
+    """Run ``work()`` under the exit-code convention; errors become one line on stderr."""
+    try:
+        rc = work()
+    except KeyboardInterrupt:
+        note = on_interrupt() if on_interrupt else ""
+        print(f"{prog}: interrupted{': ' + note if note else ''}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except bad_input as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except failed as err:
+        print(f"{prog}: failed: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK if rc is None else rc
+
+
+# ------------------------------------------------------------------ matcher.eval reports
+def _files(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if not p.is_dir())
+
+
+def _marker(folder: Path) -> dict | None:
+    try:
+        data = json.loads((folder / REPORT_MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and data.get("tool") == "matcher.eval" else None
+
+
+def check_report_out(out: Path, overwrite: bool) -> None:
+    """Refuse, before any compute, an ``--out`` that eval would have to delete foreign data in.
+
+    Accepted: a missing path, an empty folder, or (with ``--overwrite``) a previous report that
+    holds only the files its marker lists. A file, a folder of other data, or a report with
+    files added since (``matcher.compare`` output, notes) is refused, also with --overwrite.
+    """
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out}: is a file, not a report folder")
+    tmp = partial_dir(out)
+    if tmp.exists() and (not tmp.is_dir() or (any(tmp.iterdir()) and _marker(tmp) is None)):
+        raise OutputError(f"{tmp}: exists and was not written by matcher.eval; remove it")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    marker = _marker(out)
+    if marker is None:
+        raise OutputError(f"--out {out}: a non-empty folder that is not a report of matcher.eval"
+                          f" (no {REPORT_MARKER}); refused, also with --overwrite: choose a "
+                          f"new folder")
+    if not overwrite:
+        raise OutputError(f"--out {out}: holds a previous report; pass --overwrite to replace "
+                          f"it")
+    own = set(marker.get("files", [])) | {REPORT_MARKER}
+    foreign = [f for f in _files(out) if f not in own]
+    if foreign:
+        raise OutputError(f"--out {out}: {out / foreign[0]} was not written by matcher.eval "
+                          f"({len(foreign)} such file(s)); move them away to replace the report")
+
+
+def partial_dir(out: Path) -> Path:
+    return out.with_name(out.name + ".partial")
+
+
+def start_report(out: Path) -> Path:
+    """A fresh ``OUT.partial`` folder, marked as eval's so that a later run may clear it."""
+    tmp = partial_dir(out)
+    if tmp.exists():
+        if not tmp.is_dir() or (any(tmp.iterdir()) and _marker(tmp) is None):
+            raise OutputError(f"{tmp}: exists and was not written by matcher.eval; remove it")
+        shutil.rmtree(tmp)  # a crashed run's leftover (marked as eval's)
+    tmp.mkdir(parents=True)
+    (tmp / REPORT_MARKER).write_text(json.dumps({"tool": "matcher.eval", "complete": False}))
+    return tmp
+
+
+def finish_report(tmp: Path, out: Path, overwrite: bool) -> Path:
+    """List the report's files in its marker (written last), then rename it to ``out``."""
+    files = [f for f in _files(tmp) if f != REPORT_MARKER]
+    (tmp / REPORT_MARKER).write_text(json.dumps(
+        {"tool": "matcher.eval", "complete": True, "files": files}, indent=1) + "\n")
+    check_report_out(out, overwrite)  # again: files may have appeared during the run
+    if out.is_dir():
+        shutil.rmtree(out)  # empty, or only the previous report's own files (checked above)
+    tmp.rename(out)
+    return out
+
+
+def drop_partial(out: Path) -> None:
+    """Remove eval's own ``OUT.partial`` (after an interrupt or a failure)."""
+    tmp = partial_dir(out)
+    if tmp.is_dir() and _marker(tmp) is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ------------------------------------------------------------------ matcher.train runs
+def check_run_out(out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse to start a new run over a trained one unless ``--overwrite`` (then its files go)."""
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out}: is a file, not a run directory")
+    if resume and overwrite:
+        raise OutputError("--resume and --overwrite exclude each other")
+    held = [n for n in RUN_FILES if (out / n).exists()]
+    if resume or not held:
+        return
+    if not overwrite:
+        raise OutputError(f"--out {out}: holds a training run ({', '.join(held)}); pass "
+                          f"--resume to continue it or --overwrite to replace it")
+
+
+def clear_run(out: Path) -> None:
+    """--overwrite: remove the previous run's own files (nothing else in the folder)."""
+    for name in (*RUN_FILES, "metrics.jsonl"):
+        (out / name).unlink(missing_ok=True)
+    shutil.rmtree(out / "tb", ignore_errors=True)

@@ -1,0 +1,151 @@
+"""matcher.eval refuses, before any compute, what would lose data or give silently wrong numbers:
+an --out it did not write, bad bank geometry, unknown --objects, a query set without objects in
+common; it cleans up after SIGINT (issue 12)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+
+import trainbanks  # noqa: E402
+
+from matcher import checkpoint as ckpt  # noqa: E402
+from matcher.eval import main as eval_main  # noqa: E402
+from matcher.models import build_model  # noqa: E402
+from template_bank import Bank  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("evalguard")
+    bank = trainbanks.write(d / "t.h5", (1, 2), 32, level=1)
+    q = trainbanks.write(d / "q.h5", (1, 2), 32, level=1, queries=True, seed=3)
+    other = trainbanks.write(d / "q_other.h5", (7,), 32, level=1, queries=True, seed=4)
+    torch.manual_seed(0)
+    ckpt.save(d / "run", build_model("base", input_size=32, feature_dim=8),
+              {"banks": {}, "step": 0, "epoch": 0})
+    return str(bank), str(q), str(other), str(d / "run")
+
+
+def _copy(src, tmp_path, name="t.h5") -> Path:
+    local = tmp_path / name
+    local.write_bytes(Path(src).read_bytes())
+    return local
+
+
+def _args(run, bank, q, out, *extra):
+    return ["--checkpoint", run, "--bank", str(bank), "--queries", *map(str, q), "--out",
+            str(out), "--no-progress", "--figures", "0", *extra]
+
+
+def _no_features(bank) -> bool:
+    with Bank(bank) as b:  # eval computes missing features first: none means no compute ran
+        return b.features is None
+
+
+def test_out_that_is_not_an_eval_report_is_never_deleted(setup, tmp_path, capsys):
+    bank, q, _, run = setup
+    local = _copy(bank, tmp_path)
+    foreign = tmp_path / "demo"
+    foreign.mkdir()
+    (foreign / "banks.h5").write_text("keep me")
+    for extra in ([], ["--overwrite"]):
+        assert eval_main(_args(run, local, [q], foreign, *extra)) == 2
+        err = capsys.readouterr().err
+        assert str(foreign) in err and "not a report of matcher.eval" in err
+    assert (foreign / "banks.h5").read_text() == "keep me"
+    afile = tmp_path / "report.txt"
+    afile.write_text("a file")
+    assert eval_main(_args(run, local, [q], afile)) == 2
+    assert "is a file" in capsys.readouterr().err and afile.read_text() == "a file"
+    assert _no_features(local)  # refused before the features were computed
+
+
+def test_previous_report_replaced_only_with_overwrite_and_only_its_files(setup, tmp_path,
+                                                                        capsys):
+    bank, q, _, run = setup
+    local = _copy(bank, tmp_path)
+    out = tmp_path / "ev"
+    assert eval_main(_args(run, local, [q], out)) == 0
+    marker = json.loads((out / "eval_report.json").read_text())
+    assert marker["complete"] and "metrics.json" in marker["files"]
+    before = (out / "metrics.json").read_text()
+    assert eval_main(_args(run, local, [q], out)) == 2
+    assert "pass --overwrite" in capsys.readouterr().err
+    assert (out / "metrics.json").read_text() == before
+    assert eval_main(_args(run, local, [q], out, "--overwrite")) == 0
+    assert (out / "metrics.json").is_file() and not (tmp_path / "ev.partial").exists()
+    (out / "notes.md").write_text("mine")  # added by a person: eval must not delete it
+    assert eval_main(_args(run, local, [q], out, "--overwrite")) == 2
+    assert "notes.md was not written by matcher.eval" in capsys.readouterr().err
+    assert (out / "notes.md").read_text() == "mine" and (out / "metrics.json").is_file()
+
+
+@pytest.mark.parametrize("which,name,row,value", [
+    ("bank", "view_dir", 3, np.nan),
+    ("queries", "view_dir", 4, "scale"),
+    ("bank", "R_m2c", 2, np.nan),
+    ("queries", "R_m2c", 5, "scale"),
+])
+def test_bad_geometry_refused_naming_file_dataset_row(setup, tmp_path, capsys, which, name,
+                                                      row, value):
+    bank, q, _, run = setup
+    local, lq = _copy(bank, tmp_path), _copy(q, tmp_path, "q.h5")
+    target = local if which == "bank" else lq
+    with h5py.File(target, "r+") as f:
+        kind = "templates" if which == "bank" else "queries"
+        d = f[kind][name]
+        d[row] = d[row] * 1.5 if value == "scale" else np.full(d.shape[1:], value)
+    out = tmp_path / "ev"
+    assert eval_main(_args(run, local, [lq], out)) == 2
+    err = capsys.readouterr().err
+    assert f"{target}: /{kind}/{name}[{row}]" in err, err
+    assert not out.exists() and _no_features(local)
+
+
+def test_unknown_objects_and_second_query_set_refused_before_compute(setup, tmp_path, capsys):
+    bank, q, other, run = setup
+    local = _copy(bank, tmp_path)
+    out = tmp_path / "ev"
+    assert eval_main(_args(run, local, [q], out, "--objects", "1,5555")) == 2
+    err = capsys.readouterr().err
+    assert "--objects: [5555] not in the template banks" in err and "[1, 2]" in err
+    assert eval_main(_args(run, local, [q], out, "--objects", "1,x")) == 2
+    assert "'x' is not an object id" in capsys.readouterr().err
+    assert eval_main(_args(run, local, [q, other], out)) == 2  # fails before the first set runs
+    err = capsys.readouterr().err
+    assert f"{other}: no object in common" in err
+    assert not out.exists() and _no_features(local)
+
+
+def test_sigint_exits_130_and_removes_the_partial_report(setup, tmp_path):
+    bank, q, _, run = setup
+    local = _copy(bank, tmp_path)
+    big = trainbanks.write(tmp_path / "qbig.h5", (1, 2), 32, level=3, queries=True, seed=5)
+    out = tmp_path / "ev"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "matcher.eval", *_args(run, local, [big], out, "--ablations")]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    partial = tmp_path / "ev.partial"
+    deadline = time.monotonic() + 120
+    while not partial.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1].startswith("matcher.eval: interrupted")
+    assert "Traceback" not in err
+    assert not partial.exists() and not out.exists()
