@@ -20,6 +20,7 @@ import numpy as np
 from . import schema
 from .exceptions import BankError
 from .h5util import attr_str, open_h5
+from .lock import WriterLock
 from .reader import Bank, check_header
 
 
@@ -69,7 +70,12 @@ class FeatureWriter:
             raise ValueError(f"feature dtype {dtype!r} is not one of {schema.FEATURE_DTYPES}")
         header = check_header(path)
         self.path, self.num_rows = str(path), header.num_rows
-        self._h5 = open_h5(path, "r+")
+        self._lock = WriterLock(path, f"features by {extractor}").acquire()  # see lock.py
+        try:
+            self._h5 = open_h5(path, "r+")
+        except BaseException:
+            self._lock.release()
+            raise
         group = self._h5.get("features")
         same = (group is not None and attr_str(group, "checkpoint_sha256") == checkpoint_sha256
                 and group["maps"].shape[1:] == (channels, *grid)
@@ -109,12 +115,15 @@ class FeatureWriter:
 
     def close(self) -> None:
         done = self.rows_committed
-        if done != self.num_rows:
+        try:
+            if done != self.num_rows:
+                raise BankError(f"{self.path}: features written for {done} of {self.num_rows} "
+                                f"rows")
+            self._group.attrs["created_utc"] = datetime.now(UTC).isoformat(timespec="seconds")
+            self._group.attrs["complete"] = True
+        finally:
             self._h5.close()
-            raise BankError(f"{self.path}: features written for {done} of {self.num_rows} rows")
-        self._group.attrs["created_utc"] = datetime.now(UTC).isoformat(timespec="seconds")
-        self._group.attrs["complete"] = True
-        self._h5.close()
+            self._lock.release()
 
 
 def check_features_group(group: h5py.Group, path: str, n: int) -> list[str]:

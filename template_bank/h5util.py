@@ -56,6 +56,12 @@ def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
     try:
         return h5py.File(path, mode)
     except OSError as err:
+        from .lock import live_writer
+
+        writer = live_writer(path)
+        if writer is not None:  # not damaged: HDF5 refused because a live writer has it open
+            raise NotABankError(f"{path}: cannot be opened now: it is being written by "
+                                f"{writer}; wait for that writer to finish") from err
         raise NotABankError(f"{path}: cannot be opened as HDF5 ({err}); the file is probably "
                             f"truncated or was being written when its writer died") from err
 

@@ -63,7 +63,13 @@ def check_header(path: str | os.PathLike, *, allow_incomplete: bool = False) -> 
     with open_h5(path) as h5:
         header = read_header(h5, str(path))
     if not header.complete and not allow_incomplete:
+        from .lock import live_writer
+
         flag = "missing" if header.num_rows < 0 else "false"
+        writer = live_writer(path)
+        if writer is not None:
+            raise IncompleteBankError(f"{path}: the 'complete' flag is {flag}: it is still "
+                                      f"being written by {writer}")
         raise IncompleteBankError(f"{path}: the 'complete' flag is {flag}: its writer did not "
                                   f"finish (resume the job that wrote it, or rewrite it)")
     return header

@@ -29,6 +29,7 @@ import numpy as np
 from . import schema
 from .exceptions import BankError, NotABankError, ValidationError
 from .h5util import attr_str, open_h5, read_json, write_json
+from .lock import WriterLock
 from .objects import ObjectInfo, read_objects, write_objects
 
 MODES = ("create", "resume", "append")
@@ -69,16 +70,27 @@ class BankWriter:
         if not os.access(self.path.parent, os.W_OK):
             raise BankError(f"{self.path}: output folder {self.path.parent} is not writable")
         self._producer, self._versions = str(producer), dict(versions or {})
+        self._h5 = None
+        # One writer per output path: taken before OUT.partial is touched (see lock.py).
+        self._lock = WriterLock(self.path, f"{kind}, mode {mode}, by {producer}").acquire()
+        try:
+            self._open(mode, overwrite, producer, versions or {})
+        except BaseException:
+            self.abort()  # closes what was opened and gives the lock back
+            raise
+        self._identity = _file_identity(self.partial)
+
+    def _open(self, mode: str, overwrite: bool, producer: str, versions: dict) -> None:
         if mode == "create":
             if self.path.exists() and not overwrite:
                 raise BankError(f"{self.path}: exists; pass overwrite=True, or mode='resume' / "
                                 f"'append' to add to it")
-            self._create(producer, versions or {})
+            self._create(producer, versions)
         elif mode == "append" or not self.partial.exists():
             if not self.path.exists():
                 if mode == "append":
                     raise BankError(f"{self.path}: cannot append, no such bank")
-                self._create(producer, versions or {})
+                self._create(producer, versions)
             else:
                 self._start_append()
         else:
@@ -302,14 +314,29 @@ class BankWriter:
     # ----------------------------------------------------------------- finishing
     def close(self) -> Path:
         """Validate, mark complete and rename ``OUT.partial`` to ``OUT``; returns ``OUT``."""
-        from .validate import validate_bank
-
         if self._h5 is None:
             return self.path
+        try:
+            return self._finish()
+        finally:
+            self._lock.release()
+
+    def _finish(self) -> Path:
+        from .validate import validate_bank
+
+        rows = self.num_rows
         self._objects = {i: self._objects[i] for i in self._order}
         self._write_objects()
         self._h5.close()
         self._h5 = None
+        if rows == 0:  # an empty bank is no bank: say so instead of a validator riddle
+            self.partial.unlink(missing_ok=True)
+            raise BankError(f"{self.path}: closed with no rows written; nothing was saved "
+                            f"(and {self.partial.name} was removed)")
+        if _file_identity(self.partial) != self._identity:
+            raise BankError(f"{self.partial}: was removed or replaced while this writer had it "
+                            f"open (another writer, or its lock file deleted by hand); "
+                            f"{self.path} is not written")
         problems = validate_bank(self.partial, allow_incomplete=True)
         if problems:
             raise ValidationError(str(self.partial), problems)
@@ -324,6 +351,7 @@ class BankWriter:
             self._h5.flush()
             self._h5.close()
             self._h5 = None
+        self._lock.release()
 
     def __enter__(self) -> BankWriter:
         return self
@@ -333,3 +361,12 @@ class BankWriter:
             self.close()
         else:
             self.abort()
+
+
+def _file_identity(path: Path) -> tuple[int, int] | None:
+    """(device, inode) of ``path``: tells whether the file was replaced under a writer."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
