@@ -6,6 +6,11 @@ Photos are found by file path, without importing the (heavy) packages: scikit-im
 scikit-image``), scikit-learn's ``sklearn/datasets/images`` (china, flower) and matplotlib's
 ``mpl-data/sample_data`` (grace_hopper). Whichever are installed are used. Images that cannot be
 read are reported by name and skipped; no readable image at all is an error.
+
+The packaged photos are split into three disjoint pools by file name (:data:`PHOTO_POOLS`):
+"train", "val", "test"; the query config's ``photo_pool`` picks one (or "all"), by default the
+one of the scene set's purpose. A folder given with ``--backgrounds DIR`` is used whole.
+:class:`Backgrounds` is the set of backgrounds of one job.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import numpy as np
 from .errors import InputError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
-# (package, folder inside it, colour photos in it; None = every image of the folder)
+# (package, folder inside it, colour photos in it)
 PACKAGED = (
     ("skimage", "data", ("astronaut.png", "coffee.png", "chelsea.png", "rocket.jpg",
                          "motorcycle_left.png", "motorcycle_right.png", "hubble_deep_field.jpg",
@@ -28,6 +33,17 @@ PACKAGED = (
     ("sklearn", "datasets/images", ("china.jpg", "flower.jpg")),
     ("matplotlib", "mpl-data/sample_data", ("grace_hopper.jpg", "Minduka_Present_Blue_Pack.png")),
 )
+# Disjoint photo pools, fixed by file name (issue #11: training, validation and test scenes
+# never share a background). Near-duplicates share a pool (the motorcycle stereo pair;
+# immunohistochemistry / ihc, one image under two names). Every pool holds scikit-image photos,
+# so none is empty when scikit-image is installed (train 6, val 2, test 3 of its 11 current
+# photos); photos not listed here fall into "train".
+PHOTO_POOLS = {
+    "val": ("motorcycle_left.png", "motorcycle_right.png", "flower.jpg"),
+    "test": ("chelsea.png", "immunohistochemistry.png", "ihc.png", "retina.jpg",
+             "Minduka_Present_Blue_Pack.png"),
+}
+POOLS = ("train", "val", "test")
 MAX_SIDE_PX = 640  # photos are kept at most this large in memory
 
 
@@ -53,6 +69,17 @@ def packaged_photos() -> list[Path]:
             if path.is_file():
                 out.append(path)
     return out
+
+
+def pool_of(path: Path | str) -> str:
+    """"train", "val" or "test": the pool of a packaged photo (by file name)."""
+    name = Path(path).name
+    return next((pool for pool, names in PHOTO_POOLS.items() if name in names), "train")
+
+
+def pool_photos(pool: str) -> list[Path]:
+    """The packaged photos of one pool ("train", "val", "test"), or all of them ("all")."""
+    return [p for p in packaged_photos() if pool == "all" or pool_of(p) == pool]
 
 
 def folder_images(folder: Path) -> list[Path]:
@@ -112,3 +139,57 @@ def random_crop(photo: np.ndarray, size: int, rng: np.random.Generator) -> np.nd
     if rng.random() < 0.5:
         part = part.transpose(Image.FLIP_LEFT_RIGHT)
     return np.asarray(part.resize((size, size), Image.BILINEAR), dtype=np.uint8)
+
+
+class Backgrounds:
+    """The backgrounds of one query job: photos (a pool of the packaged ones, or a folder used
+    whole), Blender's HDRIs, or none; :meth:`record` says which, for the bank's config."""
+
+    def __init__(self, q: dict):
+        from .qconfig import BACKGROUNDS, photo_pool_of
+
+        mode = q["backgrounds"]
+        self.photos, self.names, self.hdris = [], [], []
+        self.pool = photo_pool_of(q) if mode in BACKGROUNDS else "folder"
+        if mode == "auto":
+            mode = "photos" if pool_photos(self.pool) else "hdri"
+            if mode == "hdri":
+                print(f"warning: no background photos of pool {self.pool!r} found in this "
+                      f"Python (pip install scikit-image); using Blender's HDRIs as "
+                      f"backgrounds", file=sys.stderr)
+        if mode in ("photos", "mixed"):
+            paths = pool_photos(self.pool)
+            if not paths and mode == "photos":
+                raise InputError(f"--backgrounds photos: no photos of pool {self.pool!r} found "
+                                 f"(pip install scikit-image, or pass --backgrounds DIR / hdri "
+                                 f"/ none)")
+            if paths:
+                self.photos, self.names = load_photos(paths)
+        elif mode not in BACKGROUNDS:  # a folder: every image in it, whatever photo_pool says
+            paths = folder_images(Path(mode))
+            if not paths:
+                raise InputError(f"--backgrounds {mode}: no images in this folder")
+            self.photos, self.names = load_photos(paths)
+        if mode in ("hdri", "mixed"):
+            self.hdris = [str(p) for p in blender_hdris()]
+            if not self.hdris:
+                raise InputError("--backgrounds hdri: this Blender has no "
+                                 "datafiles/studiolights/world/*.exr")
+
+    def record(self) -> dict:
+        """{"photo_pool", "photos" (file names), "hdris" (file names)} of the bank's config."""
+        return {"photo_pool": self.pool if self.photos else "none",
+                "photos": [Path(n).name for n in self.names],
+                "hdris": [Path(h).name for h in self.hdris]}
+
+    def draw(self, rng, size: int):
+        """("photo", uint8 image, name) | ("hdri", path, path) | ("none", None, "")."""
+        kinds = (["photo"] if self.photos else []) + (["hdri"] if self.hdris else [])
+        if not kinds:
+            return "none", None, ""
+        kind = kinds[int(rng.integers(len(kinds)))]
+        if kind == "photo":
+            i = int(rng.integers(len(self.photos)))
+            return "photo", random_crop(self.photos[i], size, rng), self.names[i]
+        i = int(rng.integers(len(self.hdris)))
+        return "hdri", self.hdris[i], self.hdris[i]

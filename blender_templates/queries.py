@@ -47,16 +47,18 @@ from template_bank.poses import apply_inplane, look_at, project, transform
 from template_bank.schema import CROP_TRUNCATED
 
 from . import __version__
+from .backgrounds import Backgrounds
 from .config import LINEMOD_K
 from .errors import InputError
 from .job import JobResult
 from .outputs import NO_HIT_M, finalize, srgb_uint8
 from .progress import Progress
-from .qconfig import BACKGROUNDS, distractor_pool
 from .qconfig import QUERY_DEFAULTS as QUERY_DEFAULTS  # re-exported (cli, tests)
+from .qconfig import distractor_pool, photo_pool_of
 from .qconfig import make_query_config as make_query_config
 from .sources import MeshSource
 
+_Backgrounds = Backgrounds  # the old name (tests, benchmarks/queries.py)
 PRODUCER = f"blender_templates {__version__} (queries)"
 SCENES_PER_SEED = 100_000  # automatic scene ids: seed * this + global query index
 
@@ -226,56 +228,12 @@ def touches_border(mask: np.ndarray) -> bool:
 
 
 # ---------------------------------------------------------------------- rendering
-class _Backgrounds:
-    def __init__(self, q: dict):
-        from . import backgrounds as bg
-
-        mode = q["backgrounds"]
-        self.photos, self.names, self.hdris = [], [], []
-        if mode == "auto":
-            mode = "photos" if bg.packaged_photos() else "hdri"
-            if mode == "hdri":
-                print("warning: no background photos found in this Python (pip install "
-                      "scikit-image); using Blender's HDRIs as backgrounds", file=sys.stderr)
-        if mode in ("photos", "mixed"):
-            paths = bg.packaged_photos()
-            if not paths and mode == "photos":
-                raise InputError("--backgrounds photos: no photos found (pip install "
-                                 "scikit-image, or pass --backgrounds DIR / hdri / none)")
-            if paths:
-                self.photos, self.names = bg.load_photos(paths)
-        elif mode not in BACKGROUNDS:
-            paths = bg.folder_images(Path(mode))
-            if not paths:
-                raise InputError(f"--backgrounds {mode}: no images in this folder")
-            self.photos, self.names = bg.load_photos(paths)
-        if mode in ("hdri", "mixed"):
-            self.hdris = [str(p) for p in bg.blender_hdris()]
-            if not self.hdris:
-                raise InputError("--backgrounds hdri: this Blender has no "
-                                 "datafiles/studiolights/world/*.exr")
-
-    def draw(self, rng, size: int):
-        """("photo", uint8 image) | ("hdri", path) | ("none", None)."""
-        from .backgrounds import random_crop
-
-        kinds = (["photo"] if self.photos else []) + (["hdri"] if self.hdris else [])
-        if not kinds:
-            return "none", None, ""
-        kind = kinds[int(rng.integers(len(kinds)))]
-        if kind == "photo":
-            i = int(rng.integers(len(self.photos)))
-            return "photo", random_crop(self.photos[i], size, rng), self.names[i]
-        i = int(rng.integers(len(self.hdris)))
-        return "hdri", self.hdris[i], self.hdris[i]
-
-
 def _srgb_to_linear(rgb_uint8: np.ndarray) -> np.ndarray:
     x = rgb_uint8.astype(np.float32) / 255.0
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
-def render_scene(qs, bgs: _Backgrounds, loaded, q: dict, cfg: dict, size: int,
+def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
                  rng: np.random.Generator) -> tuple[dict | None, str]:
     """One attempt at a scene: (row dict, "") or (None, reason to re-sample)."""
     from .augment import augment
@@ -352,8 +310,10 @@ def make_scene(qs, bgs, loaded, q, cfg, size, seed_key) -> tuple[dict, int]:
                      f"min_mask_frac or fewer occluders (--set-query KEY=VALUE)")
 
 
-def query_bank_config(job: QueryJob, cfg: dict, q: dict, engine: dict) -> dict:
+def query_bank_config(job: QueryJob, cfg: dict, q: dict, engine: dict,
+                      backgrounds: dict | None = None) -> dict:
     return {"mode": "queries", "render": cfg, "queries": q, "engine": engine,
+            "backgrounds": backgrounds or {},
             "models": job.models, "obj_ids": [s.obj_id for s in job.sources],
             "distractors": [f"proc:{kind}:{seed}" for kind, seed in distractor_pool(q)],
             "num_queries": job.num_queries, "recenter": job.recenter,
@@ -378,6 +338,7 @@ def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
             raise InputError(f"more than {SCENES_PER_SEED} queries: pass an explicit "
                              f"--set-query scene_id_offset=N (scene ids must stay unique)")
         q["scene_id_offset"] = SCENES_PER_SEED * int(q["seed"])
+    q["photo_pool"] = photo_pool_of(q)  # recorded resolved; "auto" would hide the pool
     needs_pil = q["augment"] or q["backgrounds"] not in ("hdri", "none")
     if needs_pil and importlib.util.find_spec("PIL") is None:
         raise InputError(f"this Python ({sys.executable}) has no Pillow, needed for photo "
@@ -387,11 +348,12 @@ def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
     start = time.perf_counter()
     size = int(cfg["size_px"])
     todo_all = plan(len(job.sources), job.num_queries, job.num_shards, job.shard_index)
-    bgs = _Backgrounds(q)
+    bgs = Backgrounds(q)
     renderer = Renderer(cfg, size, size)
     try:
         writer = BankWriter(job.out, "queries", (size, size),
-                            config=query_bank_config(job, cfg, q, renderer.engine_info),
+                            config=query_bank_config(job, cfg, q, renderer.engine_info,
+                                                     bgs.record()),
                             producer=PRODUCER, versions={"blender": renderer.engine_info[
                                 "blender"]}, mode="resume" if job.resume else "create",
                             overwrite=job.overwrite, optional_fields=("depth", "inplane_deg"))

@@ -4,6 +4,7 @@ backgrounds."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 
 import numpy as np
@@ -194,3 +195,50 @@ def test_training_distractor_pool_has_no_test_shape(capsys):
         make_query_config({"distractor_kinds": ["sphere"]})
     with pytest.raises(InputError, match="distractor_kinds"):
         make_query_config({"distractor_kinds": []})
+
+
+def test_photo_pools_are_disjoint_and_cover_the_packaged_photos():
+    from blender_templates.backgrounds import PHOTO_POOLS, POOLS, packaged_photos, pool_photos
+
+    assert not set(PHOTO_POOLS["val"]) & set(PHOTO_POOLS["test"])
+    pools = {pool: set(pool_photos(pool)) for pool in POOLS}
+    for a in POOLS:
+        for b in POOLS:
+            assert a == b or not pools[a] & pools[b], (a, b)
+    assert set().union(*pools.values()) == set(packaged_photos()) == set(pool_photos("all"))
+    # near-duplicates share a pool
+    for pair in (("motorcycle_left.png", "motorcycle_right.png"),
+                 ("immunohistochemistry.png", "ihc.png")):
+        assert len({next((p for p, n in PHOTO_POOLS.items() if name in n), "train")
+                    for name in pair}) == 1
+    if importlib.util.find_spec("skimage") is not None:
+        assert all(pools.values()), {p: len(v) for p, v in pools.items()}
+
+
+def test_photo_pool_defaults_by_purpose_and_a_folder_is_used_whole(tmp_path):
+    from PIL import Image
+
+    from blender_templates.backgrounds import Backgrounds, pool_of
+    from blender_templates.qconfig import photo_pool_of
+
+    assert photo_pool_of(make_query_config()) == "train"
+    assert photo_pool_of(make_query_config({"purpose": "training"})) == "train"
+    assert photo_pool_of(make_query_config({"purpose": "test"})) == "test"
+    assert photo_pool_of(make_query_config({"purpose": "test", "photo_pool": "val"})) == "val"
+    with pytest.raises(InputError, match="photo_pool"):
+        make_query_config({"photo_pool": "holdout"})
+    if importlib.util.find_spec("skimage") is not None:
+        for purpose, pool in (("training", "train"), ("test", "test")):
+            rec = Backgrounds(make_query_config({"purpose": purpose})).record()
+            assert rec["photo_pool"] == pool and rec["photos"]
+            assert {pool_of(n) for n in rec["photos"]} == {pool}
+        rec = Backgrounds(make_query_config({"photo_pool": "val"})).record()
+        assert rec["photos"] and {pool_of(n) for n in rec["photos"]} == {"val"}
+    # --backgrounds DIR: every image of the folder, whatever the pool (even a test photo name)
+    for name in ("chelsea.png", "a.png", "b.jpg"):
+        Image.new("RGB", (20, 16), (10, 200, 10)).save(tmp_path / name)
+    for pool in ("train", "test", "auto"):
+        rec = Backgrounds(make_query_config({"backgrounds": str(tmp_path),
+                                             "photo_pool": pool})).record()
+        assert rec == {"photo_pool": "folder", "photos": ["a.png", "b.jpg", "chelsea.png"],
+                       "hdris": []}
