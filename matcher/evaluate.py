@@ -16,6 +16,7 @@ ground-truth box (its full mask, as the paper's GT-box protocol) and the templat
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -150,20 +151,33 @@ class Evaluation:
         return np.concatenate(out) if out else np.zeros((0,))
 
     def select_queries(self, qbank: Bank, objects=None) -> tuple[np.ndarray, dict]:
-        """Query rows whose object has templates (and is in ``objects`` when given)."""
+        """Query rows to evaluate: every query of the file (of ``objects`` when given).
+
+        A query whose object has no template in the banks is evaluated all the same and is a
+        miss (the all-objects search retrieves another object; the known-object search has
+        nothing to retrieve): counted in ``counts["no_templates"]`` and warned about, never
+        dropped from the denominator. ``--objects`` is the way to evaluate a subset."""
         if qbank.kind != "queries":
             raise EvalError(f"{qbank.path}: holds {qbank.kind}; --queries needs a query set")
         q_obj = qbank.read("obj_id").astype(np.int64)
         have = set(self.templates.obj.tolist())
-        want = have if objects is None else have & {int(o) for o in objects}
-        common = want & set(q_obj.tolist())
-        if not common:
+        want = set(q_obj.tolist()) if objects is None else {int(o) for o in objects}
+        if not want & have:
             raise EvalError(f"{qbank.path}: no object in common with the template banks (queries"
                             f": {sorted(set(q_obj.tolist()))}, templates: {sorted(have)}"
                             + (f", requested {sorted(objects)}" if objects else "") + ")")
-        rows = np.flatnonzero(np.isin(q_obj, sorted(common)))
+        rows = np.flatnonzero(np.isin(q_obj, sorted(want)))
+        if not len(rows):
+            raise EvalError(f"{qbank.path}: no query of the requested objects {sorted(want)} "
+                            f"(queries: {sorted(set(q_obj.tolist()))})")
+        missing = sorted(set(q_obj[rows].tolist()) - have)
+        n_missing = int(np.isin(q_obj[rows], missing).sum())
+        if missing:
+            print(f"warning: {qbank.path}: {n_missing} queries of objects {missing} have no "
+                  f"template in the banks; they count as misses (restrict with --objects)",
+                  file=sys.stderr)
         return rows, {"queries_in_file": int(len(q_obj)), "evaluated": int(len(rows)),
-                      "skipped_no_templates": int((~np.isin(q_obj, sorted(have))).sum())}
+                      "no_templates": n_missing, "objects_without_templates": missing}
 
     def group_rows(self, q_obj: np.ndarray, group: str):
         """Templates searched for a query set: ``--objects`` when given, else the objects of the
@@ -174,16 +188,30 @@ class Evaluation:
             return None
         if group != "queries":
             raise EvalError(f"--group must be 'queries' or 'banks', not {group!r}")
-        return self.index.rows_of(sorted(set(q_obj.tolist())))
+        have = set(self.templates.obj.tolist())
+        return self.index.rows_of(sorted(set(q_obj.tolist()) & have))
+
+    def searched_objects(self, q_obj: np.ndarray, known_object: bool,
+                         group: str = "queries") -> list[int]:
+        """Objects whose templates a query set is searched over (reported with every set)."""
+        if known_object:
+            return sorted(set(q_obj.tolist()) & set(self.templates.obj.tolist()))
+        rows = self.group_rows(q_obj, group)
+        objs = self.templates.obj if rows is None else self.templates.obj[rows]
+        return sorted(set(objs.tolist()))
 
     def search(self, feats, q_obj, variant: Variant, known_object: bool, group: str = "queries"):
         if not known_object:
             hits = self.index.topk(feats, 1, rows=self.group_rows(q_obj, group),
                                    **variant.kwargs())
             return hits.rows[:, 0], hits.scores[:, 0]
-        best = np.empty(len(feats), np.int64)
-        score = np.empty(len(feats), np.float32)
+        # known object: within the query's own object; without a template of it, no prediction
+        best = np.full(len(feats), -1, np.int64)
+        score = np.full(len(feats), np.nan, np.float32)
+        have = set(self.templates.obj.tolist())
         for obj in np.unique(q_obj):
+            if int(obj) not in have:
+                continue
             sel = np.flatnonzero(q_obj == obj)
             hits = self.index.topk(feats[sel], 1, rows=self.index.rows_of([obj]),
                                    **variant.kwargs())
@@ -194,6 +222,8 @@ class Evaluation:
         t = self.templates
         out = np.full((len(rows), 3), np.nan)
         for i, (r, b) in enumerate(zip(rows, best, strict=True)):
+            if b < 0:  # no prediction
+                continue
             try:
                 bb_q = bbox_of_mask(qbank.read("mask", int(r)))
                 bb_t = bbox_of_mask(t.image(int(b), "mask"))
@@ -210,13 +240,16 @@ class Evaluation:
         q_obj = qbank.read("obj_id").astype(np.int64)[rows]
         best, score = self.search(feats, q_obj, variant, known_object, group)
         t = self.templates
-        e = query_errors(t.obj[best], t.view_dir[best], q_obj, qbank.read("view_dir")[rows],
-                         t.symmetry)
+        has = best >= 0  # -1: nothing to retrieve (known object without templates)
+        b = np.where(has, best, 0)
+        pred_obj = np.where(has, t.obj[b], -1)
+        pred_dir = np.where(has[:, None], t.view_dir[b], np.nan)
+        e = query_errors(pred_obj, pred_dir, q_obj, qbank.read("view_dir")[rows], t.symmetry)
         out = {"row": rows, "obj_id": q_obj, "pred_template": best, "score": score,
-               "pred_obj": t.obj[best], **e}
+               "pred_obj": pred_obj, **e}
         if with_translation:
             out["pred_t_m2c"] = self.translations(qbank, rows, best)
-            out["pred_R_m2c"] = t.R_m2c[best]
+            out["pred_R_m2c"] = np.where(has[:, None, None], t.R_m2c[b], np.nan)
         return out
 
     def gt_template(self, view_dir: np.ndarray, obj: int, R_m2c: np.ndarray | None = None) -> int:

@@ -9,6 +9,13 @@
 
 ``summarize`` returns the JSON-ready dictionary written to ``metrics.json``: overall numbers and
 the same numbers per object (keys are object ids as strings).
+
+Failures are failures: a query without a prediction (no template of its object to search under
+the known-object protocol, no translation, no VSD error) has a NaN error and counts as a miss
+in every rate (Acc15, recognition, VSD recall); the number of such queries is reported as
+``failures`` (and ``vsd_failures``). Every rate comes with its binomial standard error
+``*_se = sqrt(p (1 - p) / n)`` over the ``queries`` it was computed on: on 120 queries at 25 %
+that is about 4 points, so smaller differences are noise.
 """
 
 from __future__ import annotations
@@ -17,7 +24,15 @@ import numpy as np
 
 from template_bank.pose_error import view_error_sym_deg
 
-ACC_DEG = 15.0
+from .vsd import vsd_recall
+
+ACC_DEG = 15.0  # Acc15: the paper's threshold on the viewing-direction error (deg)
+VSD_TAU = 0.3  # VSD recall: error below this counts as correct (BOP, the paper's T-LESS metric)
+
+
+def binomial_se(p: float, n: int) -> float:
+    """Standard error of a rate ``p`` measured on ``n`` independent queries."""
+    return float(np.sqrt(p * (1.0 - p) / n)) if n else float("nan")
 
 
 def query_errors(pred_obj, pred_dir, gt_obj, gt_dir, symmetry: dict) -> dict:
@@ -30,12 +45,17 @@ def query_errors(pred_obj, pred_dir, gt_obj, gt_dir, symmetry: dict) -> dict:
     if pred_dir.shape != gt_dir.shape or pred_dir.shape != (len(gt_obj), 3):
         raise ValueError(f"viewing directions {pred_dir.shape} / {gt_dir.shape} for "
                          f"{len(gt_obj)} queries")
-    err = np.empty(len(gt_obj))
+    err = np.full(len(gt_obj), np.nan)
+    # a query without a prediction (pred_obj < 0 or a NaN direction) keeps a NaN error: a miss
+    has = (pred_obj >= 0) & np.isfinite(pred_dir).all(1)
     for obj in np.unique(gt_obj):
-        sel = gt_obj == obj
-        err[sel] = view_error_sym_deg(pred_dir[sel], gt_dir[sel], symmetry.get(int(obj)))
-    obj_ok = pred_obj == gt_obj
-    return {"obj_ok": obj_ok, "pose_error_deg": err, "acc15": obj_ok & (err < ACC_DEG)}
+        sel = (gt_obj == obj) & has
+        if sel.any():
+            err[sel] = view_error_sym_deg(pred_dir[sel], gt_dir[sel], symmetry.get(int(obj)))
+    obj_ok = (pred_obj == gt_obj) & has
+    with np.errstate(invalid="ignore"):  # NaN < 15 is False: a failure is no hit
+        acc = obj_ok & (err < ACC_DEG)
+    return {"obj_ok": obj_ok, "pose_error_deg": err, "acc15": acc}
 
 
 def _numbers(e: dict, sel: np.ndarray) -> dict:
@@ -44,16 +64,20 @@ def _numbers(e: dict, sel: np.ndarray) -> dict:
         return {"queries": 0}
     err = e["pose_error_deg"][sel]
     ok = e["obj_ok"][sel]
-    out = {"queries": n,
-           "acc15": float(e["acc15"][sel].mean()),
-           "recognition": float(ok.mean()),
-           "mean_pose_error_deg": float(err.mean()),
-           "median_pose_error_deg": float(np.median(err)),
+    fin = np.isfinite(err)
+    acc, rec = float(e["acc15"][sel].mean()), float(ok.mean())
+    out = {"queries": n, "failures": int((~fin).sum()),
+           "acc15": acc, "acc15_se": binomial_se(acc, n),
+           "recognition": rec, "recognition_se": binomial_se(rec, n),
+           # pose errors: over the queries that have a prediction (failures are in the rates)
+           "mean_pose_error_deg": float(err[fin].mean()) if fin.any() else None,
+           "median_pose_error_deg": float(np.median(err[fin])) if fin.any() else None,
            "mean_pose_error_deg_correct_object": float(err[ok].mean()) if ok.any() else None}
     if "vsd_error" in e:
         v = e["vsd_error"][sel]
-        v = v[np.isfinite(v)]
-        out["vsd_recall"] = float((v < 0.3).mean()) if len(v) else None
+        recall = vsd_recall(v, VSD_TAU)  # a NaN error (no estimate) is a miss
+        out.update(vsd_recall=recall, vsd_recall_se=binomial_se(recall, n),
+                   vsd_failures=int((~np.isfinite(v)).sum()))
     return out
 
 

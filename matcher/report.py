@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .metrics import binomial_se
+
 
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
@@ -32,30 +34,40 @@ def _deg(x) -> str:
     return "-" if x is None else f"{x:.1f}"
 
 
+def _pm(p, n: int) -> str:
+    """A rate in % with its binomial standard error: ``25.0 +- 4.0``."""
+    if p is None:
+        return "-"
+    return f"{100 * p:.1f} +- {100 * binomial_se(p, n):.1f}"
+
+
 def table2(results: dict) -> str:
     sets = list(results["sets"])
     variants = list(results["sets"][sets[0]]["variants"])
     head = "| method | " + " | ".join(sets) + " |"
     lines = [head, "|" + "---|" * (len(sets) + 1)]
     for v in variants:
-        cells = [_pct(results["sets"][s]["variants"].get(v, {}).get("acc15")) for s in sets]
+        cells = [_pm(x.get("acc15"), x.get("queries", 0)) for x in
+                 (results["sets"][s]["variants"].get(v, {}) for s in sets)]
         lines.append(f"| {results['method']}, {v} | " + " | ".join(cells) + " |")
-    return ("Acc15 (%): pose error < 15 deg and correct object "
-            f"({results['protocol']}).\n\n" + "\n".join(lines) + "\n")
+    return ("Acc15 (%, +- one binomial standard error): pose error < 15 deg and correct "
+            f"object ({results['protocol']}).\n\n" + "\n".join(lines) + "\n")
 
 
 def _per_object_table(summary: dict, names: dict) -> str:
     lines = ["| object | queries | Acc15 (%) | recognition (%) | mean pose error (deg) | "
              "median (deg) |" + (" VSD recall (%) |" if "vsd_recall" in summary else ""),
              "|---|---|---|---|---|---|" + ("---|" if "vsd_recall" in summary else "")]
+    pm = _pm
     rows = list(summary["per_object"].items()) + [("all", summary)]
     for obj, s in rows:
         label = "**all**" if obj == "all" else f"{obj} {names.get(int(obj), '')}".strip()
         rec = s["recognition"] if obj != "all" else s["recognition"]["overall"]
-        line = (f"| {label} | {s['queries']} | {_pct(s['acc15'])} | {_pct(rec)} | "
+        n = s["queries"]
+        line = (f"| {label} | {n} | {pm(s['acc15'], n)} | {pm(rec, n)} | "
                 f"{_deg(s['mean_pose_error_deg'])} | {_deg(s['median_pose_error_deg'])} |")
         if "vsd_recall" in summary:
-            line += f" {_pct(s.get('vsd_recall'))} |"
+            line += f" {pm(s.get('vsd_recall'), n)} |"
         lines.append(line)
     return "\n".join(lines) + "\n"
 
@@ -67,7 +79,8 @@ def _csv_rows(results: dict):
             for obj, x in items:
                 rec = x["recognition"]["overall"] if obj == "all" else x.get("recognition")
                 yield {"query_set": qs, "variant": v, "object": obj, "queries": x["queries"],
-                       "acc15": x.get("acc15"), "recognition": rec,
+                       "failures": x.get("failures"), "acc15": x.get("acc15"),
+                       "acc15_se": x.get("acc15_se"), "recognition": rec,
                        "mean_pose_error_deg": x.get("mean_pose_error_deg"),
                        "median_pose_error_deg": x.get("median_pose_error_deg"),
                        "vsd_recall": x.get("vsd_recall")}
@@ -81,6 +94,17 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+
+
+def _counts_line(entry: dict) -> str:
+    c = entry["counts"]
+    line = f"{c['evaluated']} queries evaluated (of {c['queries_in_file']} in the file)"
+    if c.get("no_templates"):
+        line += (f"; {c['no_templates']} of objects without templates "
+                 f"{c.get('objects_without_templates')} count as misses")
+    if "searched_objects" in entry:
+        line += f"; searched over the templates of objects {entry['searched_objects']}"
+    return line + "."
 
 
 def predictions_rows(qs: str, pred: dict) -> list[dict]:
@@ -105,7 +129,8 @@ def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> 
     out.mkdir(parents=True, exist_ok=True)
     first = next(iter(results["sets"].values()))["variants"]
     main = next(iter(first.values()))
-    results = {**results, "acc15": main["acc15"],
+    results = {**results, "acc15": main["acc15"], "acc15_se": main.get("acc15_se"),
+               "queries": main["queries"],
                "mean_pose_error_deg": main["mean_pose_error_deg"],
                "recognition": main["recognition"]}
     (out / "metrics.json").write_text(json.dumps(results, indent=1) + "\n")
@@ -121,10 +146,11 @@ def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> 
     md = [f"# Evaluation: {results['method']}", ""]
     if first_fig:  # the report opens with pictures: query | GT | retrieved | similarity
         md += [f"![qualitative results, {first_set}]({first_fig})", ""]
-    md += [f"**{first_set}: Acc15 {_pct(main['acc15'])} %, recognition "
-           f"{_pct(main['recognition']['overall'])} %, mean pose error "
-           f"{_deg(main['mean_pose_error_deg'])} deg** ({main['queries']} queries; Sim*, "
-           f"delta = 0.2).", "",
+    md += [f"**{first_set}: Acc15 {_pct(main['acc15'])} +- {_pct(main.get('acc15_se'))} %, "
+           f"recognition {_pct(main['recognition']['overall'])} +- "
+           f"{_pct(main.get('recognition_se'))} %, mean pose error "
+           f"{_deg(main['mean_pose_error_deg'])} deg** ({main['queries']} queries; "
+           f"{next(iter(first))}; +- one binomial standard error).", "",
            f"- checkpoint: `{results['checkpoint']}` (sha256 {results['checkpoint_sha256'][:12]}, "
            f"model `{arch.get('name')}`, input {arch.get('input_size')} px, C = "
            f"{arch.get('feature_dim')})",
@@ -134,10 +160,9 @@ def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> 
     for qs, entry in results["sets"].items():
         fig = figures.get(qs, {})
         main_s = next(iter(entry["variants"].values()))
-        md += [f"## Query set `{qs}`", "",
-               f"{entry['counts']['evaluated']} queries evaluated "
-               f"({entry['counts']['skipped_no_templates']} skipped: object without templates).",
-               ""]
+        md += [f"## Query set `{qs}`", "", _counts_line(entry), ""]
+        md += [f"> warning: {w}" for w in entry.get("warnings", [])]
+        md += [""] if entry.get("warnings") else []
         if fig.get("qualitative") and qs != first_set:
             md += [f"![qualitative results]({fig['qualitative']})", ""]
         if fig.get("qualitative"):

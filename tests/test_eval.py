@@ -93,7 +93,7 @@ def test_eval_report_files_and_numbers(setup, tmp_path):
     assert "| base, Sim* (M, O) |" in (out / "table2.md").read_text()
     md = (out / "report.md").read_text()
     assert md.splitlines()[2] == "![qualitative results, q](figures/qualitative_q.png)"
-    assert f"**q: Acc15 {100 * m['acc15']:.1f} %" in md
+    assert f"**q: Acc15 {100 * m['acc15']:.1f} +- {100 * m['acc15_se']:.1f} %" in md
 
 
 def test_eval_known_object_restricts_search(setup, tmp_path):
