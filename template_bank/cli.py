@@ -1,12 +1,16 @@
 """``python -m template_bank {validate,info,merge}``: inspect, check and join banks.
 
-Exit codes: 0 success (valid), 1 the bank is invalid or cannot be read, 2 bad command line.
+Exit codes: 0 success (valid); 1 a bank is invalid or cannot be read, or the request was refused
+(merge of an incomplete shard set, an output that exists or is being written); 2 bad command
+line; 130 interrupted (Ctrl-C; a merge leaves no output and no OUT.partial); 141 stdout closed
+early (``info bank.h5 | head -1``), quietly, as Unix tools that die of SIGPIPE.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import numpy as np
@@ -73,7 +77,8 @@ def _info(args) -> int:
 
 
 def _merge(args) -> int:
-    out = merge_banks(args.out, args.shards, overwrite=args.overwrite)
+    out = merge_banks(args.out, args.shards, overwrite=args.overwrite,
+                      allow_partial=args.allow_partial)
     print(f"merged {len(args.shards)} shards into {out}")
     return 0
 
@@ -94,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", help="output bank (written atomically)")
     p.add_argument("shards", nargs="+", help="complete shard banks, in row order")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="merge an incomplete shard set, or shards of different settings "
+                        "(refused by default; the merged config records it)")
     p.set_defaults(run=_merge)
     return parser
 
@@ -101,7 +109,23 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.run(args)
+        code = args.run(args)
+        sys.stdout.flush()  # a closed pipe shows here, not as noise at interpreter exit
+        return code
     except BankError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        _silence_stdout()
+        return 141
+
+
+def _silence_stdout() -> None:
+    """The reader went away (``| head``): point stdout at /dev/null so that the final flush
+    does not print a second traceback."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)

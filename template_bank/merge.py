@@ -5,11 +5,15 @@ so the result can be handed on alone) in the order the shards are given; if that
 object's rows, rows are stably regrouped by object. ``/meta/merge_sources`` records each source's
 file name, sha256, row count and the destination row ranges its rows went to. Duplicate rows
 (the same key, ``schema.ROW_KEYS``) within or across shards are refused, as is the same file twice.
+Shards that carry a shard plan (``config["shard"]``) must form whole sets of one render
+(``shards.py``): a missing shard or shards of different settings are refused unless
+``allow_partial``, which prints the problems and records them in the merged config.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +22,7 @@ from . import schema
 from .exceptions import BankError
 from .h5util import sha256_file
 from .reader import Bank
+from .shards import check_shard_set
 from .writer import BankWriter
 
 BLOCK = 256
@@ -87,7 +92,7 @@ def _runs(src: np.ndarray, row: np.ndarray):
 
 
 def merge_banks(out: str | os.PathLike, sources: list[str | os.PathLike], *,
-                overwrite: bool = False) -> Path:
+                overwrite: bool = False, allow_partial: bool = False) -> Path:
     """Write the merged bank to ``out`` (atomically, validated); returns its path."""
     paths = [Path(p) for p in sources]
     out = Path(out)
@@ -99,13 +104,23 @@ def merge_banks(out: str | os.PathLike, sources: list[str | os.PathLike], *,
             raise BankError(f"merge: {paths[i]} is the same file as "
                             f"{paths[digests.index(d)]}")
     banks = _open_sources(paths)
-    objects = _merged_objects(banks)
-    _check_keys(banks)
+    try:
+        partial = check_shard_set(paths, [b.config for b in banks], allow_partial)
+        objects = _merged_objects(banks)
+        _check_keys(banks)
+    except BaseException:
+        for bank in banks:
+            bank.close()
+        raise
+    for problem in partial:
+        print(f"warning: merge --allow-partial: {problem}", file=sys.stderr)
     src, row = _row_plan(banks)
     first = banks[0]
     optional = tuple(f for f in first.fields
                      if first.kind not in schema.FIELDS_BY_NAME[f].required)
     config = {"merged_from": [b.config for b in banks]}
+    if partial:  # the merged bank says that it is not a whole render
+        config["incomplete_shard_set"] = partial
     writer = BankWriter(out, first.kind, first.image_size, config=config,
                         producer="template_bank merge", optional_fields=optional,
                         depth_scale_mm=first.depth_scale_mm or schema.DEFAULT_DEPTH_SCALE_MM,

@@ -182,6 +182,8 @@ QUERY_CORPUS = [
      "/queries/visib_fract[2]: 0.900 but mask_visib / mask = 0.5"),
     ("fraction range", set_row("visib_fract", 1, 1.5, group="queries"),
      "/queries/visib_fract[1]: outside [0, 1]"),
+    ("float rgb", replace("rgb", lambda a: a.astype(np.float32) / 255, group="queries"),
+     "/queries/rgb: dtype float32, the contract says uint8"),
 ]
 
 
@@ -213,6 +215,15 @@ def test_cli_exit_codes_and_messages(bank, tmp_path):
     assert bad.returncode == 1 and "/templates/R_m2c[4]: not a rotation" in bad.stderr
     assert run("validate").returncode == 2
     assert run("info", tmp_path / "absent.h5").returncode == 1
+
+
+def test_cli_closed_stdout_exits_quietly(bank):
+    """``python -m template_bank info bank.h5 | head -1``: no BrokenPipeError traceback."""
+    proc = subprocess.Popen([sys.executable, "-m", "template_bank", "info", str(bank)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the first line is written
+    err = proc.stderr.read().decode()
+    assert proc.wait() == 141 and err == "", err
 
 
 @settings(max_examples=20, deadline=None,

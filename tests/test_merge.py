@@ -89,3 +89,69 @@ def test_merge_cli(tmp_path):
                             str(tmp_path / "m.h5"), str(a), str(b)], capture_output=True,
                            text=True)
     assert again.returncode == 1 and "exists" in again.stderr
+
+
+def planned(tmp_path, name, index, num_shards, shard_index, samples=4):
+    """A shard as the renderer writes it: config["shard"] is the plan, the rest its settings."""
+    rows = bankgen.subset(bankgen.template_rows(), index)
+    objs = [o for o in bankgen.objects() if o.obj_id in set(rows["obj_id"].tolist())]
+    config = {"render": {"samples": samples, "size_px": 32},
+              "shard": {"num_shards": num_shards, "shard_index": shard_index}}
+    return tb.save_bank(tmp_path / name, "templates", objs, rows, config=config, producer="t")
+
+
+def assert_nothing_written(out):
+    assert not out.exists() and not out.with_name(out.name + ".partial").exists()
+    assert not out.with_name(out.name + ".lock").exists()
+
+
+def test_merge_refuses_an_incomplete_shard_set(tmp_path, capsys):
+    s0 = planned(tmp_path, "s0.h5", slice(0, 5), 2, 0)
+    out = tmp_path / "m.h5"
+    with pytest.raises(tb.BankError, match=r"s0\.h5 \(shard 0\) are of 2 shards.*shard\(s\) "
+                                           r"\[1\] are missing.*--allow-partial"):
+        tb.merge_banks(out, [s0])
+    assert_nothing_written(out)
+    tb.merge_banks(out, [s0], allow_partial=True)
+    assert "warning: merge --allow-partial: incomplete shard set" in capsys.readouterr().err
+    with tb.load_bank(out) as bank:
+        assert len(bank) == 5 and "missing" in bank.config["incomplete_shard_set"][0]
+    s1 = planned(tmp_path, "s1.h5", slice(5, 10), 2, 1)
+    whole = tb.merge_banks(tmp_path / "whole.h5", [s1, s0])
+    assert len(tb.load_bank(whole)) == 10 and "incomplete_shard_set" not in tb.load_bank(
+        whole).config
+
+
+def test_merge_refuses_shards_of_different_settings(tmp_path):
+    s0 = planned(tmp_path, "s0.h5", slice(0, 5), 2, 0, samples=4)
+    s1 = planned(tmp_path, "s1.h5", slice(5, 10), 2, 1, samples=16)
+    out = tmp_path / "m.h5"
+    with pytest.raises(tb.BankError, match=r"s1\.h5 differs in \['render\.samples'\] from "
+                                           r".*s0\.h5") as err:
+        tb.merge_banks(out, [s0, s1])
+    assert "incomplete shard set" in str(err.value)  # each render is missing a shard, too
+    assert_nothing_written(out)
+    four = planned(tmp_path, "q1.h5", slice(5, 10), 4, 1)
+    with pytest.raises(tb.BankError, match=r"q1\.h5 is shard 1 of 4, .*s0\.h5 of 2"):
+        tb.merge_banks(out, [s0, four])
+    twice = planned(tmp_path, "again.h5", slice(5, 10), 2, 0)
+    with pytest.raises(tb.BankError, match=r"shard\(s\) \[0\] of 2 given twice"):
+        tb.merge_banks(out, [s0, twice])
+    assert_nothing_written(out)
+
+
+def test_merge_cli_shard_set_and_allow_partial(tmp_path):
+    s0 = planned(tmp_path, "s0.h5", slice(0, 5), 2, 0)
+    out = tmp_path / "m.h5"
+
+    def merge(*extra):
+        return subprocess.run([sys.executable, "-m", "template_bank", "merge", str(out), str(s0),
+                               *extra], capture_output=True, text=True)
+
+    refused = merge()
+    assert refused.returncode == 1 and str(s0) in refused.stderr and "missing" in refused.stderr
+    assert "Traceback" not in refused.stderr
+    assert_nothing_written(out)
+    allowed = merge("--allow-partial")
+    assert allowed.returncode == 0 and "warning" in allowed.stderr, allowed.stderr
+    assert tb.validate_bank(out) == []
