@@ -9,8 +9,11 @@ A run directory holds
 * ``state.pt`` -- optimizer, scheduler, step, epoch and RNG state, plain tensors and numbers:
   loadable with ``torch.load(weights_only=True)``; ``--resume`` continues from it.
 
-Files are written to ``*.tmp`` and renamed, so an interrupt never leaves a half-written
-checkpoint.
+Files are written to ``*.tmp`` and renamed, so an interrupt never leaves a half-written file;
+``checkpoint.json`` (step, epoch, batch and the sha256 of the three files) is written and
+renamed last, so a kill between two renames (weights of step N, state of step N - k) is detected:
+``verify`` (called by ``--resume``) refuses such a run, naming the files. A run without the
+manifest (written before it existed) still loads, with a warning.
 """
 
 from __future__ import annotations
@@ -18,9 +21,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from template_bank import SCHEMA_VERSION
@@ -40,10 +45,16 @@ def sha256_file(path, block: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def _atomic(path: Path, write) -> None:
+MANIFEST = "checkpoint.json"
+
+
+def _atomic(path: Path, write) -> str:
+    """Write through ``*.tmp`` + rename; returns the sha256 of what was written."""
     tmp = path.with_name(path.name + ".tmp")
     write(tmp)
+    sha = sha256_file(tmp)
     os.replace(tmp, path)
+    return sha
 
 
 def save(out: str | os.PathLike, model: torch.nn.Module, record: dict,
@@ -51,20 +62,72 @@ def save(out: str | os.PathLike, model: torch.nn.Module, record: dict,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    meta = {"model": model.config["name"], "schema_version": SCHEMA_VERSION}
-    _atomic(out / "model.safetensors", lambda p: save_file(tensors, str(p), metadata=meta))
+    where = {k: record.get(k, 0) for k in ("step", "epoch", "batch")}
+    meta = {"model": model.config["name"], "schema_version": SCHEMA_VERSION,
+            **{k: str(v) for k, v in where.items()}}
+    files = {"model.safetensors": _atomic(out / "model.safetensors",
+                                          lambda p: save_file(tensors, str(p), metadata=meta))}
     record = {**record, "model": model.config, "schema_version": SCHEMA_VERSION}
-    _atomic(out / "config.json",
-            lambda p: p.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n"))
+    files["config.json"] = _atomic(
+        out / "config.json",
+        lambda p: p.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n"))
     if state is not None:
-        _atomic(out / "state.pt", lambda p: torch.save(state, p))
+        files["state.pt"] = _atomic(out / "state.pt", lambda p: torch.save(state, p))
+    # Last: the manifest names the one step the files above belong to.
+    _atomic(out / MANIFEST, lambda p: p.write_text(json.dumps(
+        {**where, "sha256": files}, indent=1, sort_keys=True) + "\n"))
+
+
+def _steps_of(run_dir: Path) -> dict:
+    """(step, epoch, batch) that each file says it belongs to (None where it does not say)."""
+    def key(d):
+        return tuple(int(d.get(k, 0)) for k in ("step", "epoch", "batch")) if "step" in d else None
+
+    with safe_open(str(run_dir / "model.safetensors"), "pt") as f:
+        meta = f.metadata() or {}
+    return {"model.safetensors": key(meta), "config.json": key(read_config(run_dir)),
+            "state.pt": key(load_state(run_dir))}
+
+
+def verify(run_dir: str | os.PathLike) -> str | None:
+    """Check that the checkpoint files of ``run_dir`` come from one save; raise
+    ``CheckpointError`` naming the files that do not. Returns a warning or None."""
+    run_dir = Path(run_dir)
+    try:
+        manifest = json.loads((run_dir / MANIFEST).read_text())
+    except FileNotFoundError:
+        return (f"{run_dir}: no {MANIFEST} (a run saved before checkpoints had a manifest): "
+                f"cannot check that model.safetensors and state.pt are of the same step")
+    except ValueError as err:
+        raise CheckpointError(f"{run_dir / MANIFEST}: unreadable ({err})") from err
+    changed = [name for name, sha in manifest.get("sha256", {}).items()
+               if not (run_dir / name).is_file() or sha256_file(run_dir / name) != sha]
+    if not changed:
+        return None
+    try:
+        steps = _steps_of(run_dir)
+    except (OSError, SafetensorError, CheckpointError):
+        steps = {}
+    if steps and len(set(steps.values())) == 1 and None not in steps.values():
+        # Killed after the files were renamed, before the manifest was: the files agree.
+        return (f"{run_dir}: {MANIFEST} is older than {', '.join(changed)}, which all belong "
+                f"to step {steps['state.pt'][0]}: using them")
+    told = ", ".join(f"{n} (step {s[0] if s else '?'})" for n, s in steps.items()) or \
+        ", ".join(changed)
+    raise CheckpointError(f"{run_dir}: checkpoint files come from different saves: {told}; "
+                          f"{MANIFEST} names step {manifest.get('step')} and does not match "
+                          f"{', '.join(changed)} (interrupted while saving); resume from a copy "
+                          f"of an intact run or start again")
 
 
 def read_config(run_dir: str | os.PathLike) -> dict:
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise CheckpointError(f"{run_dir}: no config.json (not a training run directory)")
-    return json.loads(path.read_text())
+    try:
+        return json.loads(path.read_text())
+    except ValueError as err:
+        raise CheckpointError(f"{path}: not valid JSON ({err})") from err
 
 
 def load_model(run_dir: str | os.PathLike, expect: str | None = None,
@@ -84,7 +147,13 @@ def load_model(run_dir: str | os.PathLike, expect: str | None = None,
         raise CheckpointError(f"{run_dir}: checkpoint is a {name!r} network, expected "
                               f"{expect!r}")
     model = build_model(name, **cfg)
-    weights = load_file(str(Path(run_dir) / "model.safetensors"), device=map_location)
+    path = Path(run_dir) / "model.safetensors"
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing (not a training run directory)")
+    try:
+        weights = load_file(str(path), device=map_location)
+    except SafetensorError as err:  # truncated or corrupted file: one line, not a traceback
+        raise CheckpointError(f"{path}: corrupted weights file ({err})") from err
     try:
         model.load_state_dict(weights)
     except RuntimeError as err:
@@ -97,4 +166,9 @@ def load_state(run_dir: str | os.PathLike) -> dict:
     path = Path(run_dir) / "state.pt"
     if not path.is_file():
         raise CheckpointError(f"{run_dir}: no state.pt to resume from")
-    return torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, ValueError, OSError, pickle.UnpicklingError) as err:
+        raise CheckpointError(f"{path}: corrupted training state "
+                              f"({str(err).splitlines()[0] if str(err) else type(err).__name__})"
+                              ) from err

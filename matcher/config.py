@@ -47,6 +47,8 @@ DEFAULTS: dict = {
     "checkpoint_every": 0,      # also checkpoint every N steps (0: at the end of each epoch)
     "log_every": 10,            # steps between metrics.jsonl lines
     "val_every_epochs": 1,      # validation (Acc15) every N epochs (0: never)
+    "keep_best": True,          # DIR/best: the checkpoint of the best validation Acc15 so far
+    #                             (epoch 0 = untrained included): the one chosen on validation
     "device": "auto",           # auto (CUDA when present) | cpu | cuda
     "amp": False,               # bf16 autocast of the network's forward (2x on AVX512-BF16 CPUs)
     "progress": True,           # tqdm progress bar (rank 0)
@@ -98,3 +100,41 @@ def describe() -> str:
     """The defaults with their comments, for ``--help``."""
     src = Path(__file__).read_text().split("DEFAULTS: dict = {", 1)[1].split("\n}", 1)[0]
     return "config keys (defaults):" + src
+
+
+# Range of every numeric key: (kind, lowest, lowest allowed?, highest or None, None allowed?).
+# A wrong value fails here, naming the key, instead of deep in the loop (batch_size=0 divides
+# by zero, a negative lr trains away from the optimum without a word).
+_RANGES = {
+    "batch_size": (int, 2, True, None, False), "epochs": (int, 0, True, None, False),
+    "max_steps": (int, 1, True, None, True), "lr": (float, 0, False, None, True),
+    "weight_decay": (float, 0, True, None, False), "warmup_iters": (int, 0, True, None, False),
+    "lr_step_iters": (int, 0, True, None, False), "lr_gamma": (float, 0, False, None, False),
+    "tau": (float, 0, False, None, False), "triplet_margin": (float, 0, True, None, False),
+    "grad_clip": (float, 0, False, None, True), "max_positive_deg": (float, 0, False, 180, False),
+    "augment_p": (float, 0, True, 1, False), "noise_std": (float, 0, True, None, False),
+    "workers": (int, 0, True, None, False), "val_fraction": (float, 0, True, 1, False),
+    "max_val_queries": (int, 1, True, None, False), "checkpoint_every": (int, 0, True, None, False),
+    "log_every": (int, 1, True, None, False), "val_every_epochs": (int, 0, True, None, False),
+    "seed": (int, 0, True, None, False), "feature_dim": (int, 1, True, None, True),
+    "input_size": (int, 8, True, None, True),
+}
+
+
+def check(cfg: dict) -> None:
+    """Refuse out-of-range or mistyped values, naming the key (exit 2 in matcher.train)."""
+    for key, (kind, low, closed, high, nullable) in _RANGES.items():
+        value = cfg[key]
+        if value is None and nullable:
+            continue
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not number or (kind is int and not isinstance(value, int)):
+            what = "an integer" if kind is int else "a number"
+            raise ConfigError(f"{key}={value!r}: expected {what}"
+                              f"{' or null' if nullable else ''}")
+        if value < low or (value == low and not closed) or (high is not None and value > high):
+            span = f"{'>=' if closed else '>'} {low}" + (f" and <= {high}" if high else "")
+            raise ConfigError(f"{key}={value!r}: must be {span}")
+    for key in ("resize", "augment", "exclude_positive", "amp", "progress", "tensorboard"):
+        if not isinstance(cfg[key], bool):
+            raise ConfigError(f"{key}={cfg[key]!r}: expected true or false")

@@ -139,4 +139,5 @@ def clear_run(out: Path) -> None:
     """--overwrite: remove the previous run's own files (nothing else in the folder)."""
     for name in (*RUN_FILES, "metrics.jsonl"):
         (out / name).unlink(missing_ok=True)
-    shutil.rmtree(out / "tb", ignore_errors=True)
+    for name in ("tb", "best"):  # tensorboard events, the best-epoch checkpoint: train's own
+        shutil.rmtree(out / name, ignore_errors=True)

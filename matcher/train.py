@@ -48,7 +48,9 @@ from template_bank import Bank, BankError
 from template_bank.pose_error import view_error_sym_deg
 
 from . import checkpoint as ckpt
+from . import guard
 from .config import DEFAULTS, ConfigError, describe, resolve
+from .config import check as check_config
 from .data import (
     DataError,
     PairDataset,
@@ -59,6 +61,7 @@ from .data import (
     pair_queries,
     to_tensor,
 )
+from .eval_checks import purpose_of
 from .losses import info_nce, triplet_pairwise
 from .models import MODEL_DEFAULTS, MODELS, build_model
 from .similarity import grid_mask, sim, sim_star
@@ -79,11 +82,17 @@ def parse_args(argv=None):
     p.add_argument("--val-queries", nargs="+", default=[], metavar="QUERIES.h5",
                    help="held-out query set(s) for validation (default: the unseen objects of "
                         "--dataset/--split, or val_fraction of the queries)")
+    p.add_argument("--val-templates", nargs="+", default=[], metavar="BANK.h5",
+                   help="template bank(s) of the validation objects: searched by validation "
+                        "only, never paired for training (their objects must not be in "
+                        "--templates)")
     p.add_argument("--out", required=True, metavar="DIR", help="run directory")
     p.add_argument("--config", metavar="FILE.json", help="JSON config (keys as below)")
     p.add_argument("--dataset", help="dataset definition (datasets/<name>.json), e.g. lm")
     p.add_argument("--split", help="split of --dataset: seen objects train, unseen validate")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start again over the run in --out (its checkpoint and metrics go)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
     argv = list(sys.argv[1:] if argv is None else argv)
     # key=value tokens may appear anywhere (also after a multi-file option such as --queries).
@@ -165,6 +174,18 @@ def validate(model, index, val, cfg, device, batch=64) -> dict:
     return {"acc15": correct / max(n, 1), "val_queries": n, "val_templates": int(len(tids))}
 
 
+def _objects_of(banks) -> list[int]:
+    return sorted({int(o) for b in banks for o in np.unique(b.read("obj_id"))})
+
+
+def _best_so_far(out: Path) -> float:
+    """Validation Acc15 of DIR/best (a resumed run keeps choosing against it)."""
+    try:
+        return float(ckpt.read_config(out / "best").get("val_acc15", -1.0))
+    except (ckpt.CheckpointError, OSError, ValueError):
+        return -1.0
+
+
 def open_banks(paths) -> list[Bank]:
     banks = []
     for p in paths:
@@ -178,13 +199,17 @@ def open_banks(paths) -> list[Bank]:
 # ------------------------------------------------------------------ the run
 def run(args) -> int:
     out = Path(args.out)
+    guard.check_run_out(out, args.resume, args.overwrite)  # a trained model is never replaced
     # ---- config: defaults <- --config <- (resume: the run's own config) <- key=value
     config_file = args.config
     if args.resume:
         if not (out / "state.pt").is_file():
             raise ckpt.CheckpointError(f"--resume: {out} has no state.pt (nothing to resume)")
+        if note := ckpt.verify(out):  # weights and state of one save, or refused
+            print(f"warning: {note}", file=sys.stderr)
         config_file = str(out / "config.json")
     cfg = resolve(config_file, args.overrides)
+    check_config(cfg)
     for key in ("dataset", "split"):
         if getattr(args, key):
             cfg[key] = getattr(args, key)
@@ -217,25 +242,36 @@ def run(args) -> int:
     # ---- data
     tbanks = open_banks(args.templates)
     qbanks = open_banks(args.queries)
-    for b in qbanks:  # synthetic test sets (scripts/render.py --test-set) are never trained on
-        if (b.config.get("queries") or {}).get("purpose") == "test":
-            raise DataError(f"{b.path} is a test set (rendered with --test-set): it can be "
-                            f"--val-queries or evaluated, not trained on")
+    for b in qbanks:  # test sets (matcher.prepare, render --test-set) are never trained on
+        if purpose_of(b) == "test":
+            raise DataError(f"{b.path} is a test set (made by {b.producer or '?'}): it can "
+                            f"be evaluated, not trained on")
     vbanks = open_banks(args.val_queries)
-    index = TemplateIndex.build(tbanks)
+    for b in vbanks:
+        if purpose_of(b) == "test":
+            print(f"warning: --val-queries {b.path} is a test set: choices made on it (epochs, "
+                  f"checkpoint) are choices made on test data", file=sys.stderr)
+    vtbanks = open_banks(args.val_templates)
+    t_objs, held = _objects_of(tbanks), _objects_of(vtbanks)
+    if set(t_objs) & set(held):
+        raise DataError(f"objects {sorted(set(t_objs) & set(held))} are in both --templates "
+                        f"and --val-templates: validation objects must be apart from training")
+    index = TemplateIndex.build(tbanks + vtbanks)  # validation templates last: ids of tbanks keep
     model_cfg = {"input_size": cfg["input_size"], "feature_dim": cfg["feature_dim"],
                  "grid": cfg["grid"]}
     input_size = int(cfg["input_size"] or MODEL_DEFAULTS[cfg["model"]]["input_size"])
-    for b in tbanks + qbanks + vbanks:
+    for b in tbanks + qbanks + vbanks + vtbanks:
         check_size(b, input_size, cfg["resize"])
     train_objs = sorted(set(index.obj.tolist()))
-    val_objs: list[int] = []
+    val_objs: list[int] = list(held)
     if cfg["dataset"]:
         from template_bank.dataset_defs import load_dataset_def
 
         ddef = load_dataset_def(cfg["dataset"])
         val_objs = [o for o in ddef.unseen(cfg["split"]) if o in set(train_objs)]
         train_objs = [o for o in ddef.seen(cfg["split"]) if o in set(train_objs)]
+    else:
+        train_objs = [o for o in train_objs if o in set(t_objs)]
     if not train_objs:
         raise DataError(f"no training objects: the template banks hold objects "
                         f"{sorted(set(index.obj.tolist()))}, none of them seen objects of "
@@ -262,6 +298,7 @@ def run(args) -> int:
         pairs.append(np.stack([np.full(len(kept), qi), kept, pos], 1))
         counts = {k: counts[k] + c[k] for k in counts}
     pairs = np.concatenate(pairs) if pairs else np.zeros((0, 3), np.int64)
+    pair_objs = sorted({int(o) for o in index.obj[pairs[:, 2]]})
     if len(pairs) < 2:
         raise DataError(f"no usable training pairs ({counts['queries']} queries of the "
                         f"training objects {train_objs}, {counts['no_object']} without "
@@ -320,9 +357,12 @@ def run(args) -> int:
     writer = None
     if master:
         out.mkdir(parents=True, exist_ok=True)
+        if args.overwrite:  # checked at the start; the inputs are good, the old run goes now
+            guard.clear_run(out)
         if not args.resume and metrics.exists():
             metrics.unlink()
         log_line(metrics, {"kind": "data", **counts, "train_objects": train_objs,
+                           "pair_objects": pair_objs,
                            "val_objects": val_t_objs if do_val else [], "world": world,
                            "batch_per_process": batch})
         if counts["no_positive"]:
@@ -334,10 +374,23 @@ def run(args) -> int:
                 writer = SummaryWriter(str(out / "tb"))
             except ImportError:
                 writer = None
-    record = {"train": cfg, "world": world}
+    # the objects that formed training pairs: matcher.eval warns when it evaluates one of them
+    record = {"train": cfg, "world": world,
+              "pair_objects": pair_objs,
+              "val_objects": val_t_objs if do_val else []}
     if master:  # checksums of the training banks, recorded with every checkpoint
         record["banks"] = {p: ckpt.sha256_file(p) for p in args.templates}
         record["queries"] = {p: ckpt.sha256_file(p) for p in args.queries}
+        record["val_templates"] = {p: ckpt.sha256_file(p) for p in args.val_templates}
+        record["val_queries"] = {p: ckpt.sha256_file(p) for p in args.val_queries}
+    best = _best_so_far(out) if args.resume else -1.0
+
+    def save_best(rec):  # the checkpoint chosen on the validation objects: DIR/best
+        nonlocal best
+        if master and cfg["keep_best"] and rec.get("acc15", -1.0) > best:
+            best = rec["acc15"]
+            ckpt.save(out / "best", model, {**record, "step": step, "epoch": rec["epoch"],
+                                            "val_acc15": best})
 
     def save_checkpoint(epoch, batch_in_epoch=0):
         if master:
@@ -348,8 +401,9 @@ def run(args) -> int:
                        "torch_rng": torch.get_rng_state()})
 
     if master and do_val and not args.resume:
-        log_line(metrics, {"kind": "val", "epoch": 0, "step": 0,
-                           **validate(model, index, val, cfg, device)})
+        rec = {"kind": "val", "epoch": 0, "step": 0, **validate(model, index, val, cfg, device)}
+        log_line(metrics, rec)
+        save_best(rec)
 
     # ---- epochs
     from tqdm import tqdm
@@ -418,6 +472,7 @@ def run(args) -> int:
                 if writer:
                     writer.add_scalar("acc15", rec["acc15"], step)
             log_line(metrics, rec)
+            save_best(rec)
         save_checkpoint(epoch)
         if distributed:
             dist.barrier()
@@ -430,11 +485,15 @@ def run(args) -> int:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    try:
-        return run(args)
-    except (ConfigError, DataError, ckpt.CheckpointError, BankError, TrainingError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+
+    def interrupted():
+        return (f"{args.out} keeps its last checkpoint; --resume continues from it"
+                if (Path(args.out) / "state.pt").is_file() else "no checkpoint was written")
+
+    # 2: bad input (before the loop); 1: the run failed (loss not finite); 130: interrupted.
+    return guard.run_cli("matcher.train", lambda: run(args), on_interrupt=interrupted,
+                         bad_input=(ConfigError, DataError, ckpt.CheckpointError, BankError,
+                                    guard.OutputError), failed=(TrainingError,))
 
 
 __all__ = ["DEFAULTS", "main", "run"]

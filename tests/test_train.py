@@ -143,7 +143,7 @@ def test_nan_loss_stops_and_keeps_last_checkpoint(tmp_path, tiny, capsys):
     args = ["--templates", t, "--queries", q, "--out", str(out), *FAST]
     assert main(args + ["epochs=1"]) == 0
     before = (out / "model.safetensors").read_bytes()
-    assert main(args + ["epochs=3", "--resume", "lr=1e30", "warmup_iters=0"]) == 2
+    assert main(args + ["epochs=3", "--resume", "lr=1e30", "warmup_iters=0"]) == 1  # failed run
     assert "loss is" in capsys.readouterr().err
     assert (out / "model.safetensors").read_bytes() == before
 
