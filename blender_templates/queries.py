@@ -22,6 +22,12 @@ full scene's depth there is nearer than the target's by more than ``occlusion_ep
 ``mask_visib = mask & ~occluded``, ``visib_fract = |mask_visib| / |mask|``. Scenes whose target
 is too small (``min_mask_frac`` of the crop) or too occluded (``visib_fract < min_visib``) are
 re-sampled (new random draw), at most ``max_tries`` times, then the job fails with a message.
+The stored ``depth`` is the full scene's (render 2; occluders and clutter included, 0 on the
+background), as a depth camera would see it, so that VSD's visibility test sees the occluders;
+the config says so (``queries.depth = "scene"``; older files stored the target alone).
+
+Held-out content: distractor shapes (``distractor_kinds``) and background photos
+(``photo_pool``) of training scenes exclude those of the test scenes (``qconfig.py``).
 
 Determinism: the scene of (obj_id, query index q) is drawn from ``default_rng([seed, obj_id,
 q])``; its scene id is ``scene_id_offset + global index`` (object-major; automatic offset
@@ -44,7 +50,7 @@ import numpy as np
 from template_bank import BankError, BankWriter
 from template_bank.crops import bbox_crop, virtual_box_crop
 from template_bank.poses import apply_inplane, look_at, project, transform
-from template_bank.schema import CROP_TRUNCATED
+from template_bank.schema import CROP_TRUNCATED, DEFAULT_DEPTH_SCALE_MM
 
 from . import __version__
 from .backgrounds import Backgrounds
@@ -61,6 +67,7 @@ from .sources import MeshSource
 _Backgrounds = Backgrounds  # the old name (tests, benchmarks/queries.py)
 PRODUCER = f"blender_templates {__version__} (queries)"
 SCENES_PER_SEED = 100_000  # automatic scene ids: seed * this + global query index
+MAX_DEPTH_MM = 65535 * DEFAULT_DEPTH_SCALE_MM  # the largest depth a bank's uint16 holds
 
 
 @dataclass
@@ -223,6 +230,18 @@ def measure_visibility(mask: np.ndarray, target_depth_mm: np.ndarray,
     return visib, (float(visib.sum()) / n if n else 0.0)
 
 
+def scene_depth_mm(scene_depth_m: np.ndarray, visib: np.ndarray,
+                   target_depth_mm: np.ndarray) -> np.ndarray:
+    """The stored query depth: the full scene's z-depth in mm (target, occluders, clutter: what
+    a depth camera sees), 0 where no surface was hit (photo / HDRI background) or beyond the
+    uint16 range of the bank; on the visible target pixels the target's own (hole-filled)
+    depth, so that depth and mask_visib agree exactly."""
+    hit = (scene_depth_m > 0) & (scene_depth_m < NO_HIT_M)
+    depth = np.where(hit, scene_depth_m * 1000.0, 0.0)
+    depth = np.where(visib > 0, target_depth_mm, depth)
+    return np.where(depth <= MAX_DEPTH_MM, depth, 0.0).astype(np.float32)
+
+
 def touches_border(mask: np.ndarray) -> bool:
     return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
 
@@ -284,7 +303,8 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
     rgb = srgb_uint8(linear)
     if q["augment"]:
         rgb = augment(rgb, aug_rng, q["augment_params"])
-    row = {"rgb": rgb, "mask": mask, "mask_visib": visib, "depth_mm": target["depth_mm"],
+    row = {"rgb": rgb, "mask": mask, "mask_visib": visib,
+           "depth_mm": scene_depth_mm(depth, visib, target["depth_mm"]),
            "R_m2c": R, "t_m2c": t, "K": K, "view_dir": -R.T @ t / np.linalg.norm(t),
            "inplane_deg": np.float32(inplane_deg), "visib_fract": np.float32(fract),
            "crop_flags": np.uint8(CROP_TRUNCATED if touches_border(mask) else 0)}
@@ -292,6 +312,7 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
         name = "Object Index" if any("Object Index" in k for k in ch) else "IndexOB"
         row["_index"] = np.rint(_channel(ch, name, "X")).astype(np.int32)
         row["_background"] = bg_name
+        row["_target_depth_mm"] = target["depth_mm"]
     return row, ""
 
 

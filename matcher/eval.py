@@ -95,6 +95,16 @@ def _vsd_errors(ev: Evaluation, qbank, pred: dict, models_dir: Path) -> np.ndarr
 
     meshes, out = {}, np.full(len(pred["row"]), np.nan)
     has_depth = "depth" in qbank.fields
+    # VSD's visibility test needs the scene's depth (occluders included). Synthetic query sets
+    # rendered before blender_templates stored the scene depth (config queries.depth =
+    # "scene") hold the target alone: occluded pixels would count as visible.
+    cfg = qbank.config if isinstance(qbank.config, dict) else {}
+    if has_depth and cfg.get("mode") == "queries" and \
+            (cfg.get("queries") or {}).get("depth") != "scene":
+        raise EvalError(f"--vsd: {qbank.path} is a synthetic query set whose depth is the target "
+                        f"rendered alone (no queries.depth = 'scene' in its config): VSD would "
+                        f"ignore the occluders; re-render it with scripts/render.py --mode "
+                        f"queries")
     for i, r in enumerate(pred["row"]):
         obj = int(pred["obj_id"][i])
         if obj not in meshes:

@@ -64,7 +64,8 @@ FIELDS: tuple[Field, ...] = (
     Field("mask", "uint8", ("H", "W"), "0/1",
           "full (amodal) object mask: 1 where the object's silhouette is", _BOTH),
     Field("depth", "uint16", ("H", "W"), "depth_scale_mm",
-          "z-depth along the optical axis, depth_mm = depth * depth_scale_mm; 0 outside mask",
+          "z-depth along the optical axis, depth_mm = depth * depth_scale_mm, 0 = no surface; "
+          "templates: the object alone (0 outside mask); queries: the scene (SCHEMA.md)",
           ("templates",), ("queries",)),
     Field("R_m2c", "float64", (3, 3), "1", "object-to-camera rotation (OpenCV camera)", _BOTH),
     Field("t_m2c", "float64", (3,), "mm", "object-to-camera translation", _BOTH),

@@ -273,14 +273,15 @@ def _check_images(cols: dict, rows: np.ndarray, header):
     area = mask.reshape(len(rows), -1).sum(axis=1)
     if header.kind == "templates" and (bad := area == 0).any():
         yield f"mask[{_first(rows, bad)}]: empty mask (the object is not in the template)"
-    if "depth" in cols:
+    if "depth" in cols:  # templates: the object alone; queries: the scene (SCHEMA.md)
         depth = cols["depth"]
-        if (bad := ((depth > 0) & (mask == 0)).reshape(len(rows), -1).any(axis=1)).any():
+        if header.kind == "templates" and (bad := ((depth > 0) & (mask == 0)).reshape(
+                len(rows), -1).any(axis=1)).any():
             yield f"depth[{_first(rows, bad)}]: non-zero depth outside the mask"
         if header.kind == "templates" and (bad := ((depth == 0) & (mask == 1)).reshape(
                 len(rows), -1).any(axis=1)).any():
             yield f"depth[{_first(rows, bad)}]: zero depth inside the mask"
-        yield from _check_depth_units(cols, rows)
+        yield from _check_depth_units(cols, rows, cols.get("mask_visib", mask))
     # Geometric smoke test: the projected object origin lies inside the mask's bounding box
     # (the box, not the mask, so that objects with holes at their centre still pass).
     uv = np.einsum("nij,nj->ni", cols["K"], cols["t_m2c"])
@@ -296,11 +297,12 @@ def _check_images(cols: dict, rows: np.ndarray, header):
             return
 
 
-def _check_depth_units(cols: dict, rows: np.ndarray):
-    """Surface depth lies within one diameter of the origin's depth (catches metres vs mm)."""
+def _check_depth_units(cols: dict, rows: np.ndarray, seen: np.ndarray):
+    """The object's depth (where ``seen``: the mask, or a query's visible mask, since a query's
+    depth is the scene's) lies within one diameter of the origin's (catches metres vs mm)."""
     diameters = cols["diameters"]
     for i in range(len(rows)):
-        inside = cols["depth_mm"][i][cols["depth"][i] > 0]
+        inside = cols["depth_mm"][i][(cols["depth"][i] > 0) & (seen[i] > 0)]
         if inside.size and abs(np.median(inside) - cols["t_m2c"][i, 2]) > diameters[i]:
             yield (f"depth[{rows[i]}]: median depth {np.median(inside):.4g} mm inside the mask is "
                    f"far from the object's depth t_m2c z = {cols['t_m2c'][i, 2]:.4g} mm: wrong "

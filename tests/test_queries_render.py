@@ -5,6 +5,7 @@ the training objects, the contact sheet, and Debian's Blender 3.4."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import subprocess
@@ -76,6 +77,15 @@ def test_query_set_validates_with_all_fields(query_set):
         rgb = bank.read("rgb")
         outside = rgb[mask == 0]
         assert outside.mean() > 10  # a photo behind the object, not black
+        # held-out content and the depth marker are recorded (issue #11)
+        cfg = bank.config
+        assert cfg["queries"]["photo_pool"] == "train" and cfg["queries"]["depth"] == "scene"
+        assert cfg["backgrounds"] == {"photo_pool": "folder", "hdris": [],
+                                      "photos": ["p0.png", "p1.png", "p2.png"]}  # used whole
+        assert len(cfg["distractors"]) == 8
+        assert not [d for d in cfg["distractors"] if "lblock" in d or "dumbbell" in d]
+        depth = bank.read("depth_mm")
+        assert (depth[mask == 0] > 0).any()  # occluders / clutter: the scene's depth
 
 
 def test_visibility_spans_030_to_100(query_set):
@@ -119,6 +129,97 @@ def test_visible_mask_equals_the_rendered_one(query_set):
         assert iou > 0.95, (i, iou)
         same = (row["mask_visib"] == stored[i]).mean()
         assert same > 0.995 and abs(float(row["visib_fract"]) - stored_fract[i]) < 0.02
+
+
+def _occluded_scene(seed: int):
+    """A scene of object 1000 (proc:box:0) with >= 20 occluded target pixels."""
+    from blender_templates.queries import make_scene
+
+    cfg, q, qs, loaded, bgs = _scene_tools(p_no_occluder=0.0, occluders=[2, 3])
+    assert not {d.kind for d in qs.pool} & {"lblock", "dumbbell"}
+    for i in range(8):
+        row, _ = make_scene(qs, bgs, loaded, q, cfg, 48, [seed, 1000, i])
+        occluded = (row["mask"] > 0) & (row["mask_visib"] == 0)
+        if occluded.sum() >= 20:
+            return row, qs
+    raise AssertionError("no scene with an occluder in front in 8 draws")
+
+
+def test_scene_depth_shows_the_occluders_and_vsd_of_the_gt_pose_is_zero(tiny):
+    """The stored depth is the full scene's: nearer than the target where an occluder hides it
+    (the target-only depth, today's, would equal the target's); VSD of the ground-truth pose
+    with it is ~0 and its visible set excludes the occluded pixels. The distractors seen in
+    the render (object-index pass) are of the allowed kinds."""
+    from blender_templates.procedural import make
+    from matcher.vsd import pose_vsd, render_depth_mm
+
+    row, qs = _occluded_scene(7)
+    occluded = (row["mask"] > 0) & (row["mask_visib"] == 0)
+    visible = row["mask_visib"] > 0
+    depth, target = row["depth_mm"], row["_target_depth_mm"]
+    assert ((depth[occluded] > 0) & (depth[occluded] < target[occluded] - 1.0)).mean() > 0.95
+    assert np.array_equal(depth[visible], target[visible])
+    seen = {int(i) for i in np.unique(row["_index"])} - {0, 1}  # 1 = the target
+    assert seen and all(qs.pool[i - 2].kind not in ("lblock", "dumbbell") for i in seen)
+    V, F, _ = make("box", 0)
+    R, t, K = row["R_m2c"], row["t_m2c"], row["K"]
+    assert pose_vsd(V, F, K, R, t, R, t, depth, (48, 48)) < 0.05
+    d_gt = render_depth_mm(V, F, K, R, t, (48, 48))
+    hidden = (d_gt > 0) & (depth > 0) & (d_gt > depth + 15.0)  # VSD's delta = 15 mm
+    assert (hidden & occluded).sum() >= 0.8 * occluded.sum()
+
+
+def test_vsd_refuses_a_synthetic_query_set_with_target_only_depth(tmp_path, tiny):
+    """matcher.eval --vsd: a query set rendered before queries.depth = "scene" (its config
+    lacks the key) is refused; the new one is evaluated (GT pose: VSD ~0)."""
+    import h5py
+
+    from blender_templates.procedural import make
+    from matcher.eval import EvalError, _vsd_errors
+    from template_bank.h5util import read_json, write_json
+
+    out = tmp_path / "q.h5"
+    proc = run_render([*tiny, "--obj-ids", "1000", "--num-queries", "2", "--size", "32",
+                       "--set-query", "p_no_occluder=0", "--out", out])
+    assert proc.returncode == 0, proc.stderr
+    models = tmp_path / "models"
+    models.mkdir()
+    V, F, _ = make("box", 0)
+    (models / "obj_001000.ply").write_text("\n".join(
+        ["ply", "format ascii 1.0", f"element vertex {len(V)}", "property float x",
+         "property float y", "property float z", f"element face {len(F)}",
+         "property list uchar int vertex_indices", "end_header",
+         *[" ".join(map(str, v)) for v in V], *[f"3 {a} {b} {c}" for a, b, c in F]]) + "\n")
+    with Bank(out) as bank:
+        pred = {"row": np.arange(2), "obj_id": bank.read("obj_id"),
+                "pred_R_m2c": bank.read("R_m2c"), "pred_t_m2c": bank.read("t_m2c")}
+        assert (_vsd_errors(None, bank, pred, models) < 0.05).all()
+    old = tmp_path / "old.h5"
+    shutil.copy(out, old)
+    with h5py.File(old, "r+") as h5:  # the config of a file rendered before the marker
+        cfg = read_json(h5["meta"], "config")
+        del cfg["queries"]["depth"]
+        write_json(h5["meta"], "config", cfg)
+    with Bank(old) as bank, pytest.raises(EvalError, match="target rendered alone"):
+        _vsd_errors(None, bank, pred, models)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("skimage") is None, reason="no scikit-image")
+def test_validation_scenes_take_the_val_photo_pool(tmp_path):
+    """--set-query photo_pool=val (the demo's validation scenes): only val photos are used,
+    and the bank's config names them."""
+    from blender_templates.backgrounds import pool_of
+
+    out = tmp_path / "val.h5"
+    proc = run_render(["--mode", "queries", "--models", "training:procedural", "--obj-ids",
+                       "1000", "--num-queries", "1", "--size", "32", "--samples", "4",
+                       "--quiet", "--backgrounds", "photos", "--set-query", "photo_pool=val",
+                       "--out", out])
+    assert proc.returncode == 0, proc.stderr
+    with Bank(out) as bank:
+        rec = bank.config["backgrounds"]
+        assert bank.config["queries"]["photo_pool"] == "val" and rec["photo_pool"] == "val"
+        assert rec["photos"] and {pool_of(n) for n in rec["photos"]} == {"val"}
 
 
 def test_occluded_scenes_are_resampled_and_tries_are_bounded(tmp_path, tiny):
