@@ -1,0 +1,93 @@
+"""matcher.index: swapping checkpoints does not grow the bank and says whose features went; a
+run killed with SIGKILL mid-way and rerun gives bit-identical features (issue 12)."""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+
+import trainbanks  # noqa: E402
+
+from matcher import checkpoint as ckpt  # noqa: E402
+from matcher.index import main as index_main  # noqa: E402
+from matcher.models import build_model  # noqa: E402
+from template_bank import Bank, validate_bank  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run_dir(path, seed):
+    torch.manual_seed(seed)
+    ckpt.save(path, build_model("base", input_size=32, feature_dim=8),
+              {"banks": {}, "step": 0, "epoch": 0})
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("indexguard")
+    bank = trainbanks.write(d / "t.h5", (1, 2), 32, level=3)  # 602 templates
+    return str(bank), _run_dir(d / "a", 0), _run_dir(d / "b", 1)
+
+
+def _copy(src, tmp_path, name) -> Path:
+    local = tmp_path / name
+    local.write_bytes(Path(src).read_bytes())
+    return local
+
+
+def _maps(path):
+    with Bank(path) as b:
+        return b.features.maps(), b.features.masks(), b.features.checkpoint_sha256
+
+
+def test_swapping_checkpoints_reclaims_the_space_and_names_the_replaced(setup, tmp_path,
+                                                                        capsys):
+    bank, a, b = setup
+    local = _copy(bank, tmp_path, "t.h5")
+    sha_a = ckpt.sha256_file(Path(a) / "model.safetensors")
+    assert index_main(["--checkpoint", a, "--bank", str(local)]) == 0
+    first = local.stat().st_size
+    capsys.readouterr()
+    for run in (b, a, b):
+        assert index_main(["--checkpoint", run, "--bank", str(local)]) == 0
+    assert f"replacing the features of checkpoint {sha_a[:12]}" in capsys.readouterr().err
+    assert local.stat().st_size < 1.1 * first, (first, local.stat().st_size)
+    assert validate_bank(local) == []  # the copy is a whole bank: templates, attributes, all
+    with Bank(local) as got, Bank(bank) as orig:
+        assert np.array_equal(got.read("rgb"), orig.read("rgb"))
+    assert _maps(local)[2] == ckpt.sha256_file(Path(b) / "model.safetensors")
+
+
+def test_killed_mid_way_and_rerun_gives_bit_identical_features(setup, tmp_path, capsys):
+    bank, a, _ = setup
+    whole, killed = _copy(bank, tmp_path, "whole.h5"), _copy(bank, tmp_path, "killed.h5")
+    assert index_main(["--checkpoint", a, "--bank", str(whole), "--batch", "4"]) == 0
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TQDM_MININTERVAL": "0"}
+    proc = subprocess.Popen([sys.executable, "-m", "matcher.index", "--checkpoint", a, "--bank",
+                             str(killed), "--batch", "4"], cwd=ROOT, env=env,
+                            stderr=subprocess.PIPE)
+    text = b""
+    while proc.poll() is None:  # the progress bar counts committed rows: kill after 40
+        text += proc.stderr.read(1)
+        if (m := re.findall(rb"(\d+)/602", text)) and int(m[-1]) >= 40:
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, text[-400:]
+    with Bank(killed) as kb:
+        done = int(kb._file()["features"].attrs["rows_committed"])
+        assert 40 <= done < 602 and not kb.features.complete
+    capsys.readouterr()
+    assert index_main(["--checkpoint", a, "--bank", str(killed), "--batch", "4"]) == 0
+    assert f"at row {done}" in capsys.readouterr().err  # resumed, not recomputed
+    for x, y in zip(_maps(whole), _maps(killed), strict=True):
+        assert np.array_equal(x, y)
