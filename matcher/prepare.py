@@ -33,7 +33,8 @@ direction, ``visib_fract``, the BOP ids and ``crop_flags``; the objects table ca
 dataset's names, ``models_info`` diameters, the protocol's symmetries and the model checksums.
 ``/meta/config`` records every option and where each mask came from. The file is written to
 ``OUT.partial`` and renamed only once it is complete and valid; on any error the partial file
-is removed and the exit status is 1 (2 for a bad command line).
+is removed and the exit status is 2 (bad input, the message names the file; also for a bad
+command line); 130 when interrupted.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ from template_bank.writer import partial_path
 
 from .bop import BopFormatError, BopScene, find_models_dir, model_path, read_models_info
 from .ply import PlyError, read_ply
-from .protocols import TARGETS_FILE, QueryRecord, protocol_records, split_dir_of
+from .protocols import TARGETS_FILE, QueryRecord, lm_train_set, protocol_records, split_dir_of
 from .query_rows import CropSpec, FrameCheck, make_query_row
 
 PRODUCER = "matcher.prepare 0.1.0"
@@ -95,6 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--test-set", choices=("seen", "unseen", "all"), default="unseen",
                    help="seen objects (LM: the 109-frame holdout per object), unseen objects, or "
                         "both (default: unseen)")
+    p.add_argument("--train", action="store_true",
+                   help="lm only: write the training side instead, the real frames of the "
+                        "split's seen objects that are not in the 109-frame holdout (marked "
+                        "purpose=training; every other output is a test set, which "
+                        "matcher.train refuses)")
     p.add_argument("--size", type=int, default=224, help="crop side in pixels (64, 224)")
     p.add_argument("--out", required=True, type=Path, help="output bank (.h5)")
     p.add_argument("--obj-ids", help="comma-separated object ids to keep, e.g. 5,6")
@@ -107,8 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--targets", type=Path,
                    help=f"BOP target list: tless default ROOT/{TARGETS_FILE}; for lmo it "
                         f"restricts the frames (e.g. the 200 BOP'19 images)")
-    p.add_argument("--min-visib", type=float, default=0.0,
-                   help="tless: keep instances with visib_fract >= this (default 0: all)")
+    p.add_argument("--min-visib", type=float, default=None,
+                   help="tless: keep instances with visib_fract >= this (default: the "
+                        "definition's, 0.1 as BOP'19 and the paper; 0 keeps all)")
     p.add_argument("--depth", choices=("auto", "yes", "no"), default="auto",
                    help="store cropped depth: auto = when every frame has depth/ (default)")
     p.add_argument("--batch", type=int, default=32, help="rows per write batch")
@@ -139,25 +146,50 @@ def _crop_spec(defn: DatasetDef, args) -> CropSpec:
     return CropSpec("bbox", args.size)
 
 
-def _records(defn: DatasetDef, args, split: str, obj_ids) -> list[QueryRecord]:
+def min_visib_of(defn: DatasetDef, args) -> float | None:
+    """The visibility rule: T-LESS evaluates instances with visib_fract >= 0.1 (BOP'19, the
+    paper; ``datasets/tless.json`` metric); LINEMOD and O-LM keep every instance."""
+    if defn.name != "tless":
+        if args.min_visib is not None:
+            raise PrepareError(f"--min-visib applies to tless; {defn.name} keeps every instance")
+        return None
+    if args.min_visib is not None:
+        return float(args.min_visib)
+    return float(defn["metric"].get("min_visib_fract", 0.0))
+
+
+def _records(defn: DatasetDef, args, split: str, obj_ids,
+             stats: dict | None = None) -> list[QueryRecord]:
     options = {"obj_ids": obj_ids, "split_dir": args.split_dir}
     if defn.name == "tless":
-        options.update(targets_path=args.targets, min_visib_fract=args.min_visib)
+        options.update(targets_path=args.targets, min_visib_fract=min_visib_of(defn, args),
+                       stats=stats)
     elif defn.name == "lmo" and args.targets is not None:
         options["targets_path"] = args.targets
+    if args.train:
+        if defn.name != "lm":
+            raise PrepareError(f"--train: only lm has a training side (the seen objects' frames "
+                               f"outside the holdout); {defn.name} is test data only")
+        options.pop("targets_path", None)
+        records = lm_train_set(args.root, split, obj_ids=obj_ids, split_dir=args.split_dir,
+                               definition=defn)
+        return _checked(records, defn, args, split, obj_ids, "training side")
     try:
         records = protocol_records(defn.name, args.root, split, args.test_set, **options)
     except ValueError as err:
         raise PrepareError(f"{defn.name} {split} {args.test_set} test set under {args.root}: "
                            f"{err}") from None
+    return _checked(records, defn, args, split, obj_ids, f"{args.test_set} test set")
+
+
+def _checked(records, defn: DatasetDef, args, split: str, obj_ids, what: str):
     found = {r.obj_id for r in records}
     missing = sorted(set(obj_ids or []) - found)
     if missing:
-        raise PrepareError(f"objects {missing} have no instance in the {args.test_set} test set "
-                           f"of {defn.name} {split} under {args.root}")
+        raise PrepareError(f"objects {missing} have no instance in the {what} of {defn.name} "
+                           f"{split} under {args.root}")
     if not records:
-        raise PrepareError(f"the {args.test_set} test set of {defn.name} {split} under "
-                           f"{args.root} is empty")
+        raise PrepareError(f"the {what} of {defn.name} {split} under {args.root} is empty")
     return records
 
 
@@ -267,7 +299,8 @@ def make_plan(args) -> Plan:
         raise PrepareError(f"--obj-ids: {unknown} are not {defn.name} objects "
                            f"({defn.object_ids})")
     spec = _crop_spec(defn, args)
-    records = _records(defn, args, split, obj_ids)
+    stats: dict = {}
+    records = _records(defn, args, split, obj_ids, stats)
     split_path = split_dir_of(defn.name, args.root, args.split_dir)
     objects = _objects(defn, Path(models_dir), sorted({r.obj_id for r in records}))
     cam = defn["camera"]
@@ -276,14 +309,19 @@ def make_plan(args) -> Plan:
     with_depth, render, sources = _preflight(scenes, records, expected, Path(models_dir),
                                              args.depth)
     config = {
-        "dataset": defn.name, "split": split, "test_set": args.test_set, "size_px": args.size,
+        "dataset": defn.name, "split": split, "size_px": args.size,
+        # test sets are never trained on (matcher.train refuses purpose=test)
+        "purpose": "training" if args.train else "test",
+        "test_set": None if args.train else args.test_set,
+        "train_side": "seen objects' frames outside the holdout" if args.train else None,
         "root": str(args.root.resolve()), "split_dir": str(split_path.resolve()),
         "models_dir": str(Path(models_dir).resolve()), "obj_ids": [o.obj_id for o in objects],
         "crop": {"method": spec.method, "size_px": spec.size_px,
                  **({"box_side_mm": spec.box_side_mm, "align_up": spec.align_up}
                     if spec.method == "virtual_box" else {"bbox": "scene_gt_info bbox_obj"})},
         "targets": str(args.targets) if args.targets else None,
-        "min_visib_fract": args.min_visib if defn.name == "tless" else None,
+        "min_visib_fract": min_visib_of(defn, args),
+        "visib_filtered": stats.get("visib_filtered", 0),
         "holdout": defn.raw.get("seen_holdout") if defn.name == "lm" else None,
         "mask_sources": sources, "depth": with_depth, "num_rows": len(records),
         "records_sha256": hashlib.sha256(repr([tuple(r) for r in records]).encode()).hexdigest(),
@@ -329,6 +367,8 @@ def write_plan(plan: Plan, out: Path, *, overwrite: bool = False, batch: int = 3
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Exit 0 done, 2 bad input or usage (the message names the file), 130 interrupted (the
+    partial file is removed by ``write_plan``); the matcher commands' convention (guard.py)."""
     args = build_parser().parse_args(argv)
     try:
         if args.out.exists() and not args.overwrite:
@@ -339,12 +379,19 @@ def main(argv: list[str] | None = None) -> int:
         path = write_plan(plan, args.out, overwrite=args.overwrite, batch=max(args.batch, 1),
                           progress=not args.quiet)
     except (PrepareError, BopFormatError, PlyError, BankError, ValueError, KeyError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+        print(f"matcher.prepare: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"matcher.prepare: interrupted: nothing written to {args.out}", file=sys.stderr)
+        return 130
     counts = Counter(r.obj_id for r in plan.records)
     print(f"wrote {path}: {len(plan.records)} queries "
           f"({', '.join(f'obj {k}: {v}' for k, v in sorted(counts.items()))}), "
-          f"{plan.spec.size_px}x{plan.spec.size_px}, depth {'yes' if plan.with_depth else 'no'}")
+          f"{plan.spec.size_px}x{plan.spec.size_px}, depth {'yes' if plan.with_depth else 'no'}, "
+          f"purpose {plan.config['purpose']}")
+    if plan.config["min_visib_fract"]:
+        print(f"visibility rule: {plan.config['visib_filtered']} target instances with "
+              f"visib_fract < {plan.config['min_visib_fract']:g} are not evaluated")
     return 0
 
 

@@ -277,7 +277,8 @@ def test_bad_input_fails_cleanly(mini, tmp_path, capsys, case):
         _copy_lm(mini, root)
         args, expect = _lm_args(root, out, "--obj-ids", "8"), "objects \\[8\\] have no instance"
     code, text = _run(capsys, *args)
-    assert code == 1
+    assert code == 2  # bad input (one exit-code convention for the matcher commands)
+    assert text.startswith("matcher.prepare: error: ")
     assert re.search(expect, text), text
     assert not tb.writer.partial_path(out).exists()
     assert (out.read_text() == "keep me") if case == "exists" else not out.exists()
