@@ -184,7 +184,8 @@ def lmo_test_set(root: Path, split: str, test_set: str, *, obj_ids: Iterable[int
 def tless_test_set(root: Path, test_set: str, *, obj_ids: Iterable[int] | None = None,
                    split_dir: str | None = None,
                    targets_path: Path | None = None, min_visib_fract: float = 0.0,
-                   definition: DatasetDef | None = None) -> list[QueryRecord]:
+                   definition: DatasetDef | None = None,
+                   stats: dict | None = None) -> list[QueryRecord]:
     """T-LESS BOP'19 test set: all instances of each target object in each target image.
 
     Parameters
@@ -196,7 +197,10 @@ def tless_test_set(root: Path, test_set: str, *, obj_ids: Iterable[int] | None =
     targets_path : Path, optional
         Target list; default ``root/test_targets_bop19.json``.
     min_visib_fract : float
-        Keep instances with ``scene_gt_info`` ``visib_fract`` at least this (0: keep all).
+        Keep instances with ``scene_gt_info`` ``visib_fract`` at least this (0: keep all;
+        BOP'19 and the paper evaluate T-LESS at 0.1, the definition's ``metric``).
+    stats : dict, optional
+        Receives ``visib_filtered``: the number of target instances below ``min_visib_fract``.
     """
     _check_test_set(test_set)
     tless = definition or load_dataset_def("tless")
@@ -206,7 +210,7 @@ def tless_test_set(root: Path, test_set: str, *, obj_ids: Iterable[int] | None =
     targets = read_test_targets(Path(targets_path or Path(root) / TARGETS_FILE))
     split_path = split_dir_of("tless", root, split_dir)
     scenes: dict[int, BopScene] = {}
-    records = []
+    records, filtered = [], 0
     for t in targets:
         if t["obj_id"] not in ids:
             continue
@@ -219,6 +223,10 @@ def tless_test_set(root: Path, test_set: str, *, obj_ids: Iterable[int] | None =
             info = scene.instance_info(t["im_id"], inst_id) or {}
             if float(info.get("visib_fract", 1.0)) >= min_visib_fract:
                 records.append(QueryRecord(t["scene_id"], t["im_id"], inst_id, t["obj_id"]))
+            else:
+                filtered += 1
+    if stats is not None:
+        stats["visib_filtered"] = filtered
     return by_object(records)
 
 
