@@ -13,8 +13,9 @@ Masks: ``mask`` is BOP's full (amodal) ``mask/``; where a dataset lacks it, the 
 silhouette at the GT pose (``mask_source="model"``). ``mask_visib`` is BOP's ``mask_visib/``;
 where a dataset has no such folder, the full mask (``visib_source="mask"``; right for LINEMOD,
 whose objects are not occluded). ``visib_fract`` comes from ``scene_gt_info`` when present,
-else it is measured on the source image. Depth (z-depth in the crop camera, mm) is kept on the
-visible mask only (elsewhere the sensor sees the occluder or the background).
+else it is measured on the source image. Depth (z-depth in the crop camera, mm) is the whole
+crop of the sensor depth: on occluded object pixels it is the occluder's, which VSD's visibility
+test needs (0 where the sensor has no value; BOP's VSD counts those pixels as visible).
 """
 
 from __future__ import annotations
@@ -205,5 +206,7 @@ def make_query_row(scene: BopScene, rec: QueryRecord, spec: CropSpec, *,
         if depth.shape != hw:
             raise BopFormatError(f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]}, "
                                  f"the RGB image {hw[1]}x{hw[0]}")
-        row["depth_mm"] = crop_depth_mm(depth, sampler, cam.K, R_c2v) * row["mask_visib"]
+        # the whole crop of the sensor depth, as the camera saw the scene (occluders included):
+        # VSD's visibility test needs the depth in front of the occluded object pixels
+        row["depth_mm"] = crop_depth_mm(depth, sampler, cam.K, R_c2v)
     return row

@@ -164,7 +164,8 @@ def test_lmo_rows_depth_and_masks(mini, lmo_bank):
                                    rtol=1e-6)
         mask, visib = bank.read("mask"), bank.read("mask_visib")
         depth = bank.read("depth_mm").astype(np.float64)
-        assert ((depth > 0) <= (visib > 0)).all() and (visib <= mask).all()
+        # the sensor's depth of the whole crop: also where the occluders / background are
+        assert (visib <= mask).all() and ((depth > 0) & (visib == 0)).any()
         config = bank.config
         for row, inst_id in enumerate((1, 2)):
             gt, K = scene.instance(3, inst_id), scene.frame_camera(3).K

@@ -12,7 +12,6 @@ import pytest
 from test_prepare import _run, _tless_args, _tless_folder, mini  # noqa: F401 (fixture)
 
 import template_bank as tb
-from matcher.prepare import main
 from matcher.protocols import lm_test_set, lm_train_set
 
 
