@@ -54,13 +54,15 @@ def test_swapping_checkpoints_reclaims_the_space_and_names_the_replaced(setup, t
     bank, a, b = setup
     local = _copy(bank, tmp_path, "t.h5")
     sha_a = ckpt.sha256_file(Path(a) / "model.safetensors")
-    assert index_main(["--checkpoint", a, "--bank", str(local)]) == 0
-    first = local.stat().st_size
-    capsys.readouterr()
-    for run in (b, a, b):
+    sizes = []
+    for run in (a, b, a, b):
         assert index_main(["--checkpoint", run, "--bank", str(local)]) == 0
+        sizes.append(local.stat().st_size)
     assert f"replacing the features of checkpoint {sha_a[:12]}" in capsys.readouterr().err
-    assert local.stat().st_size < 1.1 * first, (first, local.stat().st_size)
+    # The same features take the same space again: nothing of the replaced ones is left (the
+    # in-place delete left +1.6 % per swap on this bank, 14.8 -> 50.8 MB on the one).
+    for before, after in ((sizes[0], sizes[2]), (sizes[1], sizes[3])):
+        assert abs(after - before) < 0.002 * before, sizes
     assert validate_bank(local) == []  # the copy is a whole bank: templates, attributes, all
     with Bank(local) as got, Bank(bank) as orig:
         assert np.array_equal(got.read("rgb"), orig.read("rgb"))
