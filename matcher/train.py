@@ -15,7 +15,10 @@ Resume after an interrupt (same DIR; key=value may extend the run, e.g. ``epochs
 
 Writes DIR/model.safetensors, DIR/config.json (resolved config + architecture + bank
 checksums), DIR/state.pt (optimizer, scheduler, step, RNG; ``torch.load(weights_only=True)``)
-and DIR/metrics.jsonl (one JSON object per log step, validation and data summary).
+DIR/checkpoint.json (step + sha256 of those three, written last: ``--resume`` refuses files of
+different saves) and DIR/metrics.jsonl (one JSON object per log step, validation and data
+summary). A DIR holding a run is refused unless ``--resume`` or ``--overwrite``. Exit codes: 0
+done, 2 bad input (file / argument / config key named), 1 failed run, 130 interrupted.
 
 The loop below reads top to bottom: config -> data -> model -> optimiser -> (resume) ->
 epochs of (steps, validation Acc15, checkpoint). Deviations from the paper, documented: the
