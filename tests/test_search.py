@@ -129,3 +129,18 @@ def test_bad_input():
             index.scores(qs, use_mask=False)
     with pytest.raises(ValueError, match="backend"):
         SearchIndex(t, m, backend="faiss")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the device tool)")
+@pytest.mark.parametrize("flags", [dict(), dict(use_mask=False), dict(use_occlusion=False)])
+def test_cuda_search_equals_cpu_search(flags):
+    """The torch backend on CUDA (the GPU path) against the exhaustive CPU search."""
+    rng = np.random.default_rng(3)
+    t, m, qs = random_bank(rng, n=300, c=16, h=12, w=12, q=32)
+    obj = np.arange(len(t)) // 30
+    unmasked = flags.get("use_mask") is False
+    cpu = SearchIndex(t, m, obj, unmasked=unmasked)  # numba when installed, else torch on CPU
+    gpu = SearchIndex(t, m, obj, device="cuda", backend="torch", unmasked=unmasked)
+    a, b = cpu.topk(qs, 5, **flags), gpu.topk(qs, 5, **flags)
+    np.testing.assert_allclose(b.scores, a.scores, atol=2e-2)  # bf16 / fp16 stores
+    assert (a.rows[:, 0] == b.rows[:, 0]).mean() >= 0.95
