@@ -17,6 +17,8 @@ import json
 import sys
 from pathlib import Path
 
+from . import guard
+
 
 def load(paths) -> list[dict]:
     out = []
@@ -75,6 +77,7 @@ def main(argv=None) -> int:
         with open(args.append_to, "a") as f:
             f.write("\n" + md)
     out.write_text(md)
+    guard.add_to_report(out.parent, [out, fig])  # derived files: eval --overwrite may replace
     print(text)
     return 0
 

@@ -113,6 +113,17 @@ def finish_report(tmp: Path, out: Path, overwrite: bool) -> Path:
     return out
 
 
+def add_to_report(folder: Path, paths) -> None:
+    """Record files another matcher tool derived into a report (``matcher.compare``): they are
+    regenerable, so a later ``matcher.eval --overwrite`` may replace them."""
+    marker = _marker(folder)
+    if marker is None or not marker.get("complete"):
+        return
+    names = {str(Path(p).resolve().relative_to(folder.resolve())) for p in paths}
+    marker["files"] = sorted(set(marker.get("files", [])) | names)
+    (folder / REPORT_MARKER).write_text(json.dumps(marker, indent=1) + "\n")
+
+
 def drop_partial(out: Path) -> None:
     """Remove eval's own ``OUT.partial`` (after an interrupt or a failure)."""
     tmp = partial_dir(out)

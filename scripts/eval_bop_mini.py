@@ -1,7 +1,10 @@
 """The whole chain on real photographs: BOP frames -> query sets, CAD -> templates, evaluation.
 
-    python scripts/eval_bop_mini.py --checkpoint out/demo/run_local --out out/real \
-        [--bop ../shared/data/bop_mini] [--global-checkpoint out/demo/run_global]
+    python scripts/eval_bop_mini.py --demo out/demo --out out/real [--bop ../shared/data/bop_mini]
+    python scripts/eval_bop_mini.py --checkpoint RUN --out out/real [--global-checkpoint RUN2]
+
+``--demo DIR``: the local and global checkpoints that ``scripts/demo.py`` chose on its
+validation objects (``DIR/selection.json``). The real photographs are never used for a choice.
 
 The LINEMOD cat (obj 6, 3 frames) and the Occlusion-LINEMOD can and cat (obj 5, 6, one frame) of
 the small BOP sample are unseen objects for a network trained on the synthetic training set only
@@ -37,7 +40,8 @@ def run(cmd) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bop", default=str(ROOT.parent / "shared" / "data" / "bop_mini"))
-    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--demo", help="a scripts/demo.py folder: its chosen checkpoints")
+    ap.add_argument("--checkpoint", help="local-feature checkpoint (run or run/best)")
     ap.add_argument("--global-checkpoint", help="also evaluate this (global) checkpoint")
     ap.add_argument("--out", default="out/real")
     ap.add_argument("--tless", action="store_true",
@@ -46,6 +50,12 @@ def main(argv=None) -> int:
                          "per object, box crops, search within the known object, VSD")
     ap.add_argument("--tless-queries", type=int, default=20, help="scenes per T-LESS object")
     args = ap.parse_args(argv)
+    if args.demo:
+        chosen = json.loads((Path(args.demo) / "selection.json").read_text())
+        args.checkpoint = args.checkpoint or chosen["local"]["checkpoint"]
+        args.global_checkpoint = args.global_checkpoint or chosen["global"]["checkpoint"]
+    if not args.checkpoint:
+        ap.error("--checkpoint or --demo is required")
     bop, out, py = Path(args.bop), Path(args.out), sys.executable
     if not (bop / "lm" / "models").is_dir():
         sys.exit(f"eval_bop_mini: {bop} is not the bop_mini folder (no lm/models)")
@@ -66,8 +76,9 @@ def main(argv=None) -> int:
              "--preset", "lm", "--size", size, "--out", bank])
     # --reindex: the checkpoints share the bank, whose /features hold one checkpoint's at a time
     # --group banks: the cat frames are searched over can and cat templates (recognition counts)
+    # --overwrite: a rerun replaces this script's own previous reports (eval refuses others)
     ev = [py, "-m", "matcher.eval", "--bank", bank, "--queries", lm_q, lmo_q, "--figures", "8",
-          "--reindex", "--group", "banks"]
+          "--reindex", "--group", "banks", "--overwrite"]
     run([*ev, "--checkpoint", args.checkpoint, "--ablations", "--out", out / "report"])
     if args.global_checkpoint:
         run([*ev, "--checkpoint", args.global_checkpoint, "--out", out / "report_global"])
@@ -95,7 +106,7 @@ def tless(models: Path, out: Path, size: str, args) -> None:
              "bbox", "--set-query", "hemisphere=full", "--num-queries",
              args.tless_queries, "--scene-seed", "7", "--size", size, "--out", queries])
     run([py, "-m", "matcher.eval", "--bank", bank, "--queries", queries, "--known-object",
-         "--vsd", "--models", models, "--figures", "8", "--reindex", "--checkpoint",
+         "--vsd", "--models", models, "--figures", "8", "--reindex", "--overwrite", "--checkpoint",
          args.checkpoint, "--out", out / "report_tless"])
 
 

@@ -87,6 +87,13 @@ def test_previous_report_replaced_only_with_overwrite_and_only_its_files(setup, 
     assert (out / "metrics.json").read_text() == before
     assert eval_main(_args(run, local, [q], out, "--overwrite")) == 0
     assert (out / "metrics.json").is_file() and not (tmp_path / "ev.partial").exists()
+    from matcher.compare import main as compare_main
+
+    # matcher.compare's files are derived (recorded in the marker): --overwrite replaces them
+    assert compare_main([str(out / "metrics.json"), "--append-to", str(out / "report.md")]) == 0
+    assert (out / "comparison.md").is_file()
+    assert eval_main(_args(run, local, [q], out, "--overwrite")) == 0
+    assert not (out / "comparison.md").exists()
     (out / "notes.md").write_text("mine")  # added by a person: eval must not delete it
     assert eval_main(_args(run, local, [q], out, "--overwrite")) == 2
     assert "notes.md was not written by matcher.eval" in capsys.readouterr().err
