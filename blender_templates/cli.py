@@ -1,8 +1,10 @@
 """Command line of the renderer: ``python scripts/render.py ARGS`` or
 ``blender --background --python scripts/render.py -- ARGS``.
 
-Exit codes: 0 success; 1 runtime failure (Blender error, interrupted; ``OUT.partial`` is kept
-for ``--resume``); 2 bad arguments or bad input (nothing is left behind).
+Exit codes: 0 success; 1 runtime failure (Blender error; ``OUT.partial`` is kept for
+``--resume``); 2 bad arguments or bad input, including options that do not apply and an ``--out``
+that another writer holds (nothing is left behind); 130 interrupted (Ctrl-C / SIGINT):
+``OUT.partial`` is kept for ``--resume`` when it has committed rows, else removed.
 """
 
 from __future__ import annotations
@@ -15,7 +17,10 @@ from pathlib import Path
 
 from template_bank.sphere import HEMISPHERES
 
-from .errors import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUNTIME, InputError, TemplateRenderError
+from . import argcheck, interrupt
+from .errors import EXIT_OK, EXIT_RUNTIME, InputError, TemplateRenderError
+
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 
 PRESET_CHOICES = ("lm", "lm-train", "tless", "tless-dense", "custom")
 EPILOG = """\
@@ -36,7 +41,7 @@ presets (icosphere level / hemisphere / in-plane steps; 400 mm):
   tless-dense 4/full/36 (2562x36)   custom: --level --hemisphere --inplane-steps --distance-mm
 
 exit codes: 0 ok, 1 runtime failure (OUT.partial kept: rerun with --resume), 2 bad arguments
-or bad input (nothing written)
+or bad input (nothing written), 130 interrupted (OUT.partial kept if it has rows, else removed)
 """
 
 
@@ -92,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="move the bounding-box centre of each mesh to the origin (changes the "
                         "object frame; BOP models are already centred, so off by default)")
     g = p.add_argument_group("viewpoints")
-    g.add_argument("--preset", choices=PRESET_CHOICES, default="lm",
+    g.add_argument("--preset", choices=PRESET_CHOICES,
                    help="viewpoint set (default: lm = 301 upper-hemisphere views)")
     g.add_argument("--level", type=int, help="custom: icosphere subdivision level (3 = 642 "
                                              "vertices, 4 = 2562)")
@@ -102,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "(k * 360 / steps deg)")
     g.add_argument("--distance-mm", type=float, help="custom: camera distance (default 400)")
     g = p.add_argument_group("images")
-    g.add_argument("--size", type=int, default=224, help="template side in px (default 224; 64 "
+    g.add_argument("--size", type=int, help="template side in px (default 224; 64 "
                                                          "for the Base network)")
     g.add_argument("--box-side-mm", type=float,
                    help="side of the virtual square around the object that spans the crop "
@@ -114,10 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="intrinsics (px) of --full-frame renders")
     g.add_argument("--frame-size", type=_float_list(2), metavar="WxH",
                    help="image size of --full-frame renders (default 640x480)")
-    g.add_argument("--inplane", choices=("rotate", "render"), default="rotate",
+    g.add_argument("--inplane", choices=("rotate", "render"),
                    help="in-plane variants: rotate one render exactly (default) or render each")
     g = p.add_argument_group("engine")
-    g.add_argument("--engine", choices=("cycles", "workbench"), default="cycles",
+    g.add_argument("--engine", choices=("cycles", "workbench"),
                    help="Cycles path tracing (default) or Workbench (fast preview, needs EGL)")
     g.add_argument("--samples", type=int, help="Cycles samples per pixel (default: automatic, "
                                                "see config.py)")
@@ -125,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="OpenImageDenoise (default auto: when available, for >= 128 px)")
     g.add_argument("--threads", type=int, help="CPU threads (default: all)")
     g.add_argument("--seed", type=int, help="Cycles sampling seed (default 0)")
+    g.add_argument("--config", type=Path, metavar="FILE.json",
+                   help="JSON object of config keys (as --set; a 'queries' object holds "
+                        "--set-query keys); flags and --set override it")
     g.add_argument("--set", type=_key_value, action="append", default=[], metavar="KEY=VALUE",
                    help="override any key of blender_templates.config.DEFAULT_CONFIG (JSON "
                         "value), e.g. --set world_grey=0.1; repeatable")
@@ -163,10 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _overrides(args) -> dict:
-    over = {"size_px": args.size, "engine": args.engine, "inplane": args.inplane}
-    for key, value in (("samples", args.samples), ("denoise", args.denoise),
-                       ("threads", args.threads), ("seed", args.seed),
+def _overrides(args, from_file: dict) -> dict:
+    over = dict(from_file)
+    for key, value in (("size_px", args.size), ("engine", args.engine),
+                       ("inplane", args.inplane), ("samples", args.samples),
+                       ("denoise", args.denoise), ("threads", args.threads), ("seed", args.seed),
                        ("box_side_mm", args.box_side_mm)):
         if value is not None:
             over[key] = value
@@ -204,8 +213,8 @@ def _viewpoints(args):
         raise InputError(f"--preset custom: {err}") from err
 
 
-def _query_overrides(args) -> dict:
-    over = {}
+def _query_overrides(args, from_file: dict | None = None) -> dict:
+    over = dict(from_file or {})
     for key, value in (("crop", args.crop), ("backgrounds", args.backgrounds),
                        ("min_visib", args.min_visib), ("seed", args.scene_seed)):
         if value is not None:
@@ -218,30 +227,38 @@ def _query_overrides(args) -> dict:
     return over
 
 
-def make_job(args):
-    """(Job, config) from parsed arguments; raises InputError for bad values (QueryJob and
-    (config, query config) with --mode queries)."""
+def _configs(args) -> tuple[dict, dict | None]:
+    """(render config, query config or None) from --config, the flags and --set."""
     from .config import make_config
-    from .job import Job
-    from .sources import discover
 
+    from_file = argcheck.load_config_file(args.config) if args.config else {}
+    file_queries = from_file.pop("queries", None)
+    if file_queries is not None and (args.mode != "queries" or not isinstance(file_queries,
+                                                                            dict)):
+        raise InputError(f"--config {args.config}: 'queries' is an object of query-scene "
+                         f"settings and applies to --mode queries only")
     try:
-        cfg = make_config(_overrides(args))
+        cfg = make_config(_overrides(args, from_file))
     except ValueError as err:
-        raise InputError(str(err)) from err
+        where = f"--config {args.config} / " if args.config else ""
+        raise InputError(f"{where}{err}") from err
+    argcheck.refuse_inapplicable_config(args, cfg)
     if args.mode == "queries":
         if args.full_frame:
             raise InputError("--full-frame does not go with --mode queries")
         from .queries import make_query_config
 
-        qcfg = make_query_config(_query_overrides(args))
-    elif _query_overrides(args) or args.num_queries != 10:
+        return cfg, make_query_config(_query_overrides(args, file_queries))
+    if _query_overrides(args) or args.num_queries != 10:
         raise InputError("--num-queries, --crop, --backgrounds, --min-visib, --scene-seed, "
                          "--no-augment, --test-set and --set-query go with --mode queries")
-    viewpoints = _viewpoints(args) if args.mode == "templates" else None
+    return cfg, None
+
+
+def _check_out(args) -> Path:
+    out = args.out
     if args.resume and args.overwrite:
         raise InputError("--resume and --overwrite contradict each other")
-    out = args.out
     if out.exists() and out.is_dir():
         raise InputError(f"--out {out} is a folder; give a file name such as {out}/bank.h5")
     if out.exists() and not (args.overwrite or args.resume):
@@ -252,10 +269,26 @@ def make_job(args):
         except OSError as err:
             raise InputError(f"--out {out}: cannot create the output folder {out.parent} "
                              f"({err.strerror or err})") from err
+    argcheck.refuse_live_writer(out)  # before the warning below, which would be wrong then
     if Path(f"{out}.partial").exists() and not args.resume:
         print(f"warning: {out}.partial (an interrupted render) exists and will be replaced; "
               f"pass --resume to continue it instead", file=sys.stderr)
+    return out
+
+
+def make_job(args):
+    """(Job, config) from parsed arguments; raises InputError for bad values (QueryJob and
+    (config, query config) with --mode queries)."""
+    from .job import Job
+    from .sources import discover
+
+    argcheck.refuse_inapplicable(args)
+    argcheck.apply_defaults(args)
+    cfg, qcfg = _configs(args)
+    viewpoints = _viewpoints(args) if args.mode == "templates" else None
+    out = _check_out(args)
     sources = discover(args.models, args.obj_ids, args.units)
+    argcheck.refuse_out_is_input(out, sources)
     named = args.models.startswith(("builtin:", "training:"))
     models = args.models if named else str(Path(args.models).resolve())
     if args.mode == "queries":
@@ -279,9 +312,62 @@ def make_job(args):
                args.shard_index, args.resume, args.overwrite, not args.quiet), cfg
 
 
+def _after_interrupt(out: Path) -> str:
+    """Keep ``OUT.partial`` when it has committed rows (``--resume`` continues it); remove it
+    when it has none (nothing to resume). Never touch one that a live writer holds."""
+    from template_bank.lock import live_writer
+
+    partial = Path(f"{out}.partial")
+    if not partial.exists():
+        return "nothing was written"
+    if live_writer(out) is not None:
+        return f"{partial} belongs to another writer; left alone"
+    rows = _committed_rows(partial)
+    if rows is None:
+        return f"{partial} kept (unreadable here); --resume continues it or starts over"
+    if rows == 0:
+        partial.unlink(missing_ok=True)
+        return f"no rows were committed; {partial} removed"
+    return f"{partial} kept ({rows} rows committed); rerun with --resume to continue"
+
+
+def _committed_rows(partial: Path) -> int | None:
+    import h5py
+
+    try:
+        h5 = h5py.File(partial, "r")
+    except OSError:
+        return None  # unreadable: keep it, --resume decides (it starts over if damaged)
+    with h5:
+        kind = h5.attrs.get("kind")
+        kind = kind.decode() if isinstance(kind, bytes) else kind
+        group = h5.get(str(kind))
+        # Interrupted while the writer was creating the file: nothing was committed yet.
+        return int(group.attrs.get("rows_committed", 0)) if group is not None else 0
+
+
+def _interrupted(out: Path) -> int:
+    print(f"interrupted: {_after_interrupt(out)}", file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
+def _failed(out: Path, err: Exception) -> int:
+    """Exit code and message of a failed job (bad input: 2, anything else: 1)."""
+    if interrupt.requested():  # e.g. Blender turned the Ctrl-C into an operator error
+        return _interrupted(out)
+    if isinstance(err, TemplateRenderError):
+        print(f"error: {err}", file=sys.stderr)
+        return err.exit_code
+    traceback.print_exc()
+    print(f"error: {type(err).__name__}: {err}\n({out}.partial kept; rerun with --resume to "
+          f"continue)", file=sys.stderr)
+    return EXIT_RUNTIME
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` (without the program name), render, print the summary; exit code."""
     args = build_parser().parse_args(argv)
+    interrupt.install()
     try:
         job, cfg = make_job(args)
         if args.mode == "queries":
@@ -292,21 +378,10 @@ def main(argv: list[str] | None = None) -> int:
             from .job import run_job
 
             result = run_job(job, cfg)
-    except InputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except TemplateRenderError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return EXIT_RUNTIME
     except KeyboardInterrupt:
-        print(f"interrupted: {args.out}.partial kept; rerun with --resume to continue",
-              file=sys.stderr)
-        return EXIT_RUNTIME
+        return _interrupted(args.out)
     except Exception as err:  # noqa: BLE001 - report and keep OUT.partial
-        traceback.print_exc()
-        print(f"error: {type(err).__name__}: {err}\n({args.out}.partial kept; rerun with "
-              f"--resume to continue)", file=sys.stderr)
-        return EXIT_RUNTIME
+        return _failed(args.out, err)
     engine = result.engine
     detail = (f"{engine.get('samples')} spp, denoiser {engine.get('denoiser')}"
               if engine.get("engine") == "cycles" else engine.get("engine"))

@@ -21,7 +21,7 @@ from template_bank.crops import template_K
 from template_bank.poses import apply_inplane
 from template_bank.sphere import TemplateViews, ViewpointSpec
 
-from . import __version__, inplane
+from . import __version__, inplane, interrupt
 from .errors import InputError
 from .geometry import check_fit
 from .outputs import finalize
@@ -200,6 +200,7 @@ def run_job(job: Job, cfg: dict) -> JobResult:
         total = sum(len(g.rows) for g in groups)
         rendered = _render_all(job, cfg, renderer, writer, views, todo, (K, width, height),
                                canvas, Progress(total, skipped, enabled=job.progress), warnings)
+        interrupt.check()
         out = writer.close()
     except InputError:
         writer.abort()
@@ -234,6 +235,7 @@ def _render_all(job, cfg, renderer, writer, views, todo, camera, canvas, progres
         else:
             renderer.set_intrinsics(K, width, height)
         for group in groups:
+            interrupt.check()  # a Ctrl-C swallowed by a callback still stops the job here
             outs = _render_group(renderer, group, views, K, width, height, cfg, canvas)
             for row, out in zip(group.rows.tolist(), outs, strict=True):
                 if not out["mask"].any():

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,6 +86,10 @@ def _object_name(obj_id: int, path: Path) -> str:
 def _from_folder(folder: Path, obj_ids: list[int] | None, units: str) -> list[MeshSource]:
     info_path = folder / "models_info.json"
     info = _read_models_info(info_path) if info_path.exists() else {}
+    if not info_path.exists():  # said once, by name: symmetries feed the pose errors
+        print(f"warning: {folder} has no models_info.json: the objects get no symmetries "
+              f"(symmetric objects will be scored as asymmetric) and diameters measured from "
+              f"the meshes", file=sys.stderr)
     files = {}
     for path in sorted(folder.iterdir()):
         match = _OBJ_FILE.match(path.stem)
@@ -144,9 +149,12 @@ def discover(models: str, obj_ids: list[int] | None = None,
     path = Path(models)
     if not path.exists():
         raise InputError(f"--models {models}: no such file or folder")
-    if path.is_dir():
-        return _from_folder(path, obj_ids, units)
-    return _from_file(path, obj_ids, units)
+    sources = _from_folder(path, obj_ids, units) if path.is_dir() else _from_file(
+        path, obj_ids, units)
+    for source in sources:  # Blender's PLY importer aborts the process on a bad header
+        if source.path.suffix.lower() == ".ply":
+            check_ply_header(source.path, source.label)
+    return sources
 
 
 def resolve_units(source: MeshSource, diameter_file_units: float) -> str:
@@ -257,3 +265,74 @@ def non_finite_vertices(path: Path) -> int:
     except (ValueError, IndexError, KeyError, OSError):
         return 0  # unreadable here: the importer reports it
     return 0
+
+
+_PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+_PLY_KEYWORDS = ("comment", "obj_info", "format", "element", "property", "end_header")
+
+
+def check_ply_header(path: Path, label: str) -> None:
+    """InputError naming the file and line unless the PLY header is well formed (and a binary
+    body holds at least the bytes its fixed-size elements declare)."""
+    with open(path, "rb") as handle:
+        first = handle.readline()
+        if first.strip() != b"ply":
+            raise InputError(f"{label}: not a PLY file (line 1 is {first[:40]!r}, expected "
+                             f"'ply')")
+        elements: list[list] = []  # [name, count, bytes per row or None]
+        fmt = None
+        for number in range(2, 10_000):
+            raw = handle.readline()
+            if not raw:
+                raise InputError(f"{label}: PLY header has no end_header (truncated file?)")
+            parts = raw.decode("latin-1").split()
+            if parts == ["end_header"]:
+                break
+            fmt = _ply_header_line(parts, number, label, elements) or fmt
+        body = path.stat().st_size - handle.tell()
+    _check_ply_body(fmt, elements, body, label)
+
+
+def _ply_header_line(parts: list[str], number: int, label: str, elements: list) -> str | None:
+    """Check one header line; returns the format for a 'format' line."""
+    def bad(why: str):
+        return InputError(f"{label}: bad PLY header, line {number} {' '.join(parts)!r}: {why}")
+
+    if not parts or parts[0] not in _PLY_KEYWORDS:
+        raise bad(f"expected one of {', '.join(_PLY_KEYWORDS)}")
+    if parts[0] == "format":
+        if len(parts) != 3 or parts[1] not in _PLY_FORMATS:
+            raise bad(f"expected 'format {{{'|'.join(_PLY_FORMATS)}}} 1.0'")
+        return parts[1]
+    if parts[0] == "element":
+        if len(parts) != 3 or not parts[2].isdigit():
+            raise bad("expected 'element NAME COUNT' with a non-negative integer COUNT")
+        elements.append([parts[1], int(parts[2]), 0])
+    elif parts[0] == "property":
+        types = parts[2:4] if parts[1:2] == ["list"] else parts[1:2]
+        if not elements:
+            raise bad("a property before any element")
+        if len(parts) != (5 if parts[1] == "list" else 3) or any(t not in _PLY_TYPES
+                                                                 for t in types):
+            raise bad(f"expected 'property TYPE NAME' or 'property list TYPE TYPE NAME', "
+                      f"TYPE one of {', '.join(_PLY_TYPES)}")
+        row = elements[-1]
+        size = None if parts[1] == "list" else int(_PLY_TYPES[parts[1]][1])
+        row[2] = None if row[2] is None or size is None else row[2] + size
+    return None
+
+
+def _check_ply_body(fmt: str | None, elements: list, body: int, label: str) -> None:
+    if fmt is None:
+        raise InputError(f"{label}: PLY header has no 'format' line")
+    if fmt == "ascii":
+        return
+    need = 0
+    for _name, count, row_bytes in elements:  # fixed-size elements up to the first list
+        if row_bytes is None:
+            break
+        need += count * row_bytes
+    if body < need:
+        raise InputError(f"{label}: truncated PLY: the header declares {need} bytes of "
+                         f"{', '.join(f'{c} {n}' for n, c, _ in elements)} data, the file holds "
+                         f"{body}")
