@@ -6,8 +6,9 @@ the same ``--out`` used to unlink the first one's live ``OUT.partial`` and creat
 first then validated and renamed the *second* one's file and reported its own row count. The lock
 file names its owner (pid, host), is created atomically (a hard link of a finished temporary
 file, or ``O_CREAT | O_EXCL`` where links are not supported), and is removed when the writer
-closes or aborts. A lock whose owner is gone (same host, pid not alive) is taken over with a
-message; a lock of another host is never guessed about: the message says how to remove it.
+closes or aborts. A lock whose owner is gone (same host, pid not alive; or an earlier run of
+the same requeued SLURM job, by ``SLURM_JOB_ID`` and ``SLURM_RESTART_COUNT``) is taken over with
+a message; a lock of another host is never guessed about: the message says how to remove it.
 """
 
 from __future__ import annotations
@@ -81,10 +82,26 @@ def live_writer(out: str | os.PathLike) -> str | None:
     return describe(owner)
 
 
+def _slurm_run() -> dict | None:
+    """This process's SLURM job and restart count (a requeued job keeps its id)."""
+    job = os.environ.get("SLURM_JOB_ID")
+    if not job:
+        return None
+    return {"job_id": job, "restart": int(os.environ.get("SLURM_RESTART_COUNT", "0") or 0)}
+
+
+def _earlier_run_of_this_job(owner: dict) -> bool:
+    """The owner was an earlier run of this same SLURM job (it was requeued, possibly onto
+    another node): SLURM ends a run before it requeues it, so that owner is gone."""
+    mine, theirs = _slurm_run(), owner.get("slurm")
+    return bool(mine and isinstance(theirs, dict) and theirs.get("job_id") == mine["job_id"]
+                and int(theirs.get("restart", 0)) < mine["restart"])
+
+
 def _is_stale(path: Path, owner: dict) -> bool:
     if owner and owner.get("host") == socket.gethostname() and owner.get("pid") == os.getpid():
         return str(path) not in _HELD  # our own pid, but no live writer: left by a leak
-    return owner_alive(owner) is False
+    return owner_alive(owner) is False or _earlier_run_of_this_job(owner)
 
 
 def _release(path: str) -> None:
@@ -129,7 +146,7 @@ class WriterLock:
     def _record(self) -> str:
         return json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "what": self.what,
                            "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-                           "argv": sys.argv[:8]})
+                           "argv": sys.argv[:8], "slurm": _slurm_run()})
 
     def _create(self) -> bool:
         """Create the lock file atomically, with its content; False when it exists."""
@@ -169,9 +186,10 @@ class WriterLock:
             moved.unlink(missing_ok=True)
             raise LockedError(self._refusal(read_owner(self.path) or {}))
         moved.unlink(missing_ok=True)
-        print(f"warning: {self.path}: taking over the lock of {describe(owner)}, which is no "
-              f"longer running (its {self.out.name}.partial is resumed or replaced)",
-              file=sys.stderr)
+        why = "an earlier run of this SLURM job" if _earlier_run_of_this_job(owner) else \
+            "no longer running"
+        print(f"warning: {self.path}: taking over the lock of {describe(owner)}, {why} (its "
+              f"{self.out.name}.partial is resumed or replaced)", file=sys.stderr)
 
     def _refusal(self, owner: dict) -> str:
         alive = owner_alive(owner)

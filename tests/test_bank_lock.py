@@ -172,3 +172,23 @@ def test_file_held_by_a_live_writer_is_not_called_truncated(tmp_path):
     assert run.returncode == 1
     assert f"being written by pid {proc.pid} on host {socket.gethostname()}" in run.stderr
     assert "truncated" not in run.stderr, run.stderr
+
+
+def test_requeued_slurm_job_takes_over_its_earlier_runs_lock(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "bank.h5"
+    record = {"pid": 4242, "host": "node-3", "created_utc": "2026-01-01T00:00:00+00:00",
+              "slurm": {"job_id": "77", "restart": 0}}
+    lock_path(out).write_text(json.dumps(record))
+    monkeypatch.setenv("SLURM_JOB_ID", "78")  # another job: never guessed about
+    monkeypatch.setenv("SLURM_RESTART_COUNT", "1")
+    with pytest.raises(LockedError, match="node-3"):
+        tb.BankWriter(out, "templates", (32, 32), config={}, producer="t", mode="resume")
+    monkeypatch.setenv("SLURM_JOB_ID", "77")
+    monkeypatch.setenv("SLURM_RESTART_COUNT", "0")  # the same run on two nodes: refused
+    with pytest.raises(LockedError, match="node-3"):
+        tb.BankWriter(out, "templates", (32, 32), config={}, producer="t", mode="resume")
+    monkeypatch.setenv("SLURM_RESTART_COUNT", "1")  # requeued onto another node
+    w = tb.BankWriter(out, "templates", (32, 32), config={}, producer="t", mode="resume")
+    assert "an earlier run of this SLURM job" in capsys.readouterr().err
+    w.abort()
+    assert not lock_path(out).exists()
