@@ -227,8 +227,17 @@ def _preflight(args, out: Path):
     objects, the --vsd meshes."""
     guard.check_report_out(out, args.overwrite)
     read_config(args.checkpoint)
+    if args.batch < 1:
+        raise inputs.InputError(f"--batch {args.batch}: must be >= 1")
+    try:  # parsed again per query set; a bad token must fail now, not after the first set
+        _variants(args, False)
+    except ValueError as err:
+        raise inputs.InputError(f"--deltas {args.deltas!r}: {err}") from None
     objects = inputs.parse_objects(args.objects)
-    have = inputs.bank_objects(inputs.open_banks(args.bank, "--bank"))
+    tbanks = inputs.open_banks(args.bank, "--bank")
+    have = inputs.bank_objects(tbanks)
+    for b in tbanks:
+        b.close()  # the features may be (re)written into these files next
     inputs.check_objects(objects, have, args.bank)
     qbanks = inputs.open_banks(args.queries, "--queries")
     for qb in qbanks:

@@ -96,21 +96,22 @@ def index_bank(model, sha: str, bank_path, *, batch: int = 64, dtype: str = "flo
         print(f"{bank_path}: resuming the features of {sha[:12]} at row {start}",
               file=sys.stderr)
     reader = Bank(bank_path)  # a second handle for the images (HDF5 allows r + r+ in-process)
+    bar = tqdm(total=n, initial=start, desc=f"features {Path(bank_path).name}", unit="tpl",
+               disable=not progress)
     try:
-        bar = tqdm(total=n, initial=start, desc=f"features {Path(bank_path).name}", unit="tpl",
-                   disable=not progress)
         for s in range(start, n, batch):
             imgs, masks = template_batch(reader, range(s, min(n, s + batch)), size)
             f, m = features_of(model, imgs.to(device), masks.to(device))
             writer.write(s, f.cpu().numpy().astype(dtype), m.cpu().numpy().astype(np.uint8))
             bar.update(len(f))
-        bar.close()
     except BaseException:  # SIGINT or an error: committed rows stay, the lock is given back
+        bar.close()  # ends the bar's line, so that the error message gets its own
         with contextlib.suppress(BankError):
             writer.close()  # raises "written for k of n rows" after closing: expected here
         raise
     finally:
         reader.close()
+    bar.close()
     writer.close()
     return FeatureSet.from_bank(Bank(bank_path))
 

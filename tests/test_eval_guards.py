@@ -131,6 +131,8 @@ def test_unknown_objects_and_second_query_set_refused_before_compute(setup, tmp_
     assert "--objects: [5555] not in the template banks" in err and "[1, 2]" in err
     assert eval_main(_args(run, local, [q], out, "--objects", "1,x")) == 2
     assert "'x' is not an object id" in capsys.readouterr().err
+    assert eval_main(_args(run, local, [q], out, "--ablations", "--deltas", "0.1,x")) == 2
+    assert "--deltas '0.1,x'" in capsys.readouterr().err
     assert eval_main(_args(run, local, [q, other], out)) == 2  # fails before the first set runs
     err = capsys.readouterr().err
     assert f"{other}: no object in common" in err

@@ -93,3 +93,26 @@ def test_killed_mid_way_and_rerun_gives_bit_identical_features(setup, tmp_path, 
     assert f"at row {done}" in capsys.readouterr().err  # resumed, not recomputed
     for x, y in zip(_maps(whole), _maps(killed), strict=True):
         assert np.array_equal(x, y)
+
+
+def test_sigint_exits_130_keeping_the_committed_rows(setup, tmp_path):
+    bank, a, _ = setup
+    local = _copy(bank, tmp_path, "t.h5")
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TQDM_MININTERVAL": "0"}
+    proc = subprocess.Popen([sys.executable, "-m", "matcher.index", "--checkpoint", a, "--bank",
+                             str(local), "--batch", "2"], cwd=ROOT, env=env,
+                            stderr=subprocess.PIPE)
+    text = b""
+    while proc.poll() is None:
+        text += proc.stderr.read(1)
+        if (m := re.findall(rb"(\d+)/602", text)) and int(m[-1]) >= 20:
+            proc.send_signal(signal.SIGINT)
+            break
+    text += proc.communicate(timeout=60)[1]
+    assert proc.returncode == 130, text[-400:]
+    lines = [x for x in text.decode().splitlines() if x.startswith("matcher.index")]
+    assert lines == ["matcher.index: interrupted: the rows written so far are kept; rerun to "
+                     "resume"] and b"Traceback" not in text
+    assert not Path(f"{local}.lock").exists()  # the writer lock was given back
+    with Bank(local) as b:
+        assert 20 <= int(b._file()["features"].attrs["rows_committed"]) < 602
