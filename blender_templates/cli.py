@@ -3,8 +3,8 @@
 
 Exit codes: 0 success; 1 runtime failure (Blender error; ``OUT.partial`` is kept for
 ``--resume``); 2 bad arguments or bad input, including options that do not apply and an ``--out``
-that another writer holds (nothing is left behind); 130 interrupted (Ctrl-C / SIGINT):
-``OUT.partial`` is kept for ``--resume`` when it has committed rows, else removed.
+that another writer holds (nothing is left behind); 130 interrupted (Ctrl-C / SIGINT; 143 for
+SIGTERM): ``OUT.partial`` is kept for ``--resume`` when it has committed rows, else removed.
 """
 
 from __future__ import annotations
@@ -19,8 +19,6 @@ from template_bank.sphere import HEMISPHERES
 
 from . import argcheck, interrupt
 from .errors import EXIT_OK, EXIT_RUNTIME, InputError, TemplateRenderError
-
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 
 PRESET_CHOICES = ("lm", "lm-train", "tless", "tless-dense", "custom")
 EPILOG = """\
@@ -348,7 +346,7 @@ def _committed_rows(partial: Path) -> int | None:
 
 def _interrupted(out: Path) -> int:
     print(f"interrupted: {_after_interrupt(out)}", file=sys.stderr)
-    return EXIT_INTERRUPTED
+    return interrupt.exit_code()  # 130 (Ctrl-C), 143 (SIGTERM)
 
 
 def _failed(out: Path, err: Exception) -> int:

@@ -10,17 +10,24 @@ failed or interrupted launch keeps the shards and their ``.partial`` files: reru
 command with ``--resume`` (after ``--``) to continue. Each shard gets ``--threads`` =
 cores / jobs unless the render arguments set it.
 
-On a cluster, run one shard per task and merge at the end, e.g. a SLURM job array::
+On a cluster, run one shard per task and merge at the end, e.g. a SLURM job array
+(``render.sbatch``)::
 
     #!/bin/bash
-    #SBATCH --array=0-15 --cpus-per-task=4
+    #SBATCH --array=0-15 --cpus-per-task=4 --requeue
     python scripts/render.py --models models/ --preset tless \\
         --out shards/s$SLURM_ARRAY_TASK_ID.h5 --num-shards 16 \\
         --shard-index $SLURM_ARRAY_TASK_ID --threads 4 --resume --quiet
-    # then, once all tasks are done:
-    python -m template_bank merge bank.h5 $(ls shards/s*.h5 | sort -V)
 
-(``--resume`` makes a requeued task continue where it stopped.) With Ray installed
+and a merge that runs only if every task succeeded::
+
+    jid=$(sbatch --parsable render.sbatch)
+    sbatch --dependency=afterok:$jid --kill-on-invalid-dep=yes \\
+        --wrap 'python -m template_bank merge bank.h5 $(ls shards/s*.h5 | sort -V)'
+
+(``--resume`` makes a requeued task continue where it stopped, taking over its earlier run's
+``OUT.lock``; ``merge`` refuses a set with a missing shard or shards of different settings, so a
+failed task cannot be skipped silently.) With Ray installed
 (``pip install ray``), :mod:`blender_templates.ray_launch` does the same on a Ray cluster.
 """
 

@@ -170,10 +170,10 @@ def test_second_render_to_the_same_out_is_refused(tmp_path):
         assert bank.config["render"]["samples"] == 1 and len(bank) == 71  # the first's rows
 
 
-def _interrupt(proc):
-    """SIGINT while the render is paused where the test saw it (no race with a fast render)."""
+def _interrupt(proc, signum=signal.SIGINT):
+    """A signal while the render is paused where the test saw it (no race with a fast render)."""
     proc.send_signal(signal.SIGSTOP)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     proc.send_signal(signal.SIGCONT)
     return proc.communicate(timeout=120)[1]
 
@@ -186,13 +186,14 @@ def _rows(partial):
         return 0
 
 
-def test_ctrl_c_exits_130_and_keeps_a_resumable_partial(tmp_path):
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_exits_130_and_keeps_a_resumable_partial(tmp_path, signum, code):
     out = tmp_path / "bank.h5"
     partial = out.with_name(out.name + ".partial")
     proc = _start([*SLOW, "--set", "batch_rows=4", "--out", out])
     _wait_for(lambda: _rows(partial) > 0, proc)
-    stderr = _interrupt(proc)
-    assert proc.returncode == 130, stderr
+    stderr = _interrupt(proc, signum)  # SIGTERM: scancel or a SLURM time limit
+    assert proc.returncode == code, stderr
     assert f"{partial} kept" in stderr and "--resume" in stderr, stderr
     assert partial.exists() and not out.exists() and not lock_path(out).exists()
     resumed = run_render([*SLOW, "--set", "batch_rows=4", "--resume", "--out", out])
