@@ -85,7 +85,9 @@ def index_bank(model, sha: str, bank_path, *, batch: int = 64, dtype: str = "flo
                                  or tuple(old.shape[1:]) != (channels, *grid))
     if stale:
         print(f"{bank_path}: replacing the features of checkpoint {old.checkpoint_sha256[:12]} "
-              f"({old.extractor}, {old.shape}) by those of {sha[:12]}", file=sys.stderr)
+              f"({old.extractor}, {old.shape}) by those of {sha[:12]} (the bank, "
+              f"{os.path.getsize(bank_path) / 2**20:.1f} MB, is rewritten without them first)",
+              file=sys.stderr)
     bank.close()
     if stale:
         drop_features(bank_path)
