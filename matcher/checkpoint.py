@@ -18,10 +18,13 @@ manifest (written before it existed) still loads, with a warning.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import pickle
+import signal
+import threading
 from pathlib import Path
 
 import torch
@@ -57,9 +60,30 @@ def _atomic(path: Path, write) -> str:
     return sha
 
 
+@contextlib.contextmanager
+def _sigint_after():
+    """Hold a SIGINT until the block is done: Ctrl-C during a save would otherwise leave files
+    of two steps, which ``verify`` refuses (the run could not resume)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda *a: caught.append(a))
+    try:
+        yield
+    finally:  # None: a handler not set from Python; restore Python's default then
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
 def save(out: str | os.PathLike, model: torch.nn.Module, record: dict,
          state: dict | None = None) -> None:
-    out = Path(out)
+    with _sigint_after():
+        _save(Path(out), model, record, state)
+
+
+def _save(out: Path, model: torch.nn.Module, record: dict, state: dict | None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     where = {k: record.get(k, 0) for k in ("step", "epoch", "batch")}

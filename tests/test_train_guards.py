@@ -148,3 +148,19 @@ def test_sigint_exits_130_and_keeps_the_checkpoint(tmp_path, tiny):
     assert "Traceback" not in err and "--resume continues" in err.strip().splitlines()[-1]
     assert ckpt.verify(out) is None  # the kept checkpoint is whole and resumable
     assert ckpt.load_state(out)["step"] >= 1
+
+
+def test_sigint_during_a_save_is_held_until_the_checkpoint_is_whole(tmp_path):
+    from matcher.models import build_model
+
+    class InterruptedWhileSaving(type(build_model("base", input_size=32, feature_dim=8))):
+        def state_dict(self, *a, **k):  # Ctrl-C arrives in the middle of ckpt.save
+            os.kill(os.getpid(), signal.SIGINT)
+            return super().state_dict(*a, **k)
+
+    model = build_model("base", input_size=32, feature_dim=8)
+    model.__class__ = InterruptedWhileSaving
+    with pytest.raises(KeyboardInterrupt):
+        ckpt.save(tmp_path, model, {"step": 3, "epoch": 1}, {"step": 3, "epoch": 1})
+    assert ckpt.verify(tmp_path) is None  # all files and the manifest of step 3
+    assert json.loads((tmp_path / ckpt.MANIFEST).read_text())["step"] == 3
