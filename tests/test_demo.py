@@ -17,13 +17,16 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.slow, pytest.mark.render]
 
 
+SMALL = ["--train-objects", "1000,1002,1005,1100", "--val-objects", "1300,1301",
+         "--test-objects", "1008,1009"]
+
+
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    cmd = [sys.executable, "scripts/demo.py", "--out", str(out),
-           "--train-objects", "1000,1002,1005,1100", "--test-objects", "1008,1009",
-           "--train-queries", "40", "--test-queries", "8", "--epochs", "2"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1500)
+    cmd = [sys.executable, "scripts/demo.py", "--out", str(out), *SMALL,
+           "--train-queries", "40", "--val-queries", "8", "--test-queries", "8", "--epochs", "2"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out, proc.stdout
 
@@ -36,6 +39,7 @@ def test_demo_writes_a_complete_report(demo):
     assert m["template_objects"] == [1008, 1009] and m["templates"] == 2 * 301
     assert set(m["recognition"]["per_object"]) == {"1008", "1009"}
     assert 0.0 <= m["acc15"] <= 1.0 and m["sets"]["queries_test"]["counts"]["evaluated"] == 16
+    assert m["sets"]["queries_test"]["searched_objects"] == [1008, 1009]
     md = (report / "report.md").read_text()
     assert "Local vs global features" in md and "global (base-global)" in md
     for fig in ("figures/qualitative_queries_test.png", "figures/comparison.png",
@@ -45,14 +49,49 @@ def test_demo_writes_a_complete_report(demo):
 
     with Image.open(report / "figures/qualitative_queries_test.png") as im:
         assert im.width > 400 and np.asarray(im).std() > 20  # real pictures, not blank
+    summary = (out / "summary.md").read_text()
+    assert "| local (base) (Sim* (M, O)) |" in summary and "untrained" in summary
     stages = json.loads((out / "demo_log.json").read_text())["stages"]
-    assert [s["stage"] for s in stages][:2] == ["templates of the training objects",
-                                                "templates of the unseen test objects"]
+    assert [s["stage"] for s in stages][:3] == ["templates of the train objects",
+                                                "templates of the val objects",
+                                                "templates of the test objects"]
     # a second run resumes: every stage is skipped
-    again = subprocess.run([sys.executable, "scripts/demo.py", "--out", str(out),
-                            "--train-objects", "1000,1002,1005,1100", "--test-objects",
-                            "1008,1009"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    again = subprocess.run([sys.executable, "scripts/demo.py", "--out", str(out), *SMALL],
+                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and again.stdout.count("done already") == len(stages)
+
+
+def test_demo_keeps_training_validation_and_test_apart(demo):
+    """Training pairs only of training objects, every choice on the validation objects, the
+    test objects evaluated once with the chosen checkpoints; disjoint photo pools."""
+    from template_bank import load_bank
+
+    out, _ = demo
+    chosen = json.loads((out / "selection.json").read_text())
+    assert set(chosen) == {"local", "global", "untrained"}
+    for name in ("local", "global"):
+        assert [t["lr"] for t in chosen[name]["tried"]] == [1e-3, 1e-2]
+        best = max(t["val_acc15"] for t in chosen[name]["tried"])
+        assert chosen[name]["val_acc15"] == best
+        cfg = json.loads((Path(chosen[name]["checkpoint"]) / "config.json").read_text())
+        assert cfg["pair_objects"] == [1000, 1002, 1005, 1100]
+        assert cfg["val_objects"] == [1300, 1301]
+        assert not any("test" in Path(p).name for p in [*cfg["banks"], *cfg["queries"],
+                                                         *cfg["val_templates"],
+                                                         *cfg["val_queries"]])
+    m = json.loads((out / "report" / "metrics.json").read_text())
+    assert m["checkpoint"] == chosen["local"]["checkpoint"] and m["trained_objects"] == [
+        1000, 1002, 1005, 1100]
+    assert not m["sets"]["queries_test"]["warnings"]
+    pools = {}
+    for name in ("train", "val", "test"):
+        with load_bank(out / f"queries_{name}.h5") as b:
+            pools[name] = set(b.config["backgrounds"]["photos"])
+            assert b.config["queries"]["photo_pool"] == name
+            assert {d.split(":")[1] for d in b.config["distractors"]}.isdisjoint(
+                {"lblock", "dumbbell"})
+    assert not (pools["train"] & pools["val"] or pools["train"] & pools["test"]
+                or pools["val"] & pools["test"])
 
 
 def test_training_on_rendered_scenes_raises_acc15(demo, tmp_path):
