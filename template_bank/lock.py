@@ -151,7 +151,11 @@ class WriterLock:
     def _create(self) -> bool:
         """Create the lock file atomically, with its content; False when it exists."""
         tmp = self.path.with_name(f"{self.path.name}.{socket.gethostname()}.{os.getpid()}")
-        tmp.write_text(self._record())
+        try:
+            tmp.write_text(self._record())
+        except OSError as err:
+            raise BankError(f"{self.out}: cannot create the lock file {self.path} "
+                            f"({err.strerror or err}); its folder must be writable") from err
         try:
             os.link(tmp, self.path)  # atomic, and the lock is never seen without its owner
             return True
