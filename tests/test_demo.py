@@ -25,7 +25,7 @@ SMALL = ["--train-objects", "1000,1002,1005,1100", "--val-objects", "1300,1301",
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
     cmd = [sys.executable, "scripts/demo.py", "--out", str(out), *SMALL,
-           "--train-queries", "40", "--val-queries", "8", "--test-queries", "8", "--epochs", "2"]
+           "--train-queries", "40", "--val-queries", "20", "--test-queries", "8", "--epochs", "2"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out, proc.stdout
@@ -94,22 +94,24 @@ def test_demo_keeps_training_validation_and_test_apart(demo):
                 or pools["val"] & pools["test"])
 
 
-def test_training_on_rendered_scenes_raises_acc15(demo, tmp_path):
-    """Seen objects, held-out rendered scenes (val_fraction): the untrained network vs a short
-    fixed-seed training run on the synthetic training set."""
+def test_training_raises_acc15_on_unseen_validation_objects(demo, tmp_path):
+    """The demo's rendered training scenes against the untrained network, measured on objects
+    never trained on (the validation objects 1300, 1301: 40 occluded scenes): a short
+    fixed-seed run. Measured: 0.075 untrained, 0.25-0.35 over the last epochs."""
     from matcher.train import main
 
     out, _ = demo
     run = tmp_path / "run"
-    assert main(["--templates", str(out / "templates_train.h5"), "--queries",
-                 str(out / "queries_train.h5"), "--out", str(run), "model=base", "epochs=15",
-                 "batch_size=32", "warmup_iters=20", "lr=1e-3",
-                 "augment=true", "val_fraction=0.3", "seed=0", "progress=false",
-                 "tensorboard=false"]) == 0
+    assert main(["--templates", str(out / "templates_train.h5"), "--val-templates",
+                 str(out / "templates_val.h5"), "--queries", str(out / "queries_train.h5"),
+                 "--val-queries", str(out / "queries_val.h5"), "--out", str(run), "model=base",
+                 "epochs=15", "batch_size=32", "warmup_iters=20", "lr=1e-3", "augment=true",
+                 "seed=0", "progress=false", "tensorboard=false"]) == 0
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-    vals = [x["acc15"] for x in lines if "acc15" in x]
+    vals = [x for x in lines if "acc15" in x]
+    assert {x["val_queries"] for x in vals} == {40}
     losses = [x["loss"] for x in lines if x["kind"] == "epoch"]
     assert losses[-1] < losses[0] - 0.5, losses
-    # 48 validation scenes: compare the last three epochs' mean with the untrained network
-    # (measured: 0.062 untrained, 0.19 trained)
-    assert np.mean(vals[-3:]) >= vals[0] + 0.08, vals
+    acc = [x["acc15"] for x in vals]
+    # 40 queries: one standard error is about 0.07 at 0.3; the margin is about 1.5 of them
+    assert np.mean(acc[-3:]) >= acc[0] + 0.10, acc
