@@ -21,6 +21,7 @@ from .exceptions import (  # noqa: E402
     ValidationError,
 )
 from .features import FeatureSet, FeatureWriter, load_features, save_features  # noqa: E402
+from .lock import LockedError  # noqa: E402
 from .merge import merge_banks  # noqa: E402
 from .objects import ObjectInfo  # noqa: E402
 from .reader import Bank, check_header, load_bank  # noqa: E402
@@ -49,7 +50,8 @@ def save_bank(path, kind: str, objects: list[ObjectInfo], rows: dict, *, config:
 
 __all__ = [
     "SCHEMA_VERSION", "Bank", "BankError", "BankWriter", "FeatureSet", "FeatureWriter",
-    "IncompleteBankError", "NotABankError", "ObjectInfo", "SchemaVersionError", "ValidationError",
+    "IncompleteBankError", "LockedError", "NotABankError", "ObjectInfo", "SchemaVersionError",
+    "ValidationError",
     "check_bank", "check_header", "load_bank", "load_features", "merge_banks", "save_bank",
     "save_features", "validate_bank",
 ]

@@ -11,6 +11,8 @@ Rows are appended in batches to ``OUT.partial``; ``close()`` validates the whole
 ``mode="resume"`` continues an interrupted ``OUT.partial`` (or a finished ``OUT``), and
 ``existing()`` tells the producer which rows are already there; ``mode="append"`` adds rows to a
 finished bank through a copy, so the original stays valid until the new one is complete.
+Every writer holds ``OUT.lock`` (``lock.py``) from construction to close / abort, so two writers
+of one output refuse each other instead of silently publishing each other's rows.
 """
 
 from __future__ import annotations
