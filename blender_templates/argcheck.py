@@ -48,7 +48,7 @@ def refuse_inapplicable_config(args, cfg: dict) -> None:
         raise InputError(f"{_flags(given)} {'does' if len(given) == 1 else 'do'} not apply "
                          f"with --full-frame (they size the crop camera; a full frame takes --K "
                          f"and --frame-size)")
-    if cfg["engine"] == "workbench" and (given := _given(args, ("samples", "denoise"))):
+    if cfg["engine"] == "workbench" and (given := _given(args, ("samples", "denoise", "seed"))):
         raise InputError(f"{_flags(given)} {'applies' if len(given) == 1 else 'apply'} to "
                          f"--engine cycles, not workbench (see --set workbench_aa=...)")
 

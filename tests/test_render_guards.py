@@ -57,6 +57,8 @@ def _nothing_left(out):
     (["--mode", "queries", "--level", "2", "--inplane", "render"],
      "--level, --inplane do not apply to --mode queries"),
     (["--engine", "workbench", "--samples", "4"], "--samples applies to --engine cycles"),
+    (["--set", "engine=workbench", "--denoise", "on", "--seed", "3"],
+     "--denoise, --seed apply to --engine cycles"),
     (["--units", "cm"], "--units cm does not apply to --models builtin:torus"),
 ])
 def test_options_that_do_not_apply_are_refused(tmp_path, capsys, args, expected):
