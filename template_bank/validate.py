@@ -101,6 +101,8 @@ def _check_fields(h5: h5py.File, path: str, header, problems: _Problems) -> int 
     if n < 0:
         problems.add(f"{path}: /{header.kind} has no 'rows_committed' attribute")
         return None
+    if n == 0:  # BankWriter refuses to finish one; a file like this was made by other means
+        problems.add(f"{path}: /{header.kind} has no rows (an empty bank)")
     known = {f.name: f for f in schema.fields_for(header.kind)}
     for f in schema.required_fields(header.kind):
         if f.name not in group:

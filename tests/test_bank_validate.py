@@ -134,6 +134,8 @@ CORPUS = [
     ("extra dataset", extra_dataset, "/templates/surprise: not part of schema 1.0.0"),
     ("convention", blender_frame, "'camera_convention' is 'blender', the contract says 'opencv'"),
     ("config", lambda h5: h5["meta"].__delitem__("config"), "/meta/config is missing"),
+    ("empty", lambda h5: [h5["templates"][n].resize(0, axis=0) for n in h5["templates"]]
+     + [h5["templates"].attrs.__setitem__("rows_committed", 0)], "/templates has no rows"),
 ]
 
 
