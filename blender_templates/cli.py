@@ -331,7 +331,11 @@ def _failed(out: Path, err: Exception) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` (without the program name), render, print the summary; exit code."""
     args = build_parser().parse_args(argv)
-    interrupt.install()
+    with interrupt.handling():
+        return _run(args)
+
+
+def _run(args) -> int:
     try:
         job, cfg = make_job(args)
         if args.mode == "queries":

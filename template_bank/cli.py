@@ -15,6 +15,7 @@ import sys
 
 import numpy as np
 
+from . import interrupt
 from .exceptions import BankError
 from .merge import merge_banks
 from .reader import Bank
@@ -108,16 +109,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    with interrupt.handling():
+        return _run(args)
+
+
+def _run(args) -> int:
     try:
         code = args.run(args)
         sys.stdout.flush()  # a closed pipe shows here, not as noise at interpreter exit
         return code
-    except BankError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return interrupt.exit_code()
+    except BankError as err:
+        if interrupt.requested():  # the interrupt surfaced as an HDF5 / bank error
+            print("interrupted", file=sys.stderr)
+            return interrupt.exit_code()
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except BrokenPipeError:
         _silence_stdout()
         return 141

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import schema
+from . import interrupt, schema
 from .exceptions import BankError
 from .h5util import sha256_file
 from .reader import Bank
@@ -133,6 +133,7 @@ def merge_banks(out: str | os.PathLike, sources: list[str | os.PathLike], *,
             bank, rows = banks[src[a]], slice(int(row[a]), int(row[b - 1]) + 1)
             writer.append({name: bank.read(name, rows) for name in first.fields})
             ranges[src[a]].append([a, b])
+        interrupt.check()
         writer.set_meta("merge_sources", [
             {"file": p.name, "sha256": d, "rows": len(bk), "dest_ranges": _join(r)}
             for p, d, bk, r in zip(paths, digests, banks, ranges, strict=True)])

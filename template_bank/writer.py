@@ -28,7 +28,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import schema
+from . import interrupt, schema
 from .exceptions import BankError, NotABankError, ValidationError
 from .h5util import attr_str, open_h5, read_json, write_json
 from .lock import WriterLock
@@ -73,12 +73,15 @@ class BankWriter:
             raise BankError(f"{self.path}: output folder {self.path.parent} is not writable")
         self._producer, self._versions = str(producer), dict(versions or {})
         self._h5 = None
+        self._fresh = False  # True once _create() started a new OUT.partial
         # One writer per output path: taken before OUT.partial is touched (see lock.py).
         self._lock = WriterLock(self.path, f"{kind}, mode {mode}, by {producer}").acquire()
         try:
             self._open(mode, overwrite, producer, versions or {})
         except BaseException:
             self.abort()  # closes what was opened and gives the lock back
+            if self._fresh:  # e.g. Ctrl-C while creating it: a half-made file resumes nothing
+                self.partial.unlink(missing_ok=True)
             raise
         self._identity = _file_identity(self.partial)
 
@@ -110,6 +113,7 @@ class BankWriter:
 
     def _create(self, producer: str, versions: dict) -> None:
         self.partial.unlink(missing_ok=True)
+        self._fresh = True
         self._h5 = h5py.File(self.partial, "w")
         attrs = self._h5.attrs
         attrs["format"] = schema.FORMAT_NAME
@@ -231,6 +235,7 @@ class BankWriter:
 
     def append(self, rows: dict[str, np.ndarray]) -> None:
         """Append a batch; every array has the same length along axis 0."""
+        interrupt.check()  # a Ctrl-C swallowed by a callback still stops the writer here
         arrays = self._check_batch(rows)
         n = len(arrays["obj_id"])
         if n == 0:

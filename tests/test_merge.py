@@ -155,3 +155,29 @@ def test_merge_cli_shard_set_and_allow_partial(tmp_path):
     allowed = merge("--allow-partial")
     assert allowed.returncode == 0 and "warning" in allowed.stderr, allowed.stderr
     assert tb.validate_bank(out) == []
+
+
+def test_merge_interrupted_exits_130_and_leaves_nothing(tmp_path):
+    import os
+    import signal
+    import time
+
+    rows = bankgen.template_rows(obj_ids=(1, 2), views_per_obj=16, inplane_steps=36, size=32)
+    n = len(rows["obj_id"])  # 1152 rows: a merge that takes long enough to be caught
+    parts = [tb.save_bank(tmp_path / f"s{i}.h5", "templates", bankgen.objects(),
+                          bankgen.subset(rows, part), config={}, producer="t")
+             for i, part in enumerate([slice(0, n // 2), slice(n // 2, n)])]
+    out = tmp_path / "m.h5"
+    lock = tmp_path / "m.h5.lock"
+    proc = subprocess.Popen([sys.executable, "-m", "template_bank", "merge", str(out),
+                             *map(str, parts)], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not lock.exists():
+        assert proc.poll() is None and time.monotonic() < deadline, "merge ended too soon"
+        time.sleep(0.002)
+    os.kill(proc.pid, signal.SIGSTOP)  # hold it mid-merge, then interrupt it there
+    os.kill(proc.pid, signal.SIGINT)
+    os.kill(proc.pid, signal.SIGCONT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err, err
+    assert_nothing_written(out)

@@ -209,5 +209,8 @@ def test_ctrl_c_before_any_row_is_committed_leaves_nothing(tmp_path):
     _wait_for(lambda: lock_path(out).exists(), proc)
     stderr = _interrupt(proc)
     assert proc.returncode == 130, stderr
-    assert "no rows were committed" in stderr and "removed" in stderr, stderr
+    # removed by the CLI (no committed rows) or, if the writer was still creating it, by the
+    # writer itself
+    assert ("no rows were committed" in stderr and "removed" in stderr
+            or "interrupted: nothing was written" in stderr), stderr
     assert _nothing_left(out)
