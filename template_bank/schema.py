@@ -15,7 +15,7 @@ import numpy as np
 from .exceptions import SchemaVersionError
 
 FORMAT_NAME = "template_bank"
-SCHEMA_VERSION = "1.0.0"
+SCHEMA_VERSION = "1.1.0"
 KINDS = ("templates", "queries")
 
 # Root attributes whose value is fixed by the contract. They are written so that the file

@@ -131,7 +131,7 @@ CORPUS = [
     ("object ranges", objects_ranges, "/objects row 1 (obj 2): rows [5, 10) do not continue"),
     ("object ids", duplicate_ids, "/objects/obj_id has duplicates"),
     ("diameter", set_row("diameter_mm", 0, 0.1, group="objects"), "diameter_mm[0] (obj 1)"),
-    ("extra dataset", extra_dataset, "/templates/surprise: not part of schema 1.0.0"),
+    ("extra dataset", extra_dataset, "/templates/surprise: not part of schema 1.1.0"),
     ("convention", blender_frame, "'camera_convention' is 'blender', the contract says 'opencv'"),
     ("config", lambda h5: h5["meta"].__delitem__("config"), "/meta/config is missing"),
     ("empty", lambda h5: [h5["templates"][n].resize(0, axis=0) for n in h5["templates"]]
