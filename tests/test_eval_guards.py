@@ -142,16 +142,22 @@ def test_unknown_objects_and_second_query_set_refused_before_compute(setup, tmp_
 def test_sigint_exits_130_and_removes_the_partial_report(setup, tmp_path):
     bank, q, _, run = setup
     local = _copy(bank, tmp_path)
+    # several seconds of work after OUT.partial appears (602 queries x 6 files x 8 variants),
+    # so the signal lands inside that window even on a loaded machine
     big = trainbanks.write(tmp_path / "qbig.h5", (1, 2), 32, level=3, queries=True, seed=5)
+    sets = [big] + [tmp_path / f"qbig{i}.h5" for i in range(1, 6)]
+    for copy in sets[1:]:
+        copy.write_bytes(big.read_bytes())
     out = tmp_path / "ev"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "matcher.eval", *_args(run, local, [big], out, "--ablations")]
+    cmd = [sys.executable, "-m", "matcher.eval", *_args(run, local, sets, out, "--ablations")]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     partial = tmp_path / "ev.partial"
     deadline = time.monotonic() + 120
     while not partial.exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.005)
+        time.sleep(0.001)
+    assert proc.poll() is None, "eval finished before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
