@@ -41,7 +41,10 @@ def restore(previous: dict) -> None:
     global _requested
     _requested = 0
     for signum, handler in previous.items():
-        signal.signal(signum, handler)
+        # None: the previous handler was installed from C (Blender's own Python has one), which
+        # Python cannot reinstall; ours stays, it only records the signal and interrupts
+        if handler is not None:
+            signal.signal(signum, handler)
 
 
 @contextmanager
