@@ -32,8 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from matcher import search_kernels as K  # noqa: E402
-from matcher.search import SearchIndex  # noqa: E402
+from matcher.search import kernels  # noqa: E402
+from matcher.search.search_index import SearchIndex  # noqa: E402
 
 C, H, W = 16, 28, 28
 
@@ -82,7 +82,7 @@ def read_floor_ms(bits: np.ndarray, repeats: int) -> float:
 
 
 def feature_rate(name: str, n_img: int = 32, batch: int = 16) -> float:
-    from matcher.models import build_model
+    from matcher.nets.models import build_model
 
     model = build_model(name).eval()
     x = torch.rand(batch, 3, model.input_size, model.input_size)
@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, numba kernel: "
-          f"{K.HAVE_NUMBA}")
+          f"{kernels.HAVE_NUMBA}")
     results = {"sizes": [], "features": {}}
     for n in (int(s) for s in args.sizes.split(",")):
         r = bench_size(n, args.repeats, args.single, rng)

@@ -28,9 +28,9 @@ def one(name: str, device: str, batch: int, steps: int, threads: int, amp: bool)
     sys.path.insert(0, str(ROOT))
     import torch
 
-    from matcher.losses import info_nce
-    from matcher.models import build_model
-    from matcher.similarity import grid_mask, sim
+    from matcher.nets.models import build_model
+    from matcher.search.similarity import grid_mask, sim
+    from matcher.training.losses import info_nce
 
     if threads:
         torch.set_num_threads(threads)

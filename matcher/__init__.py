@@ -1,37 +1,24 @@
 """matcher: real query sets and protocols, feature learning, search, evaluation and reports.
 
 Import-light on purpose: importing ``matcher`` loads nothing but this docstring (no torch, no
-Pillow); each submodule imports what it needs.
+Pillow); each submodule imports what it needs. One sub-package per concern (ARCHITECTURE.md):
 
-Data side (numpy, h5py, Pillow):
+* ``matcher.data`` (numpy, h5py, Pillow) -- BOP dataset folders (``bop``), the paper's test sets
+  (``protocols``), one BOP instance -> one query row (``query_rows``), homography warps of
+  images, masks and depth (``crop_warp``), silhouettes at a pose (``silhouette``), the query-set
+  builder (``prepare``) and re-cropping of a bank (``recrop``);
+* ``matcher.nets`` (torch) -- the registry of networks (``models``), the cache-blocked 1x1 head
+  (``pointwise``), images as network inputs (``image_input``), checkpoints (``checkpoint``);
+* ``matcher.training`` (torch) -- configuration (``config``), (query, nearest template) pairs
+  (``pairs``), augmentations (``augment``), losses (``losses``), the loop (``loop``);
+* ``matcher.search`` (torch, numba) -- Sim / Sim* (``similarity``), the fused numba kernels
+  (``kernels``), ``SearchIndex`` (``search_index``), template features into a bank's
+  ``/features`` group (``feature_store``);
+* ``matcher.evaluation`` -- pose from a match (``pose``), Acc15 and recognition (``metrics``),
+  VSD (``vsd``), the evaluation (``evaluator``), its command line (``eval_cli``), input and
+  seen-object checks, report, figures, compare, and ``PoseEstimator`` (``estimator``).
 
-* ``matcher.bop`` -- readers for BOP dataset folders (scene_gt, scene_camera, gt_info, masks,
-  RGB, depth, models_info, test target lists);
-* ``matcher.protocols`` -- the paper's test sets (LINEMOD splits and seen holdout, O-LM,
-  T-LESS BOP'19) as lists of ``(scene_id, im_id, inst_id, obj_id)``;
-* ``matcher.crop_images`` -- homography warps of images, masks and depth for crops;
-* ``matcher.query_rows`` -- one BOP instance -> one query row;
-* ``matcher.ply``, ``matcher.silhouette`` -- model reading and silhouettes at a pose;
-* ``matcher.query_camera`` -- the camera a renderer needs to draw a query's GT pose;
-* ``python -m matcher.prepare`` -- BOP folder -> query-set bank (see its ``--help``).
-
-Learning side (torch, torchvision, safetensors, tqdm):
-
-* ``matcher.similarity``, ``matcher.losses`` -- Sim / Sim*, InfoNCE, triplet + pairwise;
-* ``matcher.models`` -- the registry of networks (``build_model(name, **cfg)``, ``MODELS``);
-* ``matcher.data``, ``matcher.augment`` -- (query, nearest template) pairs, augmentations;
-* ``matcher.checkpoint`` -- safetensors weights + config JSON + resumable state;
-* ``matcher.pointwise`` -- the cache-blocked 1x1 head of the local networks;
-* ``python -m matcher.train`` -- the training loop (single process or torchrun; ``--help``).
-
-Search and evaluation (torch, numba, Pillow):
-
-* ``python -m matcher.index`` -- template features into a bank's ``/features`` group;
-* ``matcher.search``, ``matcher.search_kernels`` -- ``SearchIndex``: top-k by Sim* / Sim /
-  cosine (fused numba kernel over a bf16 cell store on CPU; torch on CUDA);
-* ``matcher.pose`` -- rotation from the template, translation by projective distance;
-* ``matcher.metrics``, ``matcher.vsd`` -- Acc15, symmetric view error, recognition, VSD;
-* ``matcher.evaluate``, ``python -m matcher.eval`` -- the evaluation and its report
-  (``matcher.report``, ``matcher.figures``); ``python -m matcher.compare`` -- report tables;
-* ``matcher.estimator`` -- ``PoseEstimator``: pose hypotheses for one image crop.
+Command lines (thin modules at the top level): ``python -m matcher.prepare``, ``matcher.recrop``,
+``matcher.train``, ``matcher.index``, ``matcher.eval``, ``matcher.compare``; ``matcher.guard``
+holds the exit codes and output guards they share.
 """

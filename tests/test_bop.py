@@ -10,7 +10,7 @@ import pytest
 from bopgen import gt_entry, write_png, write_scene
 from PIL import Image
 
-from matcher.bop import (
+from matcher.data.bop import (
     BopFormatError,
     BopScene,
     find_models_dir,
@@ -23,9 +23,9 @@ from matcher.bop import (
     read_scene_gt,
     read_test_targets,
 )
-from matcher.ply import PlyError, read_ply
-from matcher.query_rows import bop_silhouette
-from matcher.silhouette import render_silhouette
+from matcher.data.ply import PlyError, read_ply
+from matcher.data.query_rows import bop_silhouette
+from matcher.data.silhouette import render_silhouette
 from template_bank.dataset_defs import load_dataset_def
 
 
@@ -106,7 +106,7 @@ def test_models_info_and_ply(bop_mini):
 
 def test_bop_masks_follow_the_pixel_corner_convention(bop_mini):
     """The silhouette with K's principal point moved by -0.5 px reproduces BOP's masks exactly;
-    with the integer-centre K it is half a pixel off (documented in matcher.query_rows)."""
+    with the integer-centre K it is half a pixel off (documented in matcher.data.query_rows)."""
     scene = BopScene(bop_mini / "lm" / "test", 6)
     mesh = read_ply(bop_mini / "lm" / "models" / "obj_000006.ply")
     gt, K = scene.instance(500, 0), scene.frame_camera(500).K

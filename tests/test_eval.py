@@ -13,10 +13,10 @@ pytest.importorskip("PIL")
 
 import trainbanks  # noqa: E402
 
-from matcher import checkpoint as ckpt  # noqa: E402
-from matcher.eval import main as eval_main  # noqa: E402
-from matcher.index import main as index_main  # noqa: E402
-from matcher.models import build_model  # noqa: E402
+from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
+from matcher.nets import checkpoint as ckpt  # noqa: E402
+from matcher.nets.models import build_model  # noqa: E402
+from matcher.search.feature_store import main as index_main  # noqa: E402
 from template_bank import Bank  # noqa: E402
 
 
@@ -122,7 +122,7 @@ def test_eval_bad_input(setup, tmp_path, capsys):
 
 
 def test_compare_local_and_global_reports(setup, tmp_path):
-    from matcher.compare import main as compare_main
+    from matcher.evaluation.compare import main as compare_main
 
     d, bank, q, other, run = setup
     local = _copy(bank, tmp_path)
@@ -182,8 +182,8 @@ def test_eval_vsd_with_predicted_translation(setup, tmp_path):
 
 
 def test_pose_estimator_api_matches_eval(setup, tmp_path):
-    from matcher.estimator import PoseEstimator
-    from matcher.pose import bbox_of_mask
+    from matcher.evaluation.estimator import PoseEstimator
+    from matcher.evaluation.pose import bbox_of_mask
 
     d, bank, q, other, run = setup
     local = _copy(bank, tmp_path)
@@ -228,7 +228,7 @@ def test_test_group_is_the_query_set_objects_or_the_banks(setup, tmp_path):
 def test_ground_truth_template_matches_the_inplane_variant():
     from types import SimpleNamespace
 
-    from matcher.evaluate import Evaluation
+    from matcher.evaluation.evaluator import Evaluation
     from template_bank.poses import look_at, rot_z
 
     R0, _ = look_at(np.array([0.0, 0.0, 1.0]))

@@ -19,10 +19,10 @@ pytest.importorskip("numba")
 import bankgen  # noqa: E402
 import trainbanks  # noqa: E402
 
-from matcher import checkpoint as ckpt  # noqa: E402
-from matcher.eval import main as eval_main  # noqa: E402
-from matcher.metrics import summarize  # noqa: E402
-from matcher.models import build_model  # noqa: E402
+from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
+from matcher.evaluation.metrics import summarize  # noqa: E402
+from matcher.nets import checkpoint as ckpt  # noqa: E402
+from matcher.nets.models import build_model  # noqa: E402
 from template_bank import save_bank  # noqa: E402
 from template_bank.poses import apply_inplane  # noqa: E402
 

@@ -1,9 +1,9 @@
-"""matcher.figures: colour map, heat overlay, qualitative grid and bar chart (Pillow only)."""
+"""matcher.evaluation.figures: colour map, heat overlay, qualitative grid, bar chart (Pillow)."""
 
 import numpy as np
 import pytest
 
-from matcher import figures as fg
+from matcher.evaluation import figures as fg
 
 Image = pytest.importorskip("PIL.Image")
 

@@ -16,9 +16,9 @@ pytest.importorskip("safetensors")
 
 import trainbanks  # noqa: E402
 
-from matcher import checkpoint as ckpt  # noqa: E402
-from matcher.index import main as index_main  # noqa: E402
-from matcher.models import build_model  # noqa: E402
+from matcher.nets import checkpoint as ckpt  # noqa: E402
+from matcher.nets.models import build_model  # noqa: E402
+from matcher.search.feature_store import main as index_main  # noqa: E402
 from template_bank import Bank, validate_bank  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

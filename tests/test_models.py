@@ -1,12 +1,12 @@
-"""Model registry: smoke, exceptions, shapes, numerics, gradients (matcher.models)."""
+"""Model registry: smoke, exceptions, shapes, numerics, gradients (matcher.nets.models)."""
 
 import pytest
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("torchvision")
 
-from matcher.models import IMAGENET_MEAN, IMAGENET_STD, MODELS, build_model  # noqa: E402
-from matcher.similarity import grid_mask  # noqa: E402
+from matcher.nets.models import IMAGENET_MEAN, IMAGENET_STD, MODELS, build_model  # noqa: E402
+from matcher.search.similarity import grid_mask  # noqa: E402
 
 torch.set_num_threads(2)
 

@@ -1,11 +1,11 @@
-"""matcher.pointwise: the cache-blocked 1x1 head equals the two convolutions it replaces."""
+"""matcher.nets.pointwise: the cache-blocked 1x1 head equals the two convolutions it replaces."""
 
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from matcher import pointwise  # noqa: E402
-from matcher.pointwise import PointwiseMLP, _FusedMLP  # noqa: E402
+from matcher.nets import pointwise  # noqa: E402
+from matcher.nets.pointwise import PointwiseMLP, _FusedMLP  # noqa: E402
 
 
 def _pair(in_ch=7, hidden=32, out_ch=5):

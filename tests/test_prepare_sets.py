@@ -12,7 +12,7 @@ import pytest
 from test_prepare import _run, _tless_args, _tless_folder, mini  # noqa: F401 (fixture)
 
 import template_bank as tb
-from matcher.protocols import lm_test_set, lm_train_set
+from matcher.data.protocols import lm_test_set, lm_train_set
 
 
 def _lm_with_many_cat_frames(mini, root, n: int = 112):  # noqa: F811
@@ -41,7 +41,7 @@ def test_prepared_test_sets_are_marked_and_refused_by_training(mini, tmp_path, c
     with tb.load_bank(out) as b:
         assert b.config["purpose"] == "test" and b.config["test_set"] == "unseen"
     pytest.importorskip("torch")
-    from matcher.train import main as train_main
+    from matcher.training.loop import main as train_main
 
     run = tmp_path / "run"
     assert train_main(["--templates", str(out), "--queries", str(out), "--out", str(run),

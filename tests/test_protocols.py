@@ -9,8 +9,8 @@ from collections import Counter, defaultdict
 import pytest
 from bopgen import fake_lm, fake_lmo, gt_entry, write_scene
 
-from matcher.bop import BopFormatError
-from matcher.protocols import (
+from matcher.data.bop import BopFormatError
+from matcher.data.protocols import (
     QueryRecord,
     by_object,
     gt_records,

@@ -151,7 +151,7 @@ def test_scene_depth_shows_the_occluders_and_vsd_of_the_gt_pose_is_zero(tiny):
     with it is ~0 and its visible set excludes the occluded pixels. The distractors seen in
     the render (object-index pass) are of the allowed kinds."""
     from blender_templates.procedural import make
-    from matcher.vsd import pose_vsd, render_depth_mm
+    from matcher.evaluation.vsd import pose_vsd, render_depth_mm
 
     row, qs = _occluded_scene(7)
     occluded = (row["mask"] > 0) & (row["mask_visib"] == 0)
@@ -175,7 +175,7 @@ def test_vsd_refuses_a_synthetic_query_set_with_target_only_depth(tmp_path, tiny
     import h5py
 
     from blender_templates.procedural import make
-    from matcher.eval import EvalError, _vsd_errors
+    from matcher.evaluation.eval_cli import EvalError, _vsd_errors
     from template_bank.h5util import read_json, write_json
 
     out = tmp_path / "q.h5"

@@ -7,7 +7,7 @@ pytest.importorskip("tqdm")
 
 import trainbanks  # noqa: E402
 
-from matcher.recrop import main  # noqa: E402
+from matcher.data.recrop import main  # noqa: E402
 from template_bank import Bank, validate_bank  # noqa: E402
 from template_bank.crops import warp_points  # noqa: E402
 

@@ -1,13 +1,13 @@
-"""matcher.search: the bank search equals a brute-force per-template reference."""
+"""matcher.search.search_index: the bank search equals a brute-force per-template reference."""
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from matcher import search_kernels  # noqa: E402
-from matcher.search import SearchIndex  # noqa: E402
-from matcher.similarity import similarity  # noqa: E402
+from matcher.search import kernels as search_kernels  # noqa: E402
+from matcher.search.search_index import SearchIndex  # noqa: E402
+from matcher.search.similarity import similarity  # noqa: E402
 
 BACKENDS = ["torch"] + (["numba"] if search_kernels.HAVE_NUMBA else [])
 

@@ -7,8 +7,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from matcher.losses import info_nce, triplet_pairwise  # noqa: E402
-from matcher.similarity import grid_mask, sim, sim_star, similarity  # noqa: E402
+from matcher.search.similarity import grid_mask, sim, sim_star, similarity  # noqa: E402
+from matcher.training.losses import info_nce, triplet_pairwise  # noqa: E402
 
 
 def reference(q, t, m, delta=None):

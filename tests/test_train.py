@@ -17,10 +17,10 @@ pytest.importorskip("tqdm")
 import bankgen  # noqa: E402
 import trainbanks  # noqa: E402
 
-from matcher import checkpoint as ckpt  # noqa: E402
-from matcher.config import ConfigError, resolve  # noqa: E402
-from matcher.data import TemplateIndex, pair_queries  # noqa: E402
-from matcher.train import main  # noqa: E402
+from matcher.nets import checkpoint as ckpt  # noqa: E402
+from matcher.training.config import ConfigError, resolve  # noqa: E402
+from matcher.training.loop import main  # noqa: E402
+from matcher.training.pairs import TemplateIndex, pair_queries  # noqa: E402
 from template_bank import Bank, save_bank  # noqa: E402
 
 torch.set_num_threads(2)
@@ -184,7 +184,7 @@ def test_resume_equals_uninterrupted_and_reload_reproduces(tmp_path, tiny):
 
 
 def test_checkpoint_refuses_other_arch_and_schema(tmp_path, tiny):
-    from matcher.models import build_model
+    from matcher.nets.models import build_model
 
     ckpt.save(tmp_path / "r", build_model("base", input_size=32), {"train": {}})
     with pytest.raises(ckpt.CheckpointError, match="'base' network, expected 'resnet18'"):
@@ -258,7 +258,7 @@ def test_torchrun_two_processes(tmp_path, tiny):
 
 
 def test_augment_seeded_and_in_range():
-    from matcher.augment import augment_rgb
+    from matcher.training.augment import augment_rgb
 
     rgb = np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8)
     a = augment_rgb(rgb, np.random.default_rng([1, 2, 3]), p=1.0)

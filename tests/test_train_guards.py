@@ -19,10 +19,10 @@ pytest.importorskip("tqdm")
 
 import trainbanks  # noqa: E402
 
-from matcher import checkpoint as ckpt  # noqa: E402
-from matcher.eval import main as eval_main  # noqa: E402
-from matcher.index import main as index_main  # noqa: E402
-from matcher.train import main  # noqa: E402
+from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
+from matcher.nets import checkpoint as ckpt  # noqa: E402
+from matcher.search.feature_store import main as index_main  # noqa: E402
+from matcher.training.loop import main  # noqa: E402
 
 torch.set_num_threads(2)
 ROOT = Path(__file__).resolve().parents[1]
@@ -151,7 +151,7 @@ def test_sigint_exits_130_and_keeps_the_checkpoint(tmp_path, tiny):
 
 
 def test_sigint_during_a_save_is_held_until_the_checkpoint_is_whole(tmp_path):
-    from matcher.models import build_model
+    from matcher.nets.models import build_model
 
     class InterruptedWhileSaving(type(build_model("base", input_size=32, feature_dim=8))):
         def state_dict(self, *a, **k):  # Ctrl-C arrives in the middle of ckpt.save

@@ -1,4 +1,5 @@
-"""matcher.vsd: the numpy depth rasteriser and the Visible Surface Discrepancy (BOP "step" VSD).
+"""matcher.evaluation.vsd: the numpy depth rasteriser and the Visible Surface Discrepancy
+(BOP "step" VSD).
 
 Layers: shapes and dtypes; numerics against hand-computed cases (pixel counts from K, analytic
 ray-plane depths, VSD from pixel counts of synthetic depth images); exceptions for bad input.
@@ -9,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from matcher.silhouette import render_silhouette
-from matcher.vsd import pose_vsd, render_depth_mm, vsd_error, vsd_recall
+from matcher.data.silhouette import render_silhouette
+from matcher.evaluation.vsd import pose_vsd, render_depth_mm, vsd_error, vsd_recall
 from template_bank.poses import look_at
 
 HW = (48, 64)  # H != W so that a transposed image fails
@@ -103,12 +104,12 @@ def test_behind_camera_and_outside_and_empty():
 
 
 def test_render_in_small_chunks_is_the_same(monkeypatch):
-    import matcher.vsd
+    import matcher.evaluation.vsd
 
     V, F = _sphere(12, 16, 50.0)
     t = np.array([3.0, -2.0, 250.0])
     whole = render_depth_mm(V, F, K, I3, t, HW)
-    monkeypatch.setattr(matcher.vsd, "_CHUNK", 40)
+    monkeypatch.setattr(matcher.evaluation.vsd, "_CHUNK", 40)
     np.testing.assert_array_equal(render_depth_mm(V, F, K, I3, t, HW), whole)
 
 

@@ -31,9 +31,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
+from matcher.nets.models import build_model
 from template_bank import SCHEMA_VERSION
-
-from .models import build_model
 
 
 class CheckpointError(ValueError):

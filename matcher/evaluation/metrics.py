@@ -5,7 +5,7 @@
   (``template_bank.pose_error.view_error_sym_deg``: closed form for continuous symmetries);
 * Acc15: pose error < 15 deg AND the retrieved template's object is the query's object;
 * recognition: the retrieved object is the query's object;
-* for T-LESS, VSD recall (``matcher.vsd``) with the predicted translation.
+* for T-LESS, VSD recall (``matcher.evaluation.vsd``) with the predicted translation.
 
 ``summarize`` returns the JSON-ready dictionary written to ``metrics.json``: overall numbers and
 the same numbers per object (keys are object ids as strings).
@@ -22,9 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from matcher.evaluation.vsd import vsd_recall
 from template_bank.pose_error import view_error_sym_deg
-
-from .vsd import vsd_recall
 
 ACC_DEG = 15.0  # Acc15: the paper's threshold on the viewing-direction error (deg)
 VSD_TAU = 0.3  # VSD recall: error below this counts as correct (BOP, the paper's T-LESS metric)

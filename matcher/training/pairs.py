@@ -18,14 +18,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
+from matcher.nets.image_input import DataError, fit, to_tensor
 from template_bank import Bank
 from template_bank.sphere import nearest_view
-
-
-class DataError(ValueError):
-    pass
 
 
 @dataclass
@@ -117,26 +113,6 @@ def pair_queries(qbank: Bank, index: TemplateIndex, rows: np.ndarray, max_deg: f
     return rows[keep], positive[keep], counts
 
 
-def to_tensor(rgb: np.ndarray) -> torch.Tensor:
-    arr = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb
-    return torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1)
-
-
-def fit(image: torch.Tensor, size: int, mode: str = "bilinear") -> torch.Tensor:
-    if image.shape[-1] == size and image.shape[-2] == size:
-        return image
-    kw = {"align_corners": False, "antialias": True} if mode == "bilinear" else {}
-    return F.interpolate(image[None], size=(size, size), mode=mode, **kw)[0]
-
-
-def check_size(bank: Bank, size: int, resize: bool) -> None:
-    if tuple(bank.image_size) != (size, size) and not resize:
-        raise DataError(f"{bank.path}: images are {bank.image_size[0]}x{bank.image_size[1]} but "
-                        f"the model takes {size}x{size}; crop the bank at the model's size "
-                        f"(as the paper), set input_size={bank.image_size[0]}, or set "
-                        f"resize=true")
-
-
 class PairDataset(torch.utils.data.Dataset):
     """(query image, template image, template mask) per pair; banks opened lazily per worker."""
 
@@ -158,7 +134,7 @@ class PairDataset(torch.utils.data.Dataset):
         qb, qrow, t = (int(v) for v in self.pairs[i])
         rgb = self.qbanks[qb].read("rgb", qrow)
         if self.augment:
-            from .augment import augment_rgb
+            from matcher.training.augment import augment_rgb
 
             rng = np.random.default_rng([self.seed, self.epoch, i])
             rgb = augment_rgb(rgb, rng, self.augment_p, self.noise_std)

@@ -3,16 +3,18 @@
 ``SearchIndex`` holds the features of every template of one or more banks in memory:
 
 * local features: ``maps (N, C, h, w)`` float (any float dtype), ``masks (N, h, w)`` 0/1 on the
-  same grid (``matcher.similarity.grid_mask``'s rule); cells are unit-normalised at build time.
+  same grid (``matcher.search.similarity.grid_mask``'s rule); cells are unit-normalised at
+  build time.
 * global descriptors (``*-global`` models): ``maps (N, D)``; the score is the cosine.
 
 Queries are given in the same layout as the templates, ``(Q, C, h, w)`` (or ``(Q, D)``), any
-float dtype, unnormalised. Scores follow ``matcher.similarity`` exactly (Eq. 4 / Eq. 6, ablation
-switches ``use_mask``, ``use_occlusion``, ``delta``); template ids are row numbers of the index.
+float dtype, unnormalised. Scores follow ``matcher.search.similarity`` exactly (Eq. 4 / Eq. 6,
+ablation switches ``use_mask``, ``use_occlusion``, ``delta``); template ids are row numbers of the
+index.
 
-Backends: ``"numba"`` (CPU: one fused pass, bf16 cell store; ``matcher/search_kernels.py``) and
-``"torch"`` (any device, float16 on CUDA / float32 on CPU; ``matcher.similarity``, blocked over
-templates). ``"auto"`` picks numba on CPU when installed. The numba store keeps each template's
+Backends: ``"numba"`` (CPU: one fused pass, bf16 cell store; ``matcher/search/kernels.py``) and
+``"torch"`` (any device, float16 on CUDA / float32 on CPU; ``matcher.search.similarity``, blocked
+over templates). ``"auto"`` picks numba on CPU when installed. The numba store keeps each template's
 mask span only; ``unmasked=True`` also keeps every cell, which the "without M" ablation needs.
 Memory is bounded by the store plus ``Q x block`` scores: queries are processed in batches of
 ``batch`` (default 64).
@@ -25,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from . import search_kernels as K
-from .similarity import DEFAULT_DELTA, similarity
+from matcher.search import kernels
+from matcher.search.similarity import DEFAULT_DELTA, similarity
 
 
 @dataclass
@@ -68,10 +70,10 @@ class SearchIndex:
             raise ValueError(f"{len(self.obj_ids)} object ids for {n} templates")
         self.device = torch.device(device)
         if backend == "auto":
-            backend = "numba" if K.HAVE_NUMBA and self.device.type == "cpu" else "torch"
+            backend = "numba" if kernels.HAVE_NUMBA and self.device.type == "cpu" else "torch"
         if backend not in ("numba", "torch"):
             raise ValueError(f"backend must be 'auto', 'numba' or 'torch', not {backend!r}")
-        if backend == "numba" and not K.HAVE_NUMBA:
+        if backend == "numba" and not kernels.HAVE_NUMBA:
             raise ValueError("backend 'numba' needs numba installed")
         self.backend = "torch" if self.is_global else backend
         self.batch = int(batch)
@@ -95,9 +97,9 @@ class SearchIndex:
         if self.backend == "numba":
             # normalised block by block inside build: no float32 copy of the whole bank
             raw = maps.reshape(n, self.channels, -1)
-            self._store = K.CellStore.build(raw, flat, masked=True, normalize=_unit_cells)
+            self._store = kernels.CellStore.build(raw, flat, masked=True, normalize=_unit_cells)
             # every cell, for the "without M" ablation only (twice the memory otherwise unused)
-            self._full = (K.CellStore.build(raw, flat, masked=False, normalize=_unit_cells)
+            self._full = (kernels.CellStore.build(raw, flat, masked=False, normalize=_unit_cells)
                           if self.unmasked else None)
         else:
             cells = _unit_cells(maps)
@@ -156,14 +158,14 @@ class SearchIndex:
             s = similarity(qt, self._cells[r], self._tmask[r], use_mask=use_mask,
                            use_occlusion=use_occlusion, delta=delta)
             return s.float().cpu().numpy()
-        d = delta if use_occlusion else K.SIM_NO_THRESHOLD
+        d = delta if use_occlusion else kernels.SIM_NO_THRESHOLD
         store = self._store
         if not use_mask:
             if self._full is None:
                 raise ValueError("use_mask=False needs the unmasked cells: build the index "
                                  "with unmasked=True")
             store = self._full
-        return K.sim_star_cpu(store, rows, _unit_cells(q), d)
+        return kernels.sim_star_cpu(store, rows, _unit_cells(q), d)
 
     def topk(self, queries, k: int = 1, rows=None, **kw) -> Hits:
         """Best ``k`` templates per query (highest score first) among ``rows`` (default all)."""

@@ -25,7 +25,7 @@ The T-LESS protocol of the paper (Nguyen et al., CVPR 2022, after Sundermeyer et
 only objects with a visible fraction above 10 % are evaluated.
 
 The depth images are rendered by this module's own numpy rasteriser (:func:`render_depth_mm`),
-not by a third-party renderer: same coverage rule as :mod:`matcher.silhouette` (a pixel is
+not by a third-party renderer: same coverage rule as :mod:`matcher.data.silhouette` (a pixel is
 covered when its centre lies in the projected triangle, edges included), depth interpolated
 perspective-correctly (1/z linear in screen space, exact for planar faces), nearest surface wins.
 """
@@ -39,7 +39,7 @@ import numpy as np
 from template_bank.poses import project, transform
 
 _CHUNK = 1 << 21  # bound on the bounding-box pixels of the triangles rasterised in one pass
-_EPS = 1e-9  # edge-function tolerance, as in matcher.silhouette
+_EPS = 1e-9  # edge-function tolerance, as in matcher.data.silhouette
 
 
 def _as(name: str, a, shape: tuple[int, ...]) -> np.ndarray:

@@ -24,14 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from matcher.data.bop import BopFormatError, BopScene, read_depth_mm, read_mask, read_rgb
+from matcher.data.crop_warp import CropSampler, crop_depth_mm
+from matcher.data.ply import Mesh
+from matcher.data.protocols import QueryRecord
+from matcher.data.silhouette import render_silhouette
 from template_bank.crops import bbox_crop, virtual_box_crop, warp_points
 from template_bank.schema import CROP_PADDED, CROP_TRUNCATED
-
-from .bop import BopFormatError, BopScene, read_depth_mm, read_mask, read_rgb
-from .crop_images import CropSampler, crop_depth_mm
-from .ply import Mesh
-from .protocols import QueryRecord
-from .silhouette import render_silhouette
 
 # BOP's masks (official ones and those of shared/bop_mini) are rendered with the principal point
 # in the pixel-corner convention: a silhouette rendered with K shifted by this reproduces them

@@ -97,7 +97,7 @@ def check_meshes(models_dir, objects) -> None:
     """--vsd: the mesh of every evaluated object, before the search runs."""
     from pathlib import Path
 
-    from .bop import model_path
+    from matcher.data.bop import model_path
 
     if not Path(models_dir).is_dir():
         raise InputError(f"--models {models_dir}: not a folder")

@@ -34,9 +34,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from matcher.data.bop import BopFormatError, BopScene, list_scene_ids, read_test_targets
 from template_bank.dataset_defs import DatasetDef, load_dataset_def
-
-from .bop import BopFormatError, BopScene, list_scene_ids, read_test_targets
 
 SPLIT_DIRS = {"lm": "test", "lmo": "test", "tless": "test_primesense"}
 TARGETS_FILE = "test_targets_bop19.json"

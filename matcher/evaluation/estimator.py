@@ -1,6 +1,6 @@
 """Pose of an object in one image crop: the programmatic entry point for applications.
 
-    from matcher.estimator import PoseEstimator
+    from matcher.evaluation.estimator import PoseEstimator
     est = PoseEstimator("runs/base", ["bank.h5"])          # features from the banks (or computed)
     hyps = est.estimate(crop_rgb, K_crop, box_xywh, k=5)    # best first
     hyps[0].obj_id, hyps[0].R_m2c, hyps[0].t_m2c, hyps[0].score
@@ -8,9 +8,9 @@
 Input: ``crop_rgb`` uint8 (H, W, 3) RGB (or float in [0, 1]), the query crop made with the same
 geometry as the templates (``template_bank.crops``: virtual box or box crop); ``K_crop`` (3, 3)
 its intrinsics in px; ``box_xywh`` the object's box in the crop in px (integer pixel centres;
-e.g. from a detector's mask via ``matcher.pose.bbox_of_mask``). Output: ``Hypothesis`` list,
-``R_m2c`` (3, 3) and ``t_m2c`` (3,) mm in the crop camera (OpenCV), object to camera; ``t_m2c``
-by projective distance (supplementary Eqs. 8-10).
+e.g. from a detector's mask via ``matcher.evaluation.pose.bbox_of_mask``). Output: ``Hypothesis``
+list, ``R_m2c`` (3, 3) and ``t_m2c`` (3,) mm in the crop camera (OpenCV), object to camera;
+``t_m2c`` by projective distance (supplementary Eqs. 8-10).
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .data import fit, to_tensor
-from .evaluate import Evaluation
-from .pose import bbox_of_mask, projective_translation
+from matcher.evaluation.evaluator import Evaluation
+from matcher.evaluation.pose import bbox_of_mask, projective_translation
+from matcher.nets.image_input import fit, to_tensor
 
 
 @dataclass

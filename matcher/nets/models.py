@@ -27,11 +27,11 @@ here, so ResNets start from random weights (``weights=None``).
 
 The 1x1 head (``1x1 -> 256, ReLU, 1x1 -> C``) of the local models is ``PointwiseMLP``: the
 same layers, computed cache-blocked on CPU (3.4x faster training of that head; see
-``matcher/pointwise.py``).
+``matcher/nets/pointwise.py``).
 
 ``grid`` (optional): a feature grid different from the network's natural one; the output is then
 area-resized to it (``adaptive_avg_pool2d``). Template masks are mapped to the grid with
-``matcher.similarity.grid_mask`` (one rule for training and search).
+``matcher.search.similarity.grid_mask`` (one rule for training and search).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .pointwise import PointwiseMLP
+from matcher.nets.pointwise import PointwiseMLP
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -3,15 +3,16 @@
 ``Evaluation`` loads one checkpoint and one or more template banks (their ``/features``, computed
 by ``matcher.index`` when absent), then ``run(query_bank, variant)`` retrieves the best template
 of every query and returns per-query predictions and errors. Used by ``python -m matcher.eval``
-(``matcher/eval.py``), which writes the reports.
+(``matcher/evaluation/eval_cli.py``), which writes the reports.
 
 Search protocol (FACTS / paper Sec. 4): over the templates of all objects of the test group, so
 recognition is part of the task; the group is, by default, the objects of the query set (a
 protocol's test set holds every object of its group), or every object of the banks
 (``group="banks"``), or ``objects``; ``known_object=True`` restricts the
 search to the query's own object (the T-LESS protocol of the paper). Rotation = the retrieved
-template's ``R_m2c``; translation by projective distance (``matcher.pose``) from the query's
-ground-truth box (its full mask, as the paper's GT-box protocol) and the template's mask box.
+template's ``R_m2c``; translation by projective distance (``matcher.evaluation.pose``) from the
+query's ground-truth box (its full mask, as the paper's GT-box protocol) and the template's mask
+box.
 """
 
 from __future__ import annotations
@@ -23,14 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from matcher.evaluation.metrics import query_errors
+from matcher.evaluation.pose import bbox_of_mask, projective_translation
+from matcher.nets.checkpoint import load_model
+from matcher.nets.image_input import fit, to_tensor
+from matcher.search.feature_store import checkpoint_sha, index_bank
+from matcher.search.search_index import SearchIndex
 from template_bank import Bank, BankError
-
-from .checkpoint import load_model
-from .data import fit, to_tensor
-from .index import checkpoint_sha, index_bank
-from .metrics import query_errors
-from .pose import bbox_of_mask, projective_translation
-from .search import SearchIndex
 
 
 class EvalError(ValueError):

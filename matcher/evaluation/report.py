@@ -3,9 +3,9 @@
 ``write_report(results, out_dir)`` writes, into ``out_dir``:
 
 * ``metrics.json`` -- everything: for each query set and variant the summary of
-  ``matcher.metrics.summarize`` (``acc15``, ``mean_pose_error_deg``, ``recognition`` overall and
-  per object, ...); the top-level ``acc15`` / ``mean_pose_error_deg`` / ``recognition`` are those of
-  the first query set with the default variant (Sim*);
+  ``matcher.evaluation.metrics.summarize`` (``acc15``, ``mean_pose_error_deg``, ``recognition``
+  overall and per object, ...); the top-level ``acc15`` / ``mean_pose_error_deg`` / ``recognition``
+  are those of the first query set with the default variant (Sim*);
 * ``metrics.csv`` -- one line per (query set, variant, object or "all");
 * ``predictions.csv`` -- one line per query of the default variant (retrieved template, score,
   errors, predicted translation);
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import binomial_se
+from matcher.evaluation.metrics import binomial_se
 
 
 def _pct(x) -> str:

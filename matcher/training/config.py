@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 
 DEFAULTS: dict = {
-    # ---- model (matcher.models registry)
+    # ---- model (matcher.nets.models registry)
     "model": "base",            # base | base-global | resnet50[-global] | resnet18[-global]
     "feature_dim": None,        # C (local) or D (global); None: the model's default (16)
     "input_size": None,         # square input side; None: model default (64 Base, 224 ResNets)

@@ -1,0 +1,99 @@
+"""Re-crop a template bank around each template's mask box (the T-LESS crop of the templates).
+
+    python -m matcher.recrop IN.h5 OUT.h5 --size 64 [--scale 1.0]
+
+The T-LESS protocol crops a query by the square of its object's bounding box (``matcher.prepare``
+and ``scripts/render.py --mode queries --crop bbox``); templates must be cropped the same way,
+or the object fills the query crop but only the middle of a virtual-box template. This tool
+applies ``template_bank.crops.bbox_crop`` to every row of a rendered bank (each in-plane
+variant gets its own box): colour bilinear, mask and depth nearest (``matcher.data.crop_warp``,
+the same sampler as the query crops), ``K`` becomes ``H @ K``; the camera does not move, so
+``R_m2c``, ``t_m2c`` and the z-depth values stay. Render the input at about twice ``--size``
+so that the crop downsamples. The output is written and validated atomically (BankWriter).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from matcher.data.crop_warp import CropSampler
+from template_bank import Bank, BankError, BankWriter
+from template_bank.crops import bbox_crop
+
+COPY = ("R_m2c", "t_m2c", "obj_id", "view_dir", "inplane_deg", "view_id", "level")
+
+
+def bop_box(mask: np.ndarray) -> np.ndarray:
+    """BOP box (x, y, w, h) of a mask: top-left pixel and pixel counts."""
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        raise ValueError("empty mask")
+    return np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1],
+                    np.float64)
+
+
+def recrop_rows(bank: Bank, rows: range, size: int, scale: float) -> dict:
+    rgb, mask, depth = bank.read("rgb", slice(rows.start, rows.stop)), bank.read(
+        "mask", slice(rows.start, rows.stop)), bank.read("depth_mm", slice(rows.start, rows.stop))
+    K = bank.read("K", slice(rows.start, rows.stop))
+    out = {k: bank.read(k, slice(rows.start, rows.stop)) for k in COPY}
+    out.update(rgb=np.zeros((len(rows), size, size, 3), np.uint8),
+               mask=np.zeros((len(rows), size, size), np.uint8),
+               depth_mm=np.zeros((len(rows), size, size), np.float32), K=np.zeros_like(K))
+    for i, r in enumerate(rows):
+        try:
+            box = bop_box(mask[i])
+        except ValueError as err:
+            raise BankError(f"{bank.path}: template row {r} has an empty mask: no box") from err
+        crop = bbox_crop(K[i], box, size, scale)
+        sampler = CropSampler(crop.H, size, mask[i].shape)
+        out["rgb"][i] = sampler.bilinear(rgb[i])
+        out["mask"][i] = sampler.nearest(mask[i])
+        out["depth_mm"][i] = sampler.nearest(depth[i]) * out["mask"][i]
+        out["K"][i] = crop.K_crop
+    return out
+
+
+def recrop(src, dst, size: int, scale: float = 1.0, block: int = 256,
+           progress: bool = True) -> Path:
+    from tqdm import tqdm
+
+    bank = Bank(src)
+    if bank.kind != "templates":
+        raise BankError(f"{src}: holds {bank.kind}, not templates")
+    config = {**bank.config, "recrop": {"method": "bbox", "size_px": size, "scale": scale,
+                                        "source": str(src)}}
+    with BankWriter(dst, "templates", (size, size), config=config,
+                    producer="matcher.recrop 1.0") as writer:
+        for obj in bank.objects:
+            writer.add_object(obj)
+        for s in tqdm(range(0, len(bank), block), desc="recrop", unit="block",
+                      disable=not progress):
+            writer.append(recrop_rows(bank, range(s, min(len(bank), s + block)), size, scale))
+    return writer.path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m matcher.recrop",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("src", help="rendered template bank")
+    ap.add_argument("dst", help="output bank (bbox crops)")
+    ap.add_argument("--size", type=int, required=True, help="crop side in px")
+    ap.add_argument("--scale", type=float, default=1.0, help="square side = max(w, h) * this")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        path = recrop(args.src, args.dst, args.size, args.scale, progress=not args.quiet)
+    except (BankError, OSError, ValueError) as err:
+        print(f"matcher.recrop: error: {err}", file=sys.stderr)
+        return 2
+    print(f"{path}: bbox-cropped templates at {args.size} px")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,86 @@
+"""Compare evaluation reports: one table (and bar chart) of Acc15 over methods and variants.
+
+    python -m matcher.compare eval_local/metrics.json eval_global/metrics.json \\
+        [--out comparison.md] [--append-to eval_local/report.md]
+
+Rows are (method, variant) of every report, columns its query sets; this is the paper's central
+comparison when the reports are local features (with / without M and O) and the global
+baseline on the same unseen-object test set. Writes ``comparison.md`` (next to the first report
+unless ``--out``) and ``figures/comparison.png`` beside it; ``--append-to`` adds the table and
+the figure to a report.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from matcher import guard
+
+
+def load(paths) -> list[dict]:
+    out = []
+    for p in paths:
+        try:
+            out.append(json.loads(Path(p).read_text()))
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"cannot read report {p}: {err}") from err
+        if "sets" not in out[-1]:
+            raise ValueError(f"{p} is not a matcher.eval metrics.json (no 'sets')")
+    return out
+
+
+def table(reports: list[dict]) -> tuple[str, dict]:
+    sets = list(dict.fromkeys(s for r in reports for s in r["sets"]))
+    lines = ["| method | variant | " + " | ".join(f"{s} Acc15 (%)" for s in sets)
+             + f" | {sets[0]} recognition (%) | {sets[0]} mean pose error (deg) |",
+             "|---|---|" + "---|" * (len(sets) + 2)]
+    bars = {}
+    for r in reports:
+        first = next(iter(r["sets"].values()))
+        for v in first["variants"]:
+            cells = []
+            for s in sets:
+                x = r["sets"].get(s, {}).get("variants", {}).get(v)
+                cells.append("-" if x is None else f"{100 * x['acc15']:.1f}")
+            m = first["variants"][v]
+            lines.append(f"| {r['method']} | {v} | " + " | ".join(cells)
+                         + f" | {100 * m['recognition']['overall']:.1f} | "
+                           f"{m['mean_pose_error_deg']:.1f} |")
+            bars[f"{r['method']}: {v}"] = 100 * m["acc15"]
+    return "\n".join(lines) + "\n", bars
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m matcher.compare",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("reports", nargs="+", help="metrics.json files of matcher.eval")
+    ap.add_argument("--out", help="comparison.md path (default: beside the first report)")
+    ap.add_argument("--append-to", help="a report.md to which the comparison is appended")
+    args = ap.parse_args(argv)
+    try:
+        reports = load(args.reports)
+    except ValueError as err:
+        print(f"matcher.compare: error: {err}", file=sys.stderr)
+        return 2
+    from matcher.evaluation.figures import bar_chart
+
+    out = Path(args.out) if args.out else Path(args.reports[0]).with_name("comparison.md")
+    text, bars = table(reports)
+    fig = out.parent / "figures" / "comparison.png"
+    bar_chart(bars, fig, title="Acc15 on the test set: local vs global, ablations")
+    md = ("## Local vs global features, with and without M and O\n\n" + text + "\n"
+          f"![comparison]({fig.relative_to(out.parent)})\n")
+    if args.append_to:
+        with open(args.append_to, "a") as f:
+            f.write("\n" + md)
+    out.write_text(md)
+    guard.add_to_report(out.parent, [out, fig])  # derived files: eval --overwrite may replace
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,273 @@
+"""Evaluate a checkpoint: retrieval over template banks, the paper's metrics, a report folder.
+
+    python -m matcher.eval --checkpoint runs/base --bank bank.h5 --queries q.h5 --out eval/
+    python -m matcher.eval --checkpoint runs/base --bank lm_bank.h5 \\
+        --queries unseen_lm.h5 unseen_lmo.h5 --ablations --out eval/   # Table-2 columns + rows
+    python -m matcher.eval ... --known-object --vsd --models /data/bop/tless/models_cad  # T-LESS
+
+Template features come from the banks' ``/features`` group (``python -m matcher.index``);
+missing ones are computed and stored first; features of another checkpoint are an error unless
+``--reindex``. The report (``metrics.json``, ``metrics.csv``, ``predictions.csv``, ``table2.md``,
+``report.md``, ``figures/``; see ``matcher/evaluation/report.py``) is written to ``OUT.partial`` and
+renamed to ``--out`` when complete, so a failed or interrupted run never leaves a report that
+looks finished. Every report holds ``eval_report.json`` (the files eval wrote): an existing
+``--out`` is replaced only with ``--overwrite`` and only when it is such a report holding
+nothing else; any other non-empty folder or a file is refused (``matcher/guard.py``). All
+arguments and input files (geometry of every bank, ``--objects``, each query set's objects,
+``--vsd`` meshes) are checked before any compute.
+
+Exit codes: 0 done, 2 bad input (the message names the file or argument), 1 a failed run,
+130 interrupted (``OUT.partial`` removed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from matcher import guard
+from matcher.evaluation import input_checks as inputs
+from matcher.evaluation.evaluator import EvalError, Evaluation, Variant, ablation_variants, label_of
+from matcher.evaluation.metrics import summarize
+from matcher.evaluation.report import _deg
+from matcher.evaluation.seen_checks import set_warnings, trained_objects
+from matcher.nets.checkpoint import CheckpointError, read_config
+from template_bank import BankError
+
+PROTOCOLS = {"all-objects": "search over the templates of every object of the test group",
+             "known-object": "search over the templates of the query's object only"}
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m matcher.eval", description=__doc__.split(
+        "\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="training run directory")
+    ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
+    ap.add_argument("--queries", required=True, nargs="+", help="query set(s) (.h5)")
+    ap.add_argument("--out", required=True, help="report folder, new or empty (a previous "
+                                                 "report: see --overwrite)")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace a previous report of matcher.eval in --out (never a folder "
+                         "holding files eval did not write)")
+    ap.add_argument("--objects", help="comma-separated object ids: the test group (queries "
+                                      "of and search over these objects; default: all objects "
+                                      "of the banks)")
+    ap.add_argument("--protocol", default="all-objects", help=f"one of {sorted(PROTOCOLS)}")
+    ap.add_argument("--known-object", action="store_true", help="= --protocol known-object")
+    ap.add_argument("--group", default="queries", choices=["queries", "banks"],
+                    help="all-objects test group: the objects of each query set (default; a "
+                         "protocol test set holds its whole group) or every object of the banks")
+    ap.add_argument("--ablations", action="store_true",
+                    help="also without M, without O, both, and a delta sweep")
+    ap.add_argument("--deltas", default="0,0.1,0.3,0.4", help="delta sweep of --ablations")
+    ap.add_argument("--delta", type=float, default=0.2, help="occlusion threshold of Sim*")
+    ap.add_argument("--figures", type=int, default=8, help="rows of the qualitative grid")
+    ap.add_argument("--vsd", action="store_true", help="VSD error per query (T-LESS metric; "
+                                                       "needs --models)")
+    ap.add_argument("--models", help="folder of obj_XXXXXX.ply meshes (for --vsd)")
+    ap.add_argument("--label", help="name of the method in the tables (default: model name)")
+    ap.add_argument("--reindex", action="store_true",
+                    help="recompute features made by another checkpoint")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--no-progress", action="store_true")
+    return ap.parse_args(argv)
+
+
+def _variants(args, is_global: bool) -> list[Variant]:
+    if is_global:  # one cosine per pair: the mask / occlusion switches do not apply
+        return [Variant("cosine (global)")]
+    if not args.ablations:
+        return [Variant(delta=args.delta)]
+    deltas = [float(x) for x in args.deltas.split(",") if x.strip()]
+    return ablation_variants(deltas)
+
+
+def _vsd_errors(ev: Evaluation, qbank, pred: dict, models_dir: Path) -> np.ndarray:
+    from matcher.data.bop import model_path
+    from matcher.data.ply import read_ply
+    from matcher.evaluation.vsd import pose_vsd
+
+    meshes, out = {}, np.full(len(pred["row"]), np.nan)
+    has_depth = "depth" in qbank.fields
+    # VSD's visibility test needs the scene's depth (occluders included). Synthetic query sets
+    # rendered before blender_templates stored the scene depth (config queries.depth =
+    # "scene") hold the target alone: occluded pixels would count as visible.
+    cfg = qbank.config if isinstance(qbank.config, dict) else {}
+    if has_depth and cfg.get("mode") == "queries" and \
+            (cfg.get("queries") or {}).get("depth") != "scene":
+        raise EvalError(f"--vsd: {qbank.path} is a synthetic query set whose depth is the target "
+                        f"rendered alone (no queries.depth = 'scene' in its config): VSD would "
+                        f"ignore the occluders; re-render it with scripts/render.py --mode "
+                        f"queries")
+    for i, r in enumerate(pred["row"]):
+        obj = int(pred["obj_id"][i])
+        if obj not in meshes:
+            path = model_path(models_dir, obj)
+            if not path.is_file():
+                raise EvalError(f"--vsd: no mesh {path} for object {obj}")
+            meshes[obj] = read_ply(path)
+        if not np.isfinite(pred["pred_t_m2c"][i]).all():
+            continue
+        m = meshes[obj]
+        row = qbank.row(int(r))
+        depth = qbank.read("depth_mm", int(r)) if has_depth else np.zeros(row["mask"].shape)
+        out[i] = pose_vsd(m.vertices_mm, m.faces, row["K"], pred["pred_R_m2c"][i],
+                          pred["pred_t_m2c"][i], row["R_m2c"], row["t_m2c"], depth,
+                          row["mask"].shape)
+    return out
+
+
+def _figures(ev: Evaluation, qbank, feats, pred, out: Path, label: str, n: int) -> dict:
+    from matcher.evaluation.figures import bar_chart, qualitative_grid
+
+    t = ev.templates
+    figs = {}
+    if n > 0 and len(pred["row"]):
+        pick = np.unique(np.linspace(0, len(pred["row"]) - 1, min(n, len(pred["row"]))).round()
+                         .astype(int))
+        rows, have = [], set(t.obj.tolist())
+        for i in pick:
+            r, b = int(pred["row"][i]), int(pred["pred_template"][i])
+            if b < 0 or int(pred["obj_id"][i]) not in have:  # no prediction / no GT template
+                continue
+            gt = ev.gt_template(qbank.read("view_dir", r), int(pred["obj_id"][i]),
+                                qbank.read("R_m2c", r))
+            heat = (np.full((1, 1), np.nan) if ev.model.is_global
+                    else ev.index.cell_similarity(feats[i], b))
+            rows.append({"query": qbank.read("rgb", r), "gt_template": t.image(gt),
+                         "pred_template": t.image(b), "heat": heat,
+                         "caption": f"obj {pred['obj_id'][i]} -> {pred['pred_obj'][i]}  err "
+                                    f"{pred['pose_error_deg'][i]:.1f} deg  score "
+                                    f"{pred['score'][i]:.2f}",
+                         "correct": bool(pred["acc15"][i])})
+        name = f"figures/qualitative_{label}.png"
+        if rows:
+            qualitative_grid(rows, out / name,
+                             title=f"{label}: query | GT | retrieved | similarity")
+            figs["qualitative"] = name
+    s = summarize({k: pred[k] for k in ("obj_ok", "pose_error_deg", "acc15")}, pred["obj_id"])
+    values = {f"obj {o} {t.names.get(int(o), '')}".strip(): 100 * v["acc15"]
+              for o, v in s["per_object"].items()}
+    name = f"figures/per_object_acc15_{label}.png"
+    bar_chart(values, out / name, title=f"Acc15 per object ({label})")
+    figs["bars"] = name
+    return figs
+
+
+def evaluate(args) -> Path:
+    from matcher.evaluation.report import write_report
+
+    protocol = "known-object" if args.known_object else args.protocol
+    if protocol not in PROTOCOLS:
+        raise EvalError(f"--protocol {protocol!r} does not exist; choose one of "
+                        f"{sorted(PROTOCOLS)}")
+    if args.vsd and not args.models:
+        raise EvalError("--vsd needs --models DIR (the object meshes)")
+    out = Path(args.out)
+    objects, qbanks = _preflight(args, out)  # every argument and input file, before compute
+    t0 = time.perf_counter()
+    ev = Evaluation(args.checkpoint, args.bank, device=args.device, reindex=args.reindex,
+                    progress=not args.no_progress, batch=args.batch, objects=objects,
+                    unmasked=args.ablations)
+    tmp = guard.start_report(out)
+    cfg = read_config(args.checkpoint)
+    results = {"method": args.label or ev.model.config["name"], "model": ev.model.config,
+               "checkpoint": str(args.checkpoint), "checkpoint_sha256": ev.sha,
+               "trained_on": cfg.get("banks", {}), "banks": [str(b) for b in args.bank],
+               "templates": len(ev.index), "protocol": f"{protocol}: {PROTOCOLS[protocol]}"
+               + ("" if protocol == "known-object" else
+                  f" ({'--objects' if objects else args.group})"),
+               "template_objects": sorted(set(ev.templates.obj.tolist())),
+               "object_names": {str(k): v for k, v in ev.templates.names.items()},
+               "search_backend": ev.index.backend, "sets": {},
+               "trained_objects": trained_objects(cfg)}
+    predictions, figures = {}, {}
+    for qbank in qbanks:
+        label = label_of(qbank.path)
+        rows, counts = ev.select_queries(qbank, objects)
+        q_obj = qbank.read("obj_id").astype(np.int64)[rows]
+        searched = ev.searched_objects(q_obj, protocol == "known-object", args.group)
+        feats = ev.query_features(qbank, rows)
+        entry = {"file": str(qbank.path), "counts": counts, "searched_objects": searched,
+                 "warnings": set_warnings(label, q_obj, searched, protocol == "known-object",
+                                          results["trained_objects"]),
+                 "variants": {}}
+        for k, variant in enumerate(_variants(args, ev.model.is_global)):
+            ts = time.perf_counter()
+            pred = ev.run(qbank, rows, feats, variant, protocol == "known-object",
+                          with_translation=k == 0, group=args.group)
+            if k == 0 and args.vsd:
+                pred["vsd_error"] = _vsd_errors(ev, qbank, pred, Path(args.models))
+            s = summarize(pred, pred["obj_id"])
+            s["search_ms_per_query"] = 1000 * (time.perf_counter() - ts) / max(len(rows), 1)
+            entry["variants"][variant.name] = s
+            if k == 0:
+                predictions[label] = pred
+                figures[label] = _figures(ev, qbank, feats, pred, tmp, label, args.figures)
+            print(f"{label} [{variant.name}]: Acc15 {100 * s['acc15']:.1f} +- "
+                  f"{100 * s['acc15_se']:.1f} %, recognition "
+                  f"{100 * s['recognition']['overall']:.1f} %, mean pose error "
+                  f"{_deg(s['mean_pose_error_deg'])} deg ({s['queries']} queries, "
+                  f"{s['failures']} without a prediction)")
+        results["sets"][label] = entry
+    results["seconds"] = time.perf_counter() - t0
+    write_report(results, tmp, predictions, figures)
+    return guard.finish_report(tmp, out, args.overwrite)
+
+
+def _preflight(args, out: Path):
+    """Refuse bad arguments and input files before the features and the search are computed:
+    the output folder, the checkpoint, every bank's geometry, --objects, each query set's
+    objects, the --vsd meshes."""
+    guard.check_report_out(out, args.overwrite)
+    read_config(args.checkpoint)
+    if args.batch < 1:
+        raise inputs.InputError(f"--batch {args.batch}: must be >= 1")
+    try:  # parsed again per query set; a bad token must fail now, not after the first set
+        _variants(args, False)
+    except ValueError as err:
+        raise inputs.InputError(f"--deltas {args.deltas!r}: {err}") from None
+    objects = inputs.parse_objects(args.objects)
+    tbanks = inputs.open_banks(args.bank, "--bank")
+    have = inputs.bank_objects(tbanks)
+    for b in tbanks:
+        b.close()  # the features may be (re)written into these files next
+    inputs.check_objects(objects, have, args.bank)
+    qbanks = inputs.open_banks(args.queries, "--queries")
+    for qb in qbanks:
+        inputs.check_query_set(qb, have, objects)
+    if args.vsd:
+        want = have if objects is None else have & set(objects)
+        inputs.check_meshes(args.models, inputs.bank_objects(qbanks) & want)
+    return objects, qbanks
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    done = {}
+
+    def work():
+        done["out"] = evaluate(args)
+
+    def interrupted():
+        guard.drop_partial(Path(args.out))  # a half-written report never stays behind
+        return f"nothing written to {args.out}"
+
+    rc = guard.run_cli("matcher.eval", work, on_interrupt=interrupted, bad_input=(
+        EvalError, BankError, CheckpointError, guard.OutputError, inputs.InputError, OSError,
+        ValueError))
+    if rc == 0:
+        print(f"report: {done['out'] / 'report.md'}")
+    else:
+        guard.drop_partial(Path(args.out))
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

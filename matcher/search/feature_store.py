@@ -1,0 +1,174 @@
+"""Feature banks: template features of a checkpoint, stored in the bank's ``/features`` group.
+
+    python -m matcher.index --checkpoint runs/base --bank bank.h5 [--batch 64] [--dtype float16]
+
+Writes ``/features/maps`` (N, C, h, w) float16 (default) and ``/features/masks`` (N, h, w) uint8
+(the template mask mapped to the grid by ``matcher.search.similarity.grid_mask``, mask_rule below),
+keyed by the sha256 of ``model.safetensors``: features of another checkpoint are stale and are
+replaced (the run says whose): the bank is first copied without them and the copy renamed over
+it, because HDF5 never gives a deleted group's space back (the file grew by the size of the
+features at every swap). An interrupted run (SIGKILL included) resumes at ``rows_committed``
+and gives the same features as an uninterrupted one; SIGINT exits 130. Global models store their
+descriptor as (N, D, 1, 1) with mask_rule ``"global"``. Template images are fed as RGB in
+[0, 1] at the model's input size (resized when the bank was rendered at another size).
+
+Exit codes: 0 done, 2 bad input (named file and cause), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from matcher import guard
+from matcher.nets.checkpoint import CheckpointError, load_model, sha256_file
+from matcher.nets.image_input import fit, to_tensor
+from matcher.search.similarity import grid_mask
+from template_bank import Bank, BankError, FeatureSet, check_header
+from template_bank.features import FeatureWriter
+from template_bank.lock import WriterLock
+
+MASK_RULE = ("image mask resized (nearest) to the model input, then area-pooled to the grid, "
+             "cell kept when > 0 (matcher.search.similarity.grid_mask)")
+
+
+def checkpoint_sha(run_dir) -> str:
+    path = Path(run_dir) / "model.safetensors"
+    if not path.is_file():
+        raise CheckpointError(f"{run_dir}: no model.safetensors (not a training run directory)")
+    return sha256_file(path)
+
+
+def template_batch(bank: Bank, rows: range, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """RGB (B, 3, size, size) float in [0, 1] and masks (B, size, size) float of bank rows."""
+    imgs, masks = [], []
+    for r in rows:
+        imgs.append(fit(to_tensor(bank.read("rgb", r)), size))
+        m = torch.from_numpy(bank.read("mask", r).astype(np.float32))[None]
+        masks.append(fit(m, size, "nearest")[0])
+    return torch.stack(imgs), torch.stack(masks)
+
+
+@torch.no_grad()
+def features_of(model, images: torch.Tensor, masks: torch.Tensor | None):
+    """Model features and grid masks of a batch: local (B, C, h, w) + (B, h, w), or global
+    (B, D, 1, 1) + ones (B, 1, 1)."""
+    f = model(images).float()
+    if model.is_global:
+        return f[:, :, None, None], torch.ones(len(f), 1, 1)
+    grid = tuple(f.shape[-2:])
+    return f.contiguous(), (grid_mask(masks, grid) if masks is not None else None)
+
+
+def index_bank(model, sha: str, bank_path, *, batch: int = 64, dtype: str = "float16",
+               device: str = "cpu", progress: bool = True) -> FeatureSet:
+    """Compute (or finish) the features of every template of ``bank_path``; returns them."""
+    from tqdm import tqdm
+
+    bank = Bank(bank_path)
+    if bank.kind != "templates":
+        raise BankError(f"{bank_path}: holds {bank.kind}, not templates")
+    n, size = len(bank), model.input_size
+    probe, _ = features_of(model, torch.zeros(1, 3, size, size, device=device), None)
+    channels, grid = probe.shape[1], tuple(probe.shape[2:])
+    rule = "global" if model.is_global else MASK_RULE
+    old = bank.features
+    stale = old is not None and (old.checkpoint_sha256 != sha or str(old.dtype) != dtype
+                                 or tuple(old.shape[1:]) != (channels, *grid))
+    if stale:
+        print(f"{bank_path}: replacing the features of checkpoint {old.checkpoint_sha256[:12]} "
+              f"({old.extractor}, {old.shape}) by those of {sha[:12]} (the bank, "
+              f"{os.path.getsize(bank_path) / 2**20:.1f} MB, is rewritten without them first)",
+              file=sys.stderr)
+    bank.close()
+    if stale:
+        drop_features(bank_path)
+    writer = FeatureWriter(bank_path, extractor=model.config["name"], checkpoint_sha256=sha,
+                           channels=channels, grid=grid, mask_rule=rule, dtype=dtype)
+    start = writer.rows_committed
+    if 0 < start < n:
+        print(f"{bank_path}: resuming the features of {sha[:12]} at row {start}",
+              file=sys.stderr)
+    reader = Bank(bank_path)  # a second handle for the images (HDF5 allows r + r+ in-process)
+    bar = tqdm(total=n, initial=start, desc=f"features {Path(bank_path).name}", unit="tpl",
+               disable=not progress)
+    try:
+        for s in range(start, n, batch):
+            imgs, masks = template_batch(reader, range(s, min(n, s + batch)), size)
+            f, m = features_of(model, imgs.to(device), masks.to(device))
+            writer.write(s, f.cpu().numpy().astype(dtype), m.cpu().numpy().astype(np.uint8))
+            bar.update(len(f))
+    except BaseException:  # SIGINT or an error: committed rows stay, the lock is given back
+        bar.close()  # ends the bar's line, so that the error message gets its own
+        with contextlib.suppress(BankError):
+            writer.close()  # raises "written for k of n rows" after closing: expected here
+        raise
+    finally:
+        reader.close()
+    bar.close()
+    writer.close()
+    return FeatureSet.from_bank(Bank(bank_path))
+
+
+def drop_features(path) -> None:
+    """Replace ``path`` by a copy without ``/features`` (under the bank's writer lock)."""
+    tmp = Path(f"{path}.repack")
+    lock = WriterLock(path, "matcher.index: dropping stale features").acquire()
+    try:
+        with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+            for name in src.attrs:  # keep each attribute's stored type (strings stay strings)
+                dst.attrs.create(name, src.attrs[name], dtype=src.attrs.get_id(name).dtype)
+            for name in src:
+                if name != "features":
+                    src.copy(src[name], dst, name=name)
+        check_header(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+        lock.release()
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m matcher.index", description=__doc__.split(
+        "\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="training run directory")
+    ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
+    ap.add_argument("--batch", type=int, default=64, help="templates per forward (default 64)")
+    ap.add_argument("--dtype", default="float16", choices=["float16", "float32"])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.batch < 1:
+        print(f"matcher.index: error: --batch {args.batch}: must be >= 1", file=sys.stderr)
+        return guard.EXIT_USAGE
+
+    def work():
+        model = load_model(args.checkpoint, map_location=args.device).to(args.device)
+        sha = checkpoint_sha(args.checkpoint)
+        for path in args.bank:  # every bank readable and of templates before the first forward
+            with Bank(path) as b:
+                if b.kind != "templates":
+                    raise BankError(f"{path}: holds {b.kind}, not templates")
+        for path in args.bank:
+            fs = index_bank(model, sha, path, batch=args.batch, dtype=args.dtype,
+                            device=args.device)
+            print(f"{path}: features {fs.shape} {fs.dtype} of {fs.extractor} "
+                  f"(checkpoint {sha[:12]})")
+
+    return guard.run_cli("matcher.index", work, bad_input=(BankError, CheckpointError, OSError,
+                                                          ValueError),
+                         on_interrupt=lambda: "the rows written so far are kept; rerun to resume")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
