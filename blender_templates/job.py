@@ -18,6 +18,7 @@ import numpy as np
 
 from template_bank import BankError, BankWriter
 from template_bank.crops import template_K
+from template_bank.pose_error import view_dir_from_pose
 from template_bank.poses import apply_inplane
 from template_bank.sphere import TemplateViews, ViewpointSpec
 
@@ -125,7 +126,7 @@ def _check_object_fits(loaded, views: TemplateViews, rows: np.ndarray, K, width,
 def _row(out: dict, views: TemplateViews, row: int, obj_id: int, K: np.ndarray) -> dict:
     R, t = views.R_m2c[row], views.t_m2c[row]
     return {**out, "R_m2c": R, "t_m2c": t, "K": K, "obj_id": np.int32(obj_id),
-            "view_dir": -R.T @ t / np.linalg.norm(t),
+            "view_dir": view_dir_from_pose(R, t),
             "inplane_deg": np.float32(views.inplane_deg[row]),
             "view_id": np.int32(views.view_id[row]), "level": np.int8(views.level[row])}
 

@@ -49,6 +49,7 @@ import numpy as np
 
 from template_bank import BankError, BankWriter
 from template_bank.crops import bbox_crop, virtual_box_crop
+from template_bank.pose_error import view_dir_from_pose
 from template_bank.poses import apply_inplane, look_at, project, transform
 from template_bank.schema import CROP_TRUNCATED, DEFAULT_DEPTH_SCALE_MM
 
@@ -305,7 +306,7 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
         rgb = augment(rgb, aug_rng, q["augment_params"])
     row = {"rgb": rgb, "mask": mask, "mask_visib": visib,
            "depth_mm": scene_depth_mm(depth, visib, target["depth_mm"]),
-           "R_m2c": R, "t_m2c": t, "K": K, "view_dir": -R.T @ t / np.linalg.norm(t),
+           "R_m2c": R, "t_m2c": t, "K": K, "view_dir": view_dir_from_pose(R, t),
            "inplane_deg": np.float32(inplane_deg), "visib_fract": np.float32(fract),
            "crop_flags": np.uint8(CROP_TRUNCATED if touches_border(mask) else 0)}
     if q["store_index_pass"]:

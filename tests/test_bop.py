@@ -25,7 +25,7 @@ from matcher.data.bop import (
 )
 from matcher.data.ply import PlyError, read_ply
 from matcher.data.query_rows import bop_silhouette
-from matcher.data.silhouette import render_silhouette
+from matcher.data.raster import render_silhouette
 from template_bank.dataset_defs import load_dataset_def
 
 

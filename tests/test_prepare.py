@@ -19,7 +19,7 @@ from matcher.data.ply import read_ply
 from matcher.data.prepare import main
 from matcher.data.query_camera import at_distance, query_render_camera
 from matcher.data.query_rows import bop_silhouette
-from matcher.data.silhouette import render_silhouette
+from matcher.data.raster import render_silhouette
 from template_bank.crops import virtual_box_crop
 from template_bank.schema import CROP_PADDED, CROP_TRUNCATED
 

@@ -17,10 +17,11 @@ pytest.importorskip("tqdm")
 import bankgen  # noqa: E402
 import trainbanks  # noqa: E402
 
+from matcher.data.template_table import TemplateTable  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.training.config import ConfigError, resolve  # noqa: E402
 from matcher.training.loop import main  # noqa: E402
-from matcher.training.pairs import TemplateIndex, pair_queries  # noqa: E402
+from matcher.training.pairs import pair_queries  # noqa: E402
 from template_bank import Bank, save_bank  # noqa: E402
 
 torch.set_num_threads(2)
@@ -74,12 +75,12 @@ def test_pairing_counts_queries_without_positive(tmp_path):
                   bankgen.template_rows((1, 2), 5, 32), config={}, producer="t")
     q = save_bank(tmp_path / "q.h5", "queries", bankgen.objects((1, 2)),
                   bankgen.query_rows((1, 2), 10, 32), config={}, producer="t")
-    index = TemplateIndex.build([Bank(t)])
+    index = TemplateTable.build([Bank(t)])
     qb = Bank(q)
     kept, pos, counts = pair_queries(qb, index, np.arange(len(qb)), 5.0)
     assert counts == {"queries": 20, "no_object": 0, "no_positive": 10, "pairs": 10}
     assert (index.obj[pos] == qb.read("obj_id")[kept]).all()
-    ang = np.degrees(np.arccos(np.clip((index.dirs[pos] * qb.read("view_dir")[kept]).sum(1),
+    ang = np.degrees(np.arccos(np.clip((index.view_dir[pos] * qb.read("view_dir")[kept]).sum(1),
                                        -1, 1)))
     assert ang.max() < 1e-3
 
@@ -88,13 +89,13 @@ def test_pairing_inplane(tmp_path):
     rows = bankgen.template_rows((1,), 3, 32, inplane_steps=4)
     t = save_bank(tmp_path / "t.h5", "templates", bankgen.objects((1,)), rows, config={},
                   producer="t")
-    index = TemplateIndex.build([Bank(t)])
+    index = TemplateTable.build([Bank(t)])
     qrows = bankgen.query_rows((1,), 3, 32)
     qrows["inplane_deg"] = np.zeros(3, np.float32)
     q = save_bank(tmp_path / "q.h5", "queries", bankgen.objects((1,)), qrows, config={},
                   producer="t", optional_fields=("inplane_deg",))
     _, pos, _ = pair_queries(Bank(q), index, np.arange(3), 5.0)
-    assert (index.inplane[pos] == 0).all()
+    assert (index.inplane_deg[pos] == 0).all()
 
 
 # ------------------------------------------------------------------ bad input

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from matcher.data.silhouette import render_silhouette
+from matcher.data.raster import render_silhouette
 from matcher.evaluation.vsd import pose_vsd, render_depth_mm, vsd_error, vsd_recall
 from template_bank.poses import look_at
 
@@ -104,12 +104,12 @@ def test_behind_camera_and_outside_and_empty():
 
 
 def test_render_in_small_chunks_is_the_same(monkeypatch):
-    import matcher.evaluation.vsd
+    import matcher.data.raster
 
     V, F = _sphere(12, 16, 50.0)
     t = np.array([3.0, -2.0, 250.0])
     whole = render_depth_mm(V, F, K, I3, t, HW)
-    monkeypatch.setattr(matcher.evaluation.vsd, "_CHUNK", 40)
+    monkeypatch.setattr(matcher.data.raster, "_CHUNK", 40)
     np.testing.assert_array_equal(render_depth_mm(V, F, K, I3, t, HW), whole)
 
 

@@ -28,8 +28,9 @@ from matcher.data.bop import BopFormatError, BopScene, read_depth_mm, read_mask,
 from matcher.data.crop_warp import CropSampler, crop_depth_mm
 from matcher.data.ply import Mesh
 from matcher.data.protocols import QueryRecord
-from matcher.data.silhouette import render_silhouette
+from matcher.data.raster import render_silhouette
 from template_bank.crops import bbox_crop, virtual_box_crop, warp_points
+from template_bank.pose_error import view_dir_from_pose
 from template_bank.schema import CROP_PADDED, CROP_TRUNCATED
 
 # BOP's masks (official ones and those of shared/bop_mini) are rendered with the principal point
@@ -191,7 +192,7 @@ def make_query_row(scene: BopScene, rec: QueryRecord, spec: CropSpec, *,
     sampler = CropSampler(H, spec.size_px, hw)
     row = {"rgb": sampler.bilinear(rgb), "mask": sampler.nearest(mask),
            "mask_visib": sampler.nearest(visib), "R_m2c": R, "t_m2c": t, "K": K_crop,
-           "view_dir": -R.T @ t / np.linalg.norm(t), "obj_id": rec.obj_id,
+           "view_dir": view_dir_from_pose(R, t), "obj_id": rec.obj_id,
            "scene_id": rec.scene_id, "im_id": rec.im_id, "inst_id": rec.inst_id,
            "visib_fract": min(max(visib_fract, 0.0), 1.0)}
     flags = CROP_PADDED if sampler.padded else 0

@@ -36,6 +36,7 @@ from matcher.evaluation.metrics import summarize
 from matcher.evaluation.report import _deg
 from matcher.evaluation.seen_checks import set_warnings, trained_objects
 from matcher.nets.checkpoint import CheckpointError, read_config
+from matcher.search.similarity import DEFAULT_DELTA
 from template_bank import BankError
 
 PROTOCOLS = {"all-objects": "search over the templates of every object of the test group",
@@ -65,7 +66,8 @@ def parse_args(argv=None):
     ap.add_argument("--ablations", action="store_true",
                     help="also without M, without O, both, and a delta sweep")
     ap.add_argument("--deltas", default="0,0.1,0.3,0.4", help="delta sweep of --ablations")
-    ap.add_argument("--delta", type=float, default=0.2, help="occlusion threshold of Sim*")
+    ap.add_argument("--delta", type=float, default=DEFAULT_DELTA,
+                    help="occlusion threshold of Sim*")
     ap.add_argument("--figures", type=int, default=8, help="rows of the qualitative grid")
     ap.add_argument("--vsd", action="store_true", help="VSD error per query (T-LESS metric; "
                                                        "needs --models)")

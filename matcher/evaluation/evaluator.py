@@ -18,18 +18,20 @@ box.
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from matcher.data.template_table import TemplateTable
 from matcher.evaluation.metrics import query_errors
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.nets.checkpoint import load_model
 from matcher.nets.image_input import fit, to_tensor
 from matcher.search.feature_store import checkpoint_sha, index_bank
 from matcher.search.search_index import SearchIndex
+from matcher.search.similarity import DEFAULT_DELTA
 from template_bank import Bank, BankError
 
 
@@ -44,7 +46,7 @@ class Variant:
     name: str = "Sim* (M, O)"
     use_mask: bool = True
     use_occlusion: bool = True
-    delta: float = 0.2
+    delta: float = DEFAULT_DELTA
 
     def kwargs(self) -> dict:
         return {"use_mask": self.use_mask, "use_occlusion": self.use_occlusion,
@@ -55,28 +57,9 @@ def ablation_variants(deltas=(0.0, 0.1, 0.3, 0.4)) -> list[Variant]:
     """The paper's ablations: without O (Sim, Eq. 4), without M, without both, a delta sweep."""
     out = [Variant(), Variant("no O (Sim)", use_occlusion=False),
            Variant("no M", use_mask=False), Variant("no M, no O", False, False)]
-    out += [Variant(f"delta={d:g}", delta=float(d)) for d in deltas if abs(d - 0.2) > 1e-9]
+    out += [Variant(f"delta={d:g}", delta=float(d)) for d in deltas
+            if abs(d - DEFAULT_DELTA) > 1e-9]
     return out
-
-
-@dataclass
-class TemplateTable:
-    """Per-row data of every template of the index (rows across banks, in bank order)."""
-
-    banks: list[Bank]
-    bank: np.ndarray
-    row: np.ndarray
-    obj: np.ndarray
-    view_dir: np.ndarray
-    R_m2c: np.ndarray
-    t_m2c: np.ndarray
-    K: np.ndarray
-    inplane_deg: np.ndarray
-    symmetry: dict = field(default_factory=dict)
-    names: dict = field(default_factory=dict)
-
-    def image(self, i: int, name: str = "rgb") -> np.ndarray:
-        return self.banks[self.bank[i]].read(name, int(self.row[i]))
 
 
 def _features(model, sha: str, path: str, reindex: bool, progress: bool):
@@ -103,13 +86,13 @@ class Evaluation:
         self.sha = checkpoint_sha(checkpoint)
         self.batch = batch
         self.progress = progress
-        maps, masks, parts = [], [], []
-        for b, path in enumerate(bank_paths):
+        maps, masks, banks = [], [], []
+        for path in bank_paths:
             fs = _features(self.model, self.sha, str(path), reindex, progress)
             maps.append(fs.maps())
             masks.append(fs.masks())
-            parts.append((b, Bank(path)))
-        self.templates = self._table(parts)
+            banks.append(Bank(path))
+        self.templates = TemplateTable.build(banks)
         cat = np.concatenate(maps)
         if self.model.is_global:
             self.index = SearchIndex(cat[:, :, 0, 0], None, self.templates.obj, device=device)
@@ -118,24 +101,6 @@ class Evaluation:
                                      device=device, unmasked=unmasked)
         # --objects: the test group; queries and searched templates are those objects only.
         self.search_rows = None if objects is None else self.index.rows_of(objects)
-
-    @staticmethod
-    def _table(parts) -> TemplateTable:
-        cols = {k: [] for k in ("bank", "row", "obj", "view_dir", "R_m2c", "t_m2c", "K",
-                                "inplane_deg")}
-        symmetry, names = {}, {}
-        for b, bank in parts:
-            n = len(bank)
-            cols["bank"].append(np.full(n, b))
-            cols["row"].append(np.arange(n))
-            cols["obj"].append(bank.read("obj_id").astype(np.int64))
-            for k in ("view_dir", "R_m2c", "t_m2c", "K", "inplane_deg"):
-                cols[k].append(bank.read(k))
-            for o in bank.objects:
-                symmetry.setdefault(o.obj_id, o.symmetry)
-                names.setdefault(o.obj_id, o.name)
-        cat = {k: np.concatenate(v) for k, v in cols.items()}
-        return TemplateTable([bank for _, bank in parts], symmetry=symmetry, names=names, **cat)
 
     # ------------------------------------------------------------------ queries
     @torch.no_grad()

@@ -19,7 +19,6 @@ manifest (written before it existed) still loads, with a warning.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import pickle
@@ -33,18 +32,11 @@ from safetensors.torch import load_file, save_file
 
 from matcher.nets.models import build_model
 from template_bank import SCHEMA_VERSION
+from template_bank.h5util import sha256_file
 
 
 class CheckpointError(ValueError):
     pass
-
-
-def sha256_file(path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 MANIFEST = "checkpoint.json"

@@ -14,51 +14,22 @@ the template itself when there is none (the only mode available without a query 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 import torch
 
+from matcher.data.template_table import TemplateTable
 from matcher.nets.image_input import DataError, fit, to_tensor
 from template_bank import Bank
 from template_bank.sphere import nearest_view
 
 
-@dataclass
-class TemplateIndex:
-    """Flat index of every template row of several banks."""
-
-    banks: list[Bank]
-    bank: np.ndarray
-    row: np.ndarray
-    obj: np.ndarray
-    dirs: np.ndarray
-    inplane: np.ndarray
-    symmetry: dict = field(default_factory=dict)
-
-    @classmethod
-    def build(cls, banks: list[Bank]) -> TemplateIndex:
-        parts = {k: [] for k in ("bank", "row", "obj", "dirs", "inplane")}
-        symmetry = {}
-        for b, bank in enumerate(banks):
-            if bank.kind != "templates":
-                raise DataError(f"{bank.path}: --templates needs template banks, this one holds "
-                                f"{bank.kind}")
-            n = len(bank)
-            parts["bank"].append(np.full(n, b))
-            parts["row"].append(np.arange(n))
-            parts["obj"].append(bank.read("obj_id").astype(np.int64))
-            parts["dirs"].append(bank.read("view_dir"))
-            parts["inplane"].append(bank.read("inplane_deg").astype(np.float64))
-            for o in bank.objects:
-                symmetry.setdefault(o.obj_id, o.symmetry)
-        cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in parts.items()}
-        return cls(banks, cat["bank"].astype(np.int64), cat["row"].astype(np.int64),
-                   cat["obj"].astype(np.int64), cat["dirs"].reshape(-1, 3), cat["inplane"],
-                   symmetry)
-
-    def select(self, obj_ids) -> np.ndarray:
-        return np.flatnonzero(np.isin(self.obj, list(obj_ids)))
+def template_table(banks: list[Bank]) -> TemplateTable:
+    """The :class:`TemplateTable` of ``--templates`` banks (refuses any other kind of bank)."""
+    for bank in banks:
+        if bank.kind != "templates":
+            raise DataError(f"{bank.path}: --templates needs template banks, this one holds "
+                            f"{bank.kind}")
+    return TemplateTable.build(banks)
 
 
 def _circ(a, b):
@@ -66,7 +37,7 @@ def _circ(a, b):
     return np.minimum(d, 360.0 - d)
 
 
-def pair_queries(qbank: Bank, index: TemplateIndex, rows: np.ndarray, max_deg: float,
+def pair_queries(qbank: Bank, index: TemplateTable, rows: np.ndarray, max_deg: float,
                  self_bank: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Positive template (index into ``index``) for each query row in ``rows``.
 
@@ -88,7 +59,7 @@ def pair_queries(qbank: Bank, index: TemplateIndex, rows: np.ndarray, max_deg: f
         for i in sel:
             c = cand
             if q_inp[i] == 0 or self_bank is not None:
-                same = c[_circ(index.inplane[c], q_inp[i]) < 1e-3]
+                same = c[_circ(index.inplane_deg[c], q_inp[i]) < 1e-3]
                 c = same if len(same) else c
             own = None
             if self_bank is not None:
@@ -97,11 +68,12 @@ def pair_queries(qbank: Bank, index: TemplateIndex, rows: np.ndarray, max_deg: f
                 c = c[~mine]
             best = -1
             if len(c):
-                j, ang = nearest_view(index.dirs[c], q_dir[i])
+                j, ang = nearest_view(index.view_dir[c], q_dir[i])
                 if ang[0] <= max_deg:
                     # Among templates of that view (all in-plane variants), nearest in-plane.
-                    view = c[np.linalg.norm(index.dirs[c] - index.dirs[c[j[0]]], axis=1) < 1e-6]
-                    best = int(view[np.argmin(_circ(index.inplane[view], q_inp[i]))])
+                    here = index.view_dir[c[j[0]]]
+                    view = c[np.linalg.norm(index.view_dir[c] - here, axis=1) < 1e-6]
+                    best = int(view[np.argmin(_circ(index.inplane_deg[view], q_inp[i]))])
             if best < 0 and own is not None and len(own):
                 best = int(own[0])
             if best < 0:
@@ -116,7 +88,7 @@ def pair_queries(qbank: Bank, index: TemplateIndex, rows: np.ndarray, max_deg: f
 class PairDataset(torch.utils.data.Dataset):
     """(query image, template image, template mask) per pair; banks opened lazily per worker."""
 
-    def __init__(self, qbanks: list[Bank], pairs: np.ndarray, index: TemplateIndex, size: int,
+    def __init__(self, qbanks: list[Bank], pairs: np.ndarray, index: TemplateTable, size: int,
                  augment: bool = False, seed: int = 0, augment_p: float = 0.5,
                  noise_std: float = 0.02):
         self.qbanks, self.pairs, self.index, self.size = qbanks, pairs, index, size
@@ -148,7 +120,7 @@ class PairDataset(torch.utils.data.Dataset):
 
 
 class TemplateDataset(torch.utils.data.Dataset):
-    def __init__(self, index: TemplateIndex, ids: np.ndarray, size: int):
+    def __init__(self, index: TemplateTable, ids: np.ndarray, size: int):
         self.index, self.ids, self.size = index, ids, size
 
     def __len__(self):
