@@ -12,7 +12,10 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-COLOUR_ATTRIBUTE = "Col"
+from . import procedural
+from .geometry import geometry_digest
+from .procedural import COLOUR_ATTRIBUTE
+
 _SUZANNE_SIZE_M = 0.16  # bounding-box width of the monkey
 _TORUS = {"major_radius": 0.05, "minor_radius": 0.02}
 
@@ -39,11 +42,7 @@ def _add_colours(mesh, rgb: np.ndarray) -> None:
 
 def create(name: str, scene):
     """Create the built-in object ``name`` at the origin; returns (object, sha256 of geometry)."""
-    from .meshes import geometry_digest
-
     if name.startswith("proc:"):  # procedural training shapes (procedural.py)
-        from . import procedural
-
         return procedural.create(name, scene)
     if name == "suzanne":
         bpy.ops.mesh.primitive_monkey_add(size=2.0, location=(0, 0, 0))

@@ -76,11 +76,7 @@ def _key_value(text: str) -> tuple[str, object]:
         return key.strip(), value  # a bare string, e.g. engine=workbench
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="scripts/render.py", formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Render a template bank (HDF5, template_bank format) of one or more objects "
-                    "with Blender.", epilog=EPILOG)
+def _add_objects_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("objects")
     g.add_argument("--models", required=True, metavar="PATH",
                    help="BOP models folder (obj_XXXXXX.ply + models_info.json), one mesh file "
@@ -94,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--recenter", action="store_true",
                    help="move the bounding-box centre of each mesh to the origin (changes the "
                         "object frame; BOP models are already centred, so off by default)")
+
+
+def _add_viewpoints_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("viewpoints")
     g.add_argument("--preset", choices=PRESET_CHOICES,
                    help="viewpoint set (default: lm = 301 upper-hemisphere views)")
@@ -104,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--inplane-steps", type=int, help="custom: in-plane rotations per view "
                                                      "(k * 360 / steps deg)")
     g.add_argument("--distance-mm", type=float, help="custom: camera distance (default 400)")
+
+
+def _add_images_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("images")
     g.add_argument("--size", type=int, help="template side in px (default 224; 64 "
                                                          "for the Base network)")
@@ -119,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="image size of --full-frame renders (default 640x480)")
     g.add_argument("--inplane", choices=("rotate", "render"),
                    help="in-plane variants: rotate one render exactly (default) or render each")
+
+
+def _add_engine_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("engine")
     g.add_argument("--engine", choices=("cycles", "workbench"),
                    help="Cycles path tracing (default) or Workbench (fast preview, needs EGL)")
@@ -134,6 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--set", type=_key_value, action="append", default=[], metavar="KEY=VALUE",
                    help="override any key of blender_templates.config.DEFAULT_CONFIG (JSON "
                         "value), e.g. --set world_grey=0.1; repeatable")
+
+
+def _add_queries_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("query scenes (--mode queries; blender_templates/queries.py)")
     g.add_argument("--mode", choices=("templates", "queries"), default="templates",
                    help="templates (default): a template bank; queries: randomized occluded "
@@ -156,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--set-query", type=_key_value, action="append", default=[],
                    metavar="KEY=VALUE",
                    help="override a key of blender_templates.queries.QUERY_DEFAULTS")
+
+
+def _add_output_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("output and jobs")
     g.add_argument("--out", required=True, type=Path, help="output bank (.h5), written "
                                                            "atomically via OUT.partial")
@@ -166,6 +177,18 @@ def build_parser() -> argparse.ArgumentParser:
                                                              "contiguous shards (default 1)")
     g.add_argument("--shard-index", type=int, default=0, help="which shard to render (0-based)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="scripts/render.py", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Render a template bank (HDF5, template_bank format) of one or more objects "
+                    "with Blender.", epilog=EPILOG)
+    _add_objects_args(p)
+    _add_viewpoints_args(p)
+    _add_images_args(p)
+    _add_engine_args(p)
+    _add_queries_args(p)
+    _add_output_args(p)
     return p
 
 

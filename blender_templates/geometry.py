@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,3 +71,11 @@ def check_fit(vertices_mm: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, K: 
             o = project(K, t[i][None])[0]
             origin_off[i] = bool((o < uv.min(axis=0) - 2).any() or (o > uv.max(axis=0) + 2).any())
     return FitReport(outside, overflow, behind, origin_off)
+
+
+def geometry_digest(vertices: np.ndarray, faces: np.ndarray) -> str:
+    """sha256 of a generated mesh (vertices rounded to 1e-6 scene units, faces as int32)."""
+    h = hashlib.sha256()
+    h.update(np.round(np.asarray(vertices, np.float64), 6).astype("<f8").tobytes())
+    h.update(np.asarray(faces, "<i4").tobytes())
+    return h.hexdigest()

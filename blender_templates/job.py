@@ -25,10 +25,10 @@ from template_bank.sphere import TemplateViews, ViewpointSpec
 from . import __version__, inplane, interrupt
 from .errors import InputError
 from .geometry import check_fit
+from .mesh_source import MeshSource
 from .outputs import finalize
 from .plan import Group, existing_keys, remaining, shard_groups
 from .progress import Progress
-from .sources import MeshSource
 
 PRODUCER = f"blender_templates {__version__}"
 

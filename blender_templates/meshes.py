@@ -11,7 +11,6 @@ it Z-up, and that Z-up frame is the object frame). OBJ / PLY / STL keep the file
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +25,8 @@ from . import builtin, materials
 from .camera import MM_TO_SCENE
 from .errors import InputError
 from .geometry import diameter
-from .sources import UNIT_TO_MM, MeshSource, non_finite_vertices, ply_texture_file, resolve_units
+from .mesh_source import MeshSource
+from .sources import UNIT_TO_MM, non_finite_vertices, ply_texture_file, resolve_units
 
 MIN_SIZE_MM = 1e-3  # a bounding box thinner than this in every direction is degenerate
 
@@ -228,11 +228,3 @@ def remove_object(loaded: LoadedObject) -> None:
     for m in mats:
         if m is not None and m.users == 0:
             bpy.data.materials.remove(m)
-
-
-def geometry_digest(vertices: np.ndarray, faces: np.ndarray) -> str:
-    """sha256 of a generated mesh (vertices rounded to 1e-6 scene units, faces as int32)."""
-    h = hashlib.sha256()
-    h.update(np.round(np.asarray(vertices, np.float64), 6).astype("<f8").tobytes())
-    h.update(np.asarray(faces, "<i4").tobytes())
-    return h.hexdigest()

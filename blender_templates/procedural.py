@@ -13,6 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import geometry_digest
+
+COLOUR_ATTRIBUTE = "Col"  # the per-vertex colour attribute of generated meshes
+
 KINDS = ("box", "cylinder", "cone", "torus", "capsule", "mug", "lblock", "dumbbell")
 
 
@@ -176,8 +180,6 @@ def create(name: str, scene):
     (object, sha256 of geometry)."""
     import bpy
 
-    from .builtin import COLOUR_ATTRIBUTE
-    from .meshes import geometry_digest
 
     kind, seed = parse(name)
     v, f, rgb = make(kind, seed)

@@ -58,12 +58,13 @@ from .backgrounds import Backgrounds
 from .config import LINEMOD_K
 from .errors import InputError
 from .job import JobResult
+from .mesh_source import MeshSource
 from .outputs import NO_HIT_M, finalize, srgb_uint8
 from .progress import Progress
 from .qconfig import QUERY_DEFAULTS as QUERY_DEFAULTS  # re-exported (cli, tests)
 from .qconfig import distractor_pool, photo_pool_of
 from .qconfig import make_query_config as make_query_config
-from .sources import MeshSource
+from .training import refuse_test_objects
 
 _Backgrounds = Backgrounds  # the old name (tests, benchmarks/queries.py)
 PRODUCER = f"blender_templates {__version__} (queries)"
@@ -342,12 +343,8 @@ def query_bank_config(job: QueryJob, cfg: dict, q: dict, engine: dict,
             "shard": {"num_shards": job.num_shards, "shard_index": job.shard_index}}
 
 
-def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
-    """Render the query set of ``job``; returns the summary (see module docstring)."""
-    from .qscene import QueryScene
-    from .render import Renderer
-    from .training import refuse_test_objects
-
+def _resolve_query_config(job: QueryJob, q: dict) -> dict:
+    """The query config of ``job``, checked, with scene ids and the photo pool resolved."""
     if q["purpose"] not in ("training", "test"):
         raise InputError(f"query config purpose must be 'training' or 'test', not "
                          f"{q['purpose']!r}")
@@ -367,6 +364,15 @@ def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
                          f"backgrounds and augmentations: pip install Pillow (Debian's Blender: "
                          f"apt-get install python3-pil), or pass --backgrounds hdri "
                          f"--no-augment")
+    return q
+
+
+def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
+    """Render the query set of ``job``; returns the summary (see module docstring)."""
+    from .qscene import QueryScene
+    from .render import Renderer
+
+    q = _resolve_query_config(job, q)
     start = time.perf_counter()
     size = int(cfg["size_px"])
     todo_all = plan(len(job.sources), job.num_queries, job.num_shards, job.shard_index)

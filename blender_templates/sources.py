@@ -17,12 +17,14 @@ import json
 import math
 import re
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
+from .mesh_source import MeshSource
+from .procedural import parse as parse_procedural
+from .training import discover_training
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf")
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -36,36 +38,6 @@ LINEMOD_NAMES = {1: "ape", 2: "benchvise", 3: "bowl", 4: "camera", 5: "can", 6: 
                  8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher",
                  13: "iron", 14: "lamp", 15: "phone"}
 _OBJ_FILE = re.compile(r"obj_(\d+)$")
-
-
-@dataclass
-class MeshSource:
-    """One object to render.
-
-    ``path`` is the mesh file (None for built-ins), ``builtin`` the built-in name (or None),
-    ``units`` the requested unit (one of :data:`UNITS`), ``info`` the models_info.json entry
-    (diameter in mm, symmetries) or {}.
-    """
-
-    obj_id: int
-    name: str
-    path: Path | None = None
-    builtin: str | None = None
-    units: str = "auto"
-    info: dict = field(default_factory=dict)
-    recenter: bool = False  # re-centre this mesh even without --recenter (training objects)
-    mm_per_unit: float = 0.0  # > 0: the file's scale in mm per unit, instead of ``units``
-
-    @property
-    def label(self) -> str:
-        """How messages name the object: ``obj 6 (cat, /path/obj_000006.ply)``."""
-        where = self.path if self.path is not None else f"builtin:{self.builtin}"
-        return f"obj {self.obj_id} ({self.name}, {where})"
-
-    @property
-    def symmetry(self) -> dict:
-        keys = ("symmetries_continuous", "symmetries_discrete")
-        return {k: self.info[k] for k in keys if self.info.get(k)}
 
 
 def _read_models_info(path: Path) -> dict[int, dict]:
@@ -128,16 +100,12 @@ def discover(models: str, obj_ids: list[int] | None = None,
     if obj_ids is not None and len(set(obj_ids)) != len(obj_ids):
         raise InputError(f"--obj-ids {obj_ids}: duplicate ids")
     if models.startswith("training:"):
-        from .training import discover_training
-
         return discover_training(models, obj_ids)
     if models.startswith("builtin:"):
         name = models.split(":", 1)[1]
         if name.startswith("proc:"):
-            from .procedural import parse
-
             try:
-                parse(name)
+                parse_procedural(name)
             except ValueError as err:
                 raise InputError(f"--models {models}: {err}") from err
         elif name not in BUILTINS:

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from .errors import InputError
-from .sources import MeshSource
+from .mesh_source import MeshSource
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SET = ROOT / "datasets" / "training_objects.json"

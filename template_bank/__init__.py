@@ -20,11 +20,12 @@ from .exceptions import (  # noqa: E402
     SchemaVersionError,
     ValidationError,
 )
-from .features import FeatureSet, FeatureWriter, load_features, save_features  # noqa: E402
+from .features import FeatureSet, FeatureWriter, save_features  # noqa: E402
+from .header import check_header  # noqa: E402
 from .lock import LockedError  # noqa: E402
 from .merge import merge_banks  # noqa: E402
 from .objects import ObjectInfo  # noqa: E402
-from .reader import Bank, check_header, load_bank  # noqa: E402
+from .reader import Bank, load_bank, load_features  # noqa: E402
 from .schema import SCHEMA_VERSION  # noqa: E402
 from .validate import check_bank, validate_bank  # noqa: E402
 from .writer import BankWriter  # noqa: E402

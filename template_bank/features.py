@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from typing import TYPE_CHECKING
 
 import h5py
 import numpy as np
@@ -20,8 +21,11 @@ import numpy as np
 from . import schema
 from .exceptions import BankError
 from .h5util import attr_str, open_h5
+from .header import check_header
 from .lock import WriterLock
-from .reader import Bank, check_header
+
+if TYPE_CHECKING:
+    from .reader import Bank
 
 
 @dataclass
@@ -156,16 +160,3 @@ def save_features(path: str | os.PathLike, maps: np.ndarray, masks: np.ndarray, 
                            dtype=dtype)
     writer.write(0, maps.astype(dtype), masks.astype(np.uint8))
     writer.close()
-
-
-def load_features(path: str | os.PathLike, checkpoint_sha256: str | None = None):
-    """(maps, masks) of a bank; checks the checkpoint key when given."""
-    with Bank(path) as bank:
-        feats = bank.features
-        if feats is None:
-            raise BankError(f"{path}: has no /features group")
-        if checkpoint_sha256 is not None:
-            feats.require(checkpoint_sha256)
-        elif not feats.complete:
-            raise BankError(f"{path}: /features is incomplete")
-        return feats.maps(), feats.masks()

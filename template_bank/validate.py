@@ -16,8 +16,8 @@ import numpy as np
 from . import schema
 from .exceptions import BankError, ValidationError
 from .h5util import read_str_column, row_chunks
+from .header import read_header
 from .objects import OBJECT_COLUMNS_REQUIRED
-from .reader import read_header
 from .sphere import icosphere, view_directions
 
 BLOCK = 256  # rows per block for image checks

@@ -31,6 +31,7 @@ import numpy as np
 from . import interrupt, schema
 from .exceptions import BankError, NotABankError, ValidationError
 from .h5util import attr_str, open_h5, read_json, write_json
+from .header import check_header
 from .lock import WriterLock
 from .objects import ObjectInfo, read_objects, write_objects
 
@@ -151,8 +152,6 @@ class BankWriter:
             ds.attrs["depth_scale_mm"] = self._depth_scale
 
     def _start_append(self) -> None:
-        from .reader import check_header
-
         check_header(self.path)
         shutil.copyfile(self.path, self.partial)
         self._open_existing(self.partial)

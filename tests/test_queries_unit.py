@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from blender_templates.errors import InputError
+from blender_templates.mesh_source import MeshSource
 from blender_templates.queries import (
     inplane_of,
     make_query_config,
@@ -19,7 +20,7 @@ from blender_templates.queries import (
     sample_camera,
     touches_border,
 )
-from blender_templates.sources import MeshSource, discover
+from blender_templates.sources import discover
 from blender_templates.training import is_test_object, load_set, refuse_test_objects
 from template_bank.crops import virtual_box_crop
 from template_bank.poses import project
