@@ -22,18 +22,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import torch  # noqa: E402
-
-from matcher.search import kernels  # noqa: E402
-from matcher.search.search_index import SearchIndex  # noqa: E402
+from matcher.search import kernels
+from matcher.search.search_index import SearchIndex
 
 C, H, W = 16, 28, 28
 

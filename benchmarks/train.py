@@ -20,12 +20,10 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
 BATCH = {"base": 128, "base-global": 128, "resnet18": 16, "resnet50": 16}
 
 
 def one(name: str, device: str, batch: int, steps: int, threads: int, amp: bool) -> dict:
-    sys.path.insert(0, str(ROOT))
     import torch
 
     from matcher.nets.models import build_model

@@ -66,15 +66,6 @@ def intrinsics_from_K(K: np.ndarray, width: int, height: int) -> BlenderIntrinsi
         pixel_aspect_x=float(asp_x), pixel_aspect_y=float(asp_y))
 
 
-def K_from_intrinsics(p: BlenderIntrinsics) -> np.ndarray:
-    """Inverse of :func:`intrinsics_from_K` (used by tests and to document the model)."""
-    fx = p.width * p.lens_mm / p.sensor_width_mm
-    fy = fx * p.pixel_aspect_x / p.pixel_aspect_y
-    cx = (p.width - 1) / 2.0 - p.shift_x * p.width
-    cy = (p.height - 1) / 2.0 + p.shift_y * p.width * p.pixel_aspect_x / p.pixel_aspect_y
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-
 def apply_intrinsics(scene, camera_object, K: np.ndarray, width: int, height: int) -> None:
     """Set the render size and ``camera_object``'s lens, sensor and shift from ``K``."""
     p = intrinsics_from_K(K, width, height)

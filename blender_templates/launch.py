@@ -140,7 +140,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: shard(s) {bad} failed; shards kept; rerun with --resume after -- to "
               f"continue", file=sys.stderr)
         return max(codes)
-    sys.path.insert(0, str(ROOT))
     from template_bank import BankError, merge_banks
 
     try:

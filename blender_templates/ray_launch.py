@@ -23,7 +23,6 @@ from .launch import ROOT, out_path, shard_command, shard_paths, split_args
 
 
 def _merge(out, shards, overwrite: bool, keep: bool) -> int:
-    sys.path.insert(0, str(ROOT))
     from template_bank import BankError, merge_banks
 
     try:

@@ -25,10 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import template_bank as tb  # noqa: E402
-from template_bank.sphere import nearest_view  # noqa: E402
+import template_bank as tb
+from template_bank.sphere import nearest_view
 
 
 def _resize(img: np.ndarray, size: int) -> np.ndarray:

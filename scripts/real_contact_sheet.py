@@ -18,14 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import template_bank as tb  # noqa: E402
+import template_bank as tb
 
 
 def build_queries(bop: Path, size: int, out: Path) -> list[Path]:

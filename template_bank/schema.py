@@ -10,8 +10,6 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-import numpy as np
-
 from .exceptions import SchemaVersionError
 
 FORMAT_NAME = "template_bank"
@@ -156,7 +154,3 @@ def check_version(text: str, path: str = "") -> tuple[int, int, int]:
 def newer_minor(text: str) -> bool:
     """True when the file was written under a newer minor version than this library knows."""
     return parse_version(text)[:2] > parse_version(SCHEMA_VERSION)[:2]
-
-
-def np_dtype(name: str) -> np.dtype:
-    return np.dtype(name)

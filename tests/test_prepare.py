@@ -7,6 +7,7 @@ import re
 import shutil
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -17,7 +18,6 @@ from matcher.data.bop import BopScene, read_depth_mm, read_mask
 from matcher.data.crop_warp import CropSampler, crop_depth_mm
 from matcher.data.ply import read_ply
 from matcher.data.prepare import main
-from matcher.data.query_camera import at_distance, query_render_camera
 from matcher.data.query_rows import bop_silhouette
 from matcher.data.raster import render_silhouette
 from template_bank.crops import virtual_box_crop
@@ -124,7 +124,9 @@ def test_crop_geometry_on_real_frames(mini, lm_banks, size):
             im_id = int(bank.read("im_id", row))
             gt, K = scene.instance(im_id, 0), scene.frame_camera(im_id).K
             crop = virtual_box_crop(K, gt.R_m2c, gt.t_m2c, size, 200.0)
-            cam = query_render_camera(bank, row)
+            cam = SimpleNamespace(**{k: np.asarray(bank.read(k, row), np.float64)
+                                     for k in ("K", "R_m2c", "t_m2c")},
+                                  image_hw=tuple(int(v) for v in bank.image_size))
             np.testing.assert_allclose(cam.K, crop.K_crop)
             np.testing.assert_allclose(cam.R_m2c, crop.R_m2c)
             # the object origin projects onto the crop centre
@@ -148,10 +150,6 @@ def test_crop_geometry_on_real_frames(mini, lm_banks, size):
             px = cam.K[0, 0] / K[0, 0]  # crop pixels per source pixel
             assert _iou(stored, direct) > 0.9
             assert np.abs(_centroid(stored) - _centroid(direct)).max() < 0.5 * px + 0.5
-            # the template-distance camera sees the same viewpoint at the same box scale
-            far = at_distance(cam)
-            np.testing.assert_allclose(far.R_m2c, cam.R_m2c)
-            assert far.t_m2c[2] == 400.0 and far.K[0, 0] == size * 2
 
 
 def test_lmo_rows_depth_and_masks(mini, lmo_bank):

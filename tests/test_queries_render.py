@@ -297,7 +297,8 @@ def test_template_bank_of_training_objects_and_contact_sheet(tmp_path, query_set
     sheet = tmp_path / "sheet.png"
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "query_contact_sheet.py"),
                            str(query_set), str(bank), str(sheet), "--max", "6"],
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert proc.returncode == 0, proc.stderr
     assert Image.open(sheet).size[0] > 100
     import json

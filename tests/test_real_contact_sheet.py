@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +18,8 @@ def test_real_queries_match_templates_at_gt_pose(shared_dir, tmp_path):
     run = subprocess.run([sys.executable, str(ROOT / "scripts" / "real_contact_sheet.py"),
                           "--bop", str(shared_dir / "data" / "bop_mini"), "--size", "64",
                           "--samples", "8", "--out", str(tmp_path)],
-                         capture_output=True, text=True, timeout=600)
+                         capture_output=True, text=True, timeout=600,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert run.returncode == 0, run.stdout + run.stderr
     rows = json.loads((tmp_path / "sheet.json").read_text())
     assert [(r["bank"], r["obj_id"], r["im_id"]) for r in rows] == [

@@ -9,7 +9,7 @@ import pytest
 from test_render_util import write_box
 
 from blender_templates import inplane
-from blender_templates.camera import K_from_intrinsics, intrinsics_from_K
+from blender_templates.camera import BlenderIntrinsics, intrinsics_from_K
 from blender_templates.config import DEFAULT_CONFIG, make_config, sampling_plan
 from blender_templates.errors import InputError
 from blender_templates.geometry import check_fit, diameter
@@ -107,6 +107,15 @@ def test_remaining_skips_a_committed_prefix_only():
     assert sum(len(g.rows) for g in left) == 2 * len(views) - 7
     with pytest.raises(ValueError, match="prefix"):
         remaining(groups, [1, 2], views, set(row_keys(1, views, groups[1].rows)))
+
+
+def K_from_intrinsics(p: BlenderIntrinsics) -> np.ndarray:
+    """Inverse of :func:`intrinsics_from_K` (documents the model Blender's camera follows)."""
+    fx = p.width * p.lens_mm / p.sensor_width_mm
+    fy = fx * p.pixel_aspect_x / p.pixel_aspect_y
+    cx = (p.width - 1) / 2.0 - p.shift_x * p.width
+    cy = (p.height - 1) / 2.0 + p.shift_y * p.width * p.pixel_aspect_x / p.pixel_aspect_y
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def test_camera_intrinsics_round_trip():
