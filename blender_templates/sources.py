@@ -13,13 +13,14 @@ unit (see :func:`resolve_units`). Symmetries come from ``models_info.json``
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from template_bank.bop_io import BopFormatError, read_models_info
 
 from .errors import InputError
 from .mesh_source import MeshSource
@@ -42,9 +43,8 @@ _OBJ_FILE = re.compile(r"obj_(\d+)$")
 
 def _read_models_info(path: Path) -> dict[int, dict]:
     try:
-        raw = json.loads(path.read_text())
-        return {int(k): dict(v) for k, v in raw.items()}
-    except (OSError, ValueError, TypeError, AttributeError) as err:
+        return read_models_info(path, require_diameter=False)
+    except BopFormatError as err:
         raise InputError(f"{path}: not a readable BOP models_info.json ({err})") from err
 
 

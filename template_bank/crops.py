@@ -177,6 +177,18 @@ def virtual_box_crop(K: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, size_p
                        t_m2c=np.array([0.0, 0.0, dist]), size_px=size)
 
 
+def mask_box(mask: np.ndarray) -> np.ndarray:
+    """The box ``(x, y, w, h)`` float64 of the non-zero pixels of a mask, BOP convention (module
+    docstring): ``(x, y)`` the top-left pixel, ``w, h`` pixel counts. The project's one mask ->
+    box; a box in pixel-edge coordinates is ``(x - 0.5, y - 0.5, w, h)``. ValueError when the
+    mask is empty."""
+    ys, xs = np.nonzero(np.asarray(mask))
+    if not len(xs):
+        raise ValueError("empty mask: no bounding box")
+    return np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1],
+                    np.float64)
+
+
 def bbox_crop(K: np.ndarray, bbox_xywh: np.ndarray, size_px: int, scale: float = 1.0) -> BoxCrop:
     """Square crop around a bounding box, resized to ``size_px`` (T-LESS protocol).
 

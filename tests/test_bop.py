@@ -11,21 +11,19 @@ from bopgen import gt_entry, write_png, write_scene
 from PIL import Image
 
 from matcher.data.bop import (
-    BopFormatError,
     BopScene,
     find_models_dir,
     list_scene_ids,
     nearest_rotation,
     read_depth_mm,
     read_mask,
-    read_models_info,
     read_rgb,
     read_scene_gt,
     read_test_targets,
 )
-from matcher.data.ply import PlyError, read_ply
 from matcher.data.query_rows import bop_silhouette
 from matcher.data.raster import render_silhouette
+from template_bank.bop_io import BopFormatError, PlyError, read_models_info, read_ply
 from template_bank.dataset_defs import load_dataset_def
 
 

@@ -178,3 +178,15 @@ def test_warp_points_shapes():
     H = np.diag([2.0, 3.0, 1.0])
     assert warp_points(H, np.ones((5, 2))).shape == (5, 2)
     np.testing.assert_allclose(warp_points(H, np.array([1.0, 1.0])), [2.0, 3.0])
+
+
+def test_mask_box_is_the_bop_box_and_the_pose_box_its_pixel_edges():
+    from matcher.evaluation.pose import bbox_of_mask
+    from template_bank.crops import mask_box
+
+    m = np.zeros((6, 10), np.uint8)
+    m[1:4, 2:8] = 1  # pixels x 2..7, y 1..3
+    np.testing.assert_array_equal(mask_box(m), [2, 1, 6, 3])  # top-left pixel, pixel counts
+    np.testing.assert_array_equal(bbox_of_mask(m), [1.5, 0.5, 6, 3])  # the same box's edges
+    with pytest.raises(ValueError, match="empty mask"):
+        mask_box(np.zeros((3, 3)))

@@ -16,10 +16,10 @@ from bopgen import write_models_info, write_png, write_scene
 import template_bank as tb
 from matcher.data.bop import BopScene, read_depth_mm, read_mask
 from matcher.data.crop_warp import CropSampler, crop_depth_mm
-from matcher.data.ply import read_ply
 from matcher.data.prepare import main
 from matcher.data.query_rows import bop_silhouette
 from matcher.data.raster import render_silhouette
+from template_bank.bop_io import read_ply
 from template_bank.crops import virtual_box_crop
 from template_bank.schema import CROP_PADDED, CROP_TRUNCATED
 

@@ -9,7 +9,6 @@ from collections import Counter, defaultdict
 import pytest
 from bopgen import fake_lm, fake_lmo, gt_entry, write_scene
 
-from matcher.data.bop import BopFormatError
 from matcher.data.protocols import (
     QueryRecord,
     by_object,
@@ -21,6 +20,7 @@ from matcher.data.protocols import (
     split_holdout,
     tless_test_set,
 )
+from template_bank.bop_io import BopFormatError
 from template_bank.dataset_defs import load_dataset_def
 
 SPLITS = ("split1", "split2", "split3")

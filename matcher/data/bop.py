@@ -14,22 +14,19 @@ message names the file (and the scene, image, instance or object).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
+from template_bank.bop_io import BopFormatError, int_keys, read_json
+
 MODELS_DIRS = ("models", "models_cad", "models_eval")  # searched in this order
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 # GT rotations are stored with about 8 digits and are not exactly orthonormal (LM-O's deviate by
 # up to ~1e-4); up to this deviation they are projected onto the nearest rotation.
 ROTATION_TOL = 1e-2
-
-
-class BopFormatError(ValueError):
-    """A BOP file or folder is missing or malformed; the message names it."""
 
 
 @dataclass(frozen=True)
@@ -66,26 +63,6 @@ class FrameCamera:
 
     K: np.ndarray
     depth_scale_mm: float
-
-
-def read_json(path: Path):
-    """Parse a JSON file; a missing or damaged file raises :class:`BopFormatError`."""
-    path = Path(path)
-    if not path.is_file():
-        raise BopFormatError(f"{path}: file not found")
-    try:
-        return json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError) as err:
-        raise BopFormatError(f"{path}: not valid JSON ({err})") from None
-
-
-def _int_keys(data, path: Path) -> dict:
-    if not isinstance(data, dict):
-        raise BopFormatError(f"{path}: expected a JSON object keyed by image id")
-    try:
-        return {int(k): v for k, v in data.items()}
-    except ValueError:
-        raise BopFormatError(f"{path}: keys must be integer ids") from None
 
 
 def _entry_arrays(entry: dict) -> tuple[np.ndarray, np.ndarray, int]:
@@ -138,7 +115,7 @@ def nearest_rotation(R: np.ndarray) -> np.ndarray:
 def read_scene_gt(path: Path) -> dict[int, list[GTInstance]]:
     """``scene_gt.json``: image id -> list of instances (list index = ``inst_id``)."""
     path = Path(path)
-    data = _int_keys(read_json(path), path)
+    data = int_keys(read_json(path), path)
     keys, R, t, ids = _flat_entries(data, path)
     _check_rotations(keys, R, t, path)
     R = nearest_rotation(R) if len(R) else R
@@ -152,7 +129,7 @@ def read_scene_camera(path: Path) -> dict[int, FrameCamera]:
     """``scene_camera.json``: image id -> :class:`FrameCamera` (``depth_scale`` default 1)."""
     path = Path(path)
     out = {}
-    for im, entry in _int_keys(read_json(path), path).items():
+    for im, entry in int_keys(read_json(path), path).items():
         try:
             K = np.asarray(entry["cam_K"], np.float64).reshape(3, 3)
             scale = float(entry.get("depth_scale", 1.0))
@@ -167,18 +144,7 @@ def read_scene_gt_info(path: Path) -> dict[int, list[dict]]:
     """``scene_gt_info.json``: image id -> per-instance dicts (``bbox_obj`` (x, y, w, h),
     ``bbox_visib``, ``px_count_all``, ``px_count_visib``, ``visib_fract``; some may be absent)."""
     path = Path(path)
-    return {im: list(v) for im, v in sorted(_int_keys(read_json(path), path).items())}
-
-
-def read_models_info(path: Path) -> dict[int, dict]:
-    """``models_info.json``: obj id -> dict with ``diameter`` (mm), bounding box and optional
-    ``symmetries_continuous`` / ``symmetries_discrete`` (BOP form)."""
-    path = Path(path)
-    info = _int_keys(read_json(path), path)
-    for obj_id, entry in info.items():
-        if not isinstance(entry, dict) or not float(entry.get("diameter", 0)) > 0:
-            raise BopFormatError(f"{path}: object {obj_id} has no positive 'diameter'")
-    return info
+    return {im: list(v) for im, v in sorted(int_keys(read_json(path), path).items())}
 
 
 def read_test_targets(path: Path) -> list[dict]:

@@ -48,8 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matcher.data.bop import BopFormatError, BopScene, find_models_dir, model_path, read_models_info
-from matcher.data.ply import PlyError, read_ply
+from matcher.data.bop import BopScene, find_models_dir, model_path
 from matcher.data.protocols import (
     TARGETS_FILE,
     QueryRecord,
@@ -59,6 +58,7 @@ from matcher.data.protocols import (
 )
 from matcher.data.query_rows import CropSpec, FrameCheck, make_query_row
 from template_bank import BankWriter, ObjectInfo
+from template_bank.bop_io import BopFormatError, PlyError, read_models_info, read_ply
 from template_bank.dataset_defs import DatasetDef, load_dataset_def
 from template_bank.exceptions import BankError
 from template_bank.writer import partial_path

@@ -24,12 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from matcher.data.bop import BopFormatError, BopScene, read_depth_mm, read_mask, read_rgb
+from matcher.data.bop import BopScene, read_depth_mm, read_mask, read_rgb
 from matcher.data.crop_warp import CropSampler, crop_depth_mm
-from matcher.data.ply import Mesh
 from matcher.data.protocols import QueryRecord
 from matcher.data.raster import render_silhouette
-from template_bank.crops import bbox_crop, virtual_box_crop, warp_points
+from template_bank.bop_io import BopFormatError, Mesh
+from template_bank.crops import bbox_crop, mask_box, virtual_box_crop, warp_points
 from template_bank.pose_error import view_dir_from_pose
 from template_bank.schema import CROP_PADDED, CROP_TRUNCATED
 
@@ -118,11 +118,10 @@ def load_masks(scene: BopScene, rec: QueryRecord, hw: tuple[int, int], gt, K: np
 def _bbox_of(mask: np.ndarray, info: dict | None, where: str) -> np.ndarray:
     if info and "bbox_obj" in info and info["bbox_obj"][2] > 0 and info["bbox_obj"][3] > 0:
         return np.asarray(info["bbox_obj"], np.float64)
-    ys, xs = np.nonzero(mask)
-    if not len(xs):
+    if not np.any(mask):
         raise BopFormatError(f"{where}: empty mask and no bbox_obj in scene_gt_info: cannot "
                              f"place a bounding-box crop")
-    return np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], float)
+    return mask_box(mask)
 
 
 def _crop_geometry(spec: CropSpec, K, gt, mask, info, where):

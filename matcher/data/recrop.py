@@ -22,18 +22,9 @@ import numpy as np
 
 from matcher.data.crop_warp import CropSampler
 from template_bank import Bank, BankError, BankWriter
-from template_bank.crops import bbox_crop
+from template_bank.crops import bbox_crop, mask_box
 
 COPY = ("R_m2c", "t_m2c", "obj_id", "view_dir", "inplane_deg", "view_id", "level")
-
-
-def bop_box(mask: np.ndarray) -> np.ndarray:
-    """BOP box (x, y, w, h) of a mask: top-left pixel and pixel counts."""
-    ys, xs = np.nonzero(mask)
-    if not len(xs):
-        raise ValueError("empty mask")
-    return np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1],
-                    np.float64)
 
 
 def recrop_rows(bank: Bank, rows: range, size: int, scale: float) -> dict:
@@ -46,7 +37,7 @@ def recrop_rows(bank: Bank, rows: range, size: int, scale: float) -> dict:
                depth_mm=np.zeros((len(rows), size, size), np.float32), K=np.zeros_like(K))
     for i, r in enumerate(rows):
         try:
-            box = bop_box(mask[i])
+            box = mask_box(mask[i])
         except ValueError as err:
             raise BankError(f"{bank.path}: template row {r} has an empty mask: no box") from err
         crop = bbox_crop(K[i], box, size, scale)

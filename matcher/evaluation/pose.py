@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from template_bank.crops import mask_box
+
 
 def bbox_of_mask(mask: np.ndarray) -> np.ndarray:
-    """``(x, y, w, h)`` float64 of the pixels of a 0/1 mask (pixel edges: w = x1 - x0 + 1)."""
-    ys, xs = np.nonzero(np.asarray(mask))
-    if not len(xs):
-        raise ValueError("empty mask: no bounding box")
-    x0, y0 = xs.min() - 0.5, ys.min() - 0.5
-    return np.array([x0, y0, xs.max() + 0.5 - x0, ys.max() + 0.5 - y0], np.float64)
+    """``(x, y, w, h)`` float64 of the pixels of a 0/1 mask in pixel-edge coordinates: the BOP
+    box of :func:`template_bank.crops.mask_box` moved by half a pixel, ``(x - 0.5, y - 0.5, w,
+    h)``, so that ``x + w / 2`` is the box centre in pixel-centre coordinates."""
+    return mask_box(mask) - np.array([0.5, 0.5, 0.0, 0.0])
 
 
 def _centre_h(bb: np.ndarray) -> np.ndarray:

@@ -1,4 +1,10 @@
-"""Minimal PLY reader for BOP object models (triangle meshes in mm).
+"""BOP file I/O in numpy: JSON files, ``models_info.json`` and the PLY object models.
+
+Used by both sides (``matcher`` reads BOP datasets, ``blender_templates`` reads models_info
+next to the meshes it renders); errors are :class:`BopFormatError` / :class:`PlyError`, whose
+messages name the file.
+
+PLY reader for BOP object models (triangle meshes in mm).
 
 BOP ships its CAD models as PLY files (``models/obj_000006.ply``), ASCII or binary little-endian,
 with vertex positions ``x y z`` in millimetres, optional normals and colours, and triangle faces
@@ -7,6 +13,7 @@ with vertex positions ``x y z`` in millimetres, optional normals and colours, an
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +24,44 @@ _PLY_TYPES = {
     "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }
+
+
+class BopFormatError(ValueError):
+    """A BOP file or folder is missing or malformed; the message names it."""
+
+
+def read_json(path: Path):
+    """Parse a JSON file; a missing or damaged file raises :class:`BopFormatError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: file not found")
+    try:
+        return json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise BopFormatError(f"{path}: not valid JSON ({err})") from None
+
+
+def int_keys(data, path: Path) -> dict:
+    if not isinstance(data, dict):
+        raise BopFormatError(f"{path}: expected a JSON object keyed by image id")
+    try:
+        return {int(k): v for k, v in data.items()}
+    except ValueError:
+        raise BopFormatError(f"{path}: keys must be integer ids") from None
+
+
+def read_models_info(path: Path, *, require_diameter: bool = True) -> dict[int, dict]:
+    """``models_info.json``: obj id -> dict with ``diameter`` (mm), bounding box and optional
+    ``symmetries_continuous`` / ``symmetries_discrete`` (BOP form). Every entry must be an
+    object; with ``require_diameter`` each must have a positive ``diameter``."""
+    path = Path(path)
+    info = int_keys(read_json(path), path)
+    for obj_id, entry in info.items():
+        if not isinstance(entry, dict):
+            raise BopFormatError(f"{path}: object {obj_id} is not a JSON object")
+        if require_diameter and not float(entry.get("diameter", 0)) > 0:
+            raise BopFormatError(f"{path}: object {obj_id} has no positive 'diameter'")
+    return info
 
 
 class PlyError(ValueError):
