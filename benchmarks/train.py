@@ -20,17 +20,15 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
 BATCH = {"base": 128, "base-global": 128, "resnet18": 16, "resnet50": 16}
 
 
 def one(name: str, device: str, batch: int, steps: int, threads: int, amp: bool) -> dict:
-    sys.path.insert(0, str(ROOT))
     import torch
 
-    from matcher.losses import info_nce
-    from matcher.models import build_model
-    from matcher.similarity import grid_mask, sim
+    from matcher.nets.models import build_model
+    from matcher.search.similarity import grid_mask, sim
+    from matcher.training.losses import info_nce
 
     if threads:
         torch.set_num_threads(threads)

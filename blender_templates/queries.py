@@ -49,6 +49,7 @@ import numpy as np
 
 from template_bank import BankError, BankWriter
 from template_bank.crops import bbox_crop, virtual_box_crop
+from template_bank.pose_error import view_dir_from_pose
 from template_bank.poses import apply_inplane, look_at, project, transform
 from template_bank.schema import CROP_TRUNCATED, DEFAULT_DEPTH_SCALE_MM
 
@@ -57,12 +58,13 @@ from .backgrounds import Backgrounds
 from .config import LINEMOD_K
 from .errors import InputError
 from .job import JobResult
+from .mesh_source import MeshSource
 from .outputs import NO_HIT_M, finalize, srgb_uint8
 from .progress import Progress
 from .qconfig import QUERY_DEFAULTS as QUERY_DEFAULTS  # re-exported (cli, tests)
 from .qconfig import distractor_pool, photo_pool_of
 from .qconfig import make_query_config as make_query_config
-from .sources import MeshSource
+from .training import refuse_test_objects
 
 _Backgrounds = Backgrounds  # the old name (tests, benchmarks/queries.py)
 PRODUCER = f"blender_templates {__version__} (queries)"
@@ -305,7 +307,7 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
         rgb = augment(rgb, aug_rng, q["augment_params"])
     row = {"rgb": rgb, "mask": mask, "mask_visib": visib,
            "depth_mm": scene_depth_mm(depth, visib, target["depth_mm"]),
-           "R_m2c": R, "t_m2c": t, "K": K, "view_dir": -R.T @ t / np.linalg.norm(t),
+           "R_m2c": R, "t_m2c": t, "K": K, "view_dir": view_dir_from_pose(R, t),
            "inplane_deg": np.float32(inplane_deg), "visib_fract": np.float32(fract),
            "crop_flags": np.uint8(CROP_TRUNCATED if touches_border(mask) else 0)}
     if q["store_index_pass"]:
@@ -341,12 +343,8 @@ def query_bank_config(job: QueryJob, cfg: dict, q: dict, engine: dict,
             "shard": {"num_shards": job.num_shards, "shard_index": job.shard_index}}
 
 
-def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
-    """Render the query set of ``job``; returns the summary (see module docstring)."""
-    from .qscene import QueryScene
-    from .render import Renderer
-    from .training import refuse_test_objects
-
+def _resolve_query_config(job: QueryJob, q: dict) -> dict:
+    """The query config of ``job``, checked, with scene ids and the photo pool resolved."""
     if q["purpose"] not in ("training", "test"):
         raise InputError(f"query config purpose must be 'training' or 'test', not "
                          f"{q['purpose']!r}")
@@ -366,6 +364,15 @@ def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
                          f"backgrounds and augmentations: pip install Pillow (Debian's Blender: "
                          f"apt-get install python3-pil), or pass --backgrounds hdri "
                          f"--no-augment")
+    return q
+
+
+def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
+    """Render the query set of ``job``; returns the summary (see module docstring)."""
+    from .qscene import QueryScene
+    from .render import Renderer
+
+    q = _resolve_query_config(job, q)
     start = time.perf_counter()
     size = int(cfg["size_px"])
     todo_all = plan(len(job.sources), job.num_queries, job.num_shards, job.shard_index)

@@ -18,19 +18,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import template_bank as tb  # noqa: E402
+import template_bank as tb
 
 
 def build_queries(bop: Path, size: int, out: Path) -> list[Path]:
     """The real query sets of bop_mini (written with ``python -m matcher.prepare``)."""
-    from matcher.prepare import main as prepare
+    from matcher.data.prepare import main as prepare
 
     jobs = {
         "lm_cat.h5": ["--dataset", "lm", "--root", str(bop / "lm"), "--split", "split2",

@@ -24,14 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from template_bank.crops import bbox_crop, virtual_box_crop, warp_points
+from matcher.data.bop import BopScene, read_depth_mm, read_mask, read_rgb
+from matcher.data.crop_warp import CropSampler, crop_depth_mm
+from matcher.data.protocols import QueryRecord
+from matcher.data.raster import render_silhouette
+from template_bank.bop_io import BopFormatError, Mesh
+from template_bank.crops import bbox_crop, mask_box, virtual_box_crop, warp_points
+from template_bank.pose_error import view_dir_from_pose
 from template_bank.schema import CROP_PADDED, CROP_TRUNCATED
-
-from .bop import BopFormatError, BopScene, read_depth_mm, read_mask, read_rgb
-from .crop_images import CropSampler, crop_depth_mm
-from .ply import Mesh
-from .protocols import QueryRecord
-from .silhouette import render_silhouette
 
 # BOP's masks (official ones and those of shared/bop_mini) are rendered with the principal point
 # in the pixel-corner convention: a silhouette rendered with K shifted by this reproduces them
@@ -118,11 +118,10 @@ def load_masks(scene: BopScene, rec: QueryRecord, hw: tuple[int, int], gt, K: np
 def _bbox_of(mask: np.ndarray, info: dict | None, where: str) -> np.ndarray:
     if info and "bbox_obj" in info and info["bbox_obj"][2] > 0 and info["bbox_obj"][3] > 0:
         return np.asarray(info["bbox_obj"], np.float64)
-    ys, xs = np.nonzero(mask)
-    if not len(xs):
+    if not np.any(mask):
         raise BopFormatError(f"{where}: empty mask and no bbox_obj in scene_gt_info: cannot "
                              f"place a bounding-box crop")
-    return np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], float)
+    return mask_box(mask)
 
 
 def _crop_geometry(spec: CropSpec, K, gt, mask, info, where):
@@ -192,7 +191,7 @@ def make_query_row(scene: BopScene, rec: QueryRecord, spec: CropSpec, *,
     sampler = CropSampler(H, spec.size_px, hw)
     row = {"rgb": sampler.bilinear(rgb), "mask": sampler.nearest(mask),
            "mask_visib": sampler.nearest(visib), "R_m2c": R, "t_m2c": t, "K": K_crop,
-           "view_dir": -R.T @ t / np.linalg.norm(t), "obj_id": rec.obj_id,
+           "view_dir": view_dir_from_pose(R, t), "obj_id": rec.obj_id,
            "scene_id": rec.scene_id, "im_id": rec.im_id, "inst_id": rec.inst_id,
            "visib_fract": min(max(visib_fract, 0.0), 1.0)}
     flags = CROP_PADDED if sampler.padded else 0

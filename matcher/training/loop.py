@@ -1,0 +1,402 @@
+"""Train the feature network with InfoNCE on (query, nearest template) pairs (paper Sec. 3.2).
+
+Single process (CPU, or CUDA when present)::
+
+    python -m matcher.train --templates bank.h5 --queries queries.h5 --out runs/base \\
+        --dataset lm --split split1 model=base epochs=20
+
+Several processes (DDP; gloo on CPU, NCCL on CUDA), one batch of ``batch_size`` pairs each::
+
+    torchrun --nproc_per_node 2 -m matcher.train --templates bank.h5 --queries q.h5 --out runs/x
+
+Resume after an interrupt (same DIR; key=value may extend the run, e.g. ``epochs=40``)::
+
+    python -m matcher.train --templates bank.h5 --queries q.h5 --out runs/base --resume
+
+Writes DIR/model.safetensors, DIR/config.json (resolved config + architecture + bank
+checksums), DIR/state.pt (optimizer, scheduler, step, RNG; ``torch.load(weights_only=True)``)
+DIR/checkpoint.json (step + sha256 of those three, written last: ``--resume`` refuses files of
+different saves) and DIR/metrics.jsonl (one JSON object per log step, validation and data
+summary). A DIR holding a run is refused unless ``--resume`` or ``--overwrite``. Exit codes: 0
+done, 2 bad input (file / argument / config key named), 1 failed run, 130 interrupted.
+
+The loop below reads top to bottom: config -> data -> model -> optimiser -> (resume) ->
+epochs of (steps, validation Acc15, checkpoint). Deviations from the paper, documented: the
+InfoNCE negatives are the other pairs of the same process's batch (under DDP each process keeps
+its own in-batch negatives; BatchNorm statistics are per process, no SyncBN); the triplet
+baseline's negative of a pair is the template of the next pair in the batch. Checkpoints are
+taken at the end of every epoch, every ``checkpoint_every`` steps and when ``max_steps`` stops
+a run; a resumed run continues with the same data order and augmentations (seeded by seed,
+epoch and pair), so an interrupted + resumed run equals an uninterrupted one. Interrupting
+between checkpoints loses the steps since the last one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from matcher import guard
+from matcher.nets import checkpoint as ckpt
+from matcher.nets.image_input import DataError
+from matcher.nets.models import MODEL_DEFAULTS, build_model
+from matcher.training.config import DEFAULTS, ConfigError, describe
+from matcher.training.losses import info_nce, triplet_pairwise
+from matcher.training.pairs import PairDataset
+from matcher.training.setup import (
+    Processes,
+    TrainingData,
+    build_data,
+    resolve_config,
+    start_processes,
+)
+from matcher.training.validation import pair_scores, validate
+from template_bank import BankError
+
+
+class TrainingError(RuntimeError):
+    pass
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(
+        prog="python -m matcher.train", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=describe())
+    p.add_argument("--templates", nargs="+", required=True, metavar="BANK.h5",
+                   help="template bank(s) (kind templates)")
+    p.add_argument("--queries", nargs="+", required=True, metavar="QUERIES.h5",
+                   help="query set(s) (kind queries) or template banks (self-pairs)")
+    p.add_argument("--val-queries", nargs="+", default=[], metavar="QUERIES.h5",
+                   help="held-out query set(s) for validation (default: the unseen objects of "
+                        "--dataset/--split, or val_fraction of the queries)")
+    p.add_argument("--val-templates", nargs="+", default=[], metavar="BANK.h5",
+                   help="template bank(s) of the validation objects: searched by validation "
+                        "only, never paired for training (their objects must not be in "
+                        "--templates)")
+    p.add_argument("--out", required=True, metavar="DIR", help="run directory")
+    p.add_argument("--config", metavar="FILE.json", help="JSON config (keys as below)")
+    p.add_argument("--dataset", help="dataset definition (datasets/<name>.json), e.g. lm")
+    p.add_argument("--split", help="split of --dataset: seen objects train, unseen validate")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start again over the run in --out (its checkpoint and metrics go)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # key=value tokens may appear anywhere (also after a multi-file option such as --queries).
+    pairs = [a for a in argv if re.match(r"^[A-Za-z_][A-Za-z0-9_]*=", a)]
+    args = p.parse_args([a for a in argv if a not in pairs])
+    args.overrides = args.overrides + pairs
+    return args
+
+
+# ------------------------------------------------------------------ helpers
+class ResumableSampler(torch.utils.data.DistributedSampler):
+    """DistributedSampler (deterministic order per epoch and seed) that can skip the samples
+    of the batches already done when a run resumes mid-epoch."""
+
+    skip = 0
+
+    def __iter__(self):
+        order = list(super().__iter__())
+        skip, self.skip = self.skip, 0
+        return iter(order[skip:])
+
+
+def log_line(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def lr_lambda(cfg):
+    warm, step_every, gamma = cfg["warmup_iters"], cfg["lr_step_iters"], cfg["lr_gamma"]
+
+    def f(step):
+        w = min(1.0, (step + 1) / warm) if warm else 1.0
+        return w * (gamma ** (step // step_every) if step_every else 1.0)
+    return f
+
+
+
+def _best_so_far(out: Path) -> float:
+    """Validation Acc15 of DIR/best (a resumed run keeps choosing against it)."""
+    try:
+        return float(ckpt.read_config(out / "best").get("val_acc15", -1.0))
+    except (ckpt.CheckpointError, OSError, ValueError):
+        return -1.0
+
+
+# ------------------------------------------------------------------ loader
+def make_loader(data: TrainingData, cfg: dict, procs: Processes):
+    """(dataset, sampler, loader, batch per process) of the training pairs."""
+    torch.manual_seed(cfg["seed"])
+    dataset = PairDataset(data.qbanks, data.pairs, data.index, data.input_size, cfg["augment"],
+                          cfg["seed"], cfg["augment_p"], cfg["noise_std"])
+    sampler = ResumableSampler(dataset, num_replicas=procs.world, rank=procs.rank, shuffle=True,
+                               seed=cfg["seed"])
+    batch = min(cfg["batch_size"], len(dataset) // procs.world)
+    if batch < 2:
+        raise DataError(f"{len(dataset)} pairs over {procs.world} processes: fewer than 2 per "
+                        f"batch")
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch, sampler=sampler,
+                                         num_workers=cfg["workers"], drop_last=True,
+                                         persistent_workers=cfg["workers"] > 0)
+    return dataset, sampler, loader, batch
+
+
+# ------------------------------------------------------------------ model and optimiser
+@dataclass
+class Learner:
+    """The network (``net``: the DDP wrapper when distributed), its optimiser and position."""
+
+    model: torch.nn.Module
+    net: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    step: int = 0
+    epoch0: int = 0
+    batch0: int = 0  # batches of epoch0 already done (a mid-epoch save)
+
+
+def _resume(learner: Learner, cfg: dict, out: Path, lr: float) -> None:
+    state = ckpt.load_state(out)
+    record = ckpt.read_config(out)
+    if record["model"]["name"] != cfg["model"]:
+        raise ckpt.CheckpointError(f"--resume: {out} holds a {record['model']['name']!r} "
+                                   f"network, the config asks for {cfg['model']!r}")
+    opt, sched = learner.opt, learner.sched
+    learner.model.load_state_dict(ckpt.load_model(out).state_dict())
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    learner.step, learner.epoch0 = int(state["step"]), int(state["epoch"])
+    learner.batch0 = int(state.get("batch", 0))
+    # The resolved config's lr / schedule apply (a key=value override may change them).
+    sched.base_lrs = [lr for _ in opt.param_groups]
+    for g in opt.param_groups:
+        g["initial_lr"] = lr
+        g["lr"] = lr * lr_lambda(cfg)(sched.last_epoch)
+    torch.set_rng_state(state["torch_rng"])
+
+
+def build_learner(args, cfg: dict, procs: Processes, out: Path) -> Learner:
+    """Build the network and Adam + schedule; load the run's state on ``--resume``."""
+    model_cfg = {"input_size": cfg["input_size"], "feature_dim": cfg["feature_dim"],
+                 "grid": cfg["grid"]}
+    model = build_model(cfg["model"], **model_cfg).to(procs.device)
+    lr = cfg["lr"] or MODEL_DEFAULTS[cfg["model"]]["lr"]
+    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=cfg["weight_decay"])
+    learner = Learner(model, model, opt, torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg)))
+    if args.resume:
+        _resume(learner, cfg, out, lr)
+    if procs.distributed:
+        learner.net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[procs.device.index] if procs.want_cuda else None)
+    return learner
+
+
+# ------------------------------------------------------------------ run directory
+class RunDir:
+    """What a run writes: metrics.jsonl, TensorBoard, the checkpoint and DIR/best."""
+
+    def __init__(self, args, cfg: dict, procs: Processes, out: Path):
+        self.out, self.cfg, self.master = out, cfg, procs.master
+        self.metrics = out / "metrics.jsonl"
+        self.writer = None
+        self.record: dict = {}
+        self.best = _best_so_far(out) if args.resume else -1.0
+
+    def start(self, args, data: TrainingData, procs: Processes, batch: int) -> None:
+        """Clear an overwritten run, log the data summary, record what every save carries."""
+        cfg, out = self.cfg, self.out
+        val_objects = data.val_t_objs if data.do_val else []
+        if self.master:
+            out.mkdir(parents=True, exist_ok=True)
+            if args.overwrite:  # checked at the start; the inputs are good, the old run goes
+                guard.clear_run(out)
+            if not args.resume and self.metrics.exists():
+                self.metrics.unlink()
+            self.log({"kind": "data", **data.counts, "train_objects": data.train_objs,
+                      "pair_objects": data.pair_objs, "val_objects": val_objects,
+                      "world": procs.world, "batch_per_process": batch})
+            if data.counts["no_positive"]:
+                print(f"warning: {data.counts['no_positive']} queries have no template within "
+                      f"{cfg['max_positive_deg']} deg: dropped", file=sys.stderr)
+            if cfg["tensorboard"]:
+                try:
+                    from torch.utils.tensorboard import SummaryWriter
+                    self.writer = SummaryWriter(str(out / "tb"))
+                except ImportError:
+                    self.writer = None
+        # the objects that formed training pairs: matcher.eval warns when it evaluates one
+        self.record = {"train": cfg, "world": procs.world, "pair_objects": data.pair_objs,
+                       "val_objects": val_objects}
+        if self.master:  # checksums of the training banks, recorded with every checkpoint
+            self.record["banks"] = {p: ckpt.sha256_file(p) for p in args.templates}
+            self.record["queries"] = {p: ckpt.sha256_file(p) for p in args.queries}
+            self.record["val_templates"] = {p: ckpt.sha256_file(p) for p in args.val_templates}
+            self.record["val_queries"] = {p: ckpt.sha256_file(p) for p in args.val_queries}
+
+    def log(self, rec: dict) -> None:
+        log_line(self.metrics, rec)
+
+    def save_best(self, rec: dict, learner: Learner) -> None:
+        """The checkpoint chosen on the validation objects: DIR/best."""
+        if self.master and self.cfg["keep_best"] and rec.get("acc15", -1.0) > self.best:
+            self.best = rec["acc15"]
+            ckpt.save(self.out / "best", learner.model,
+                      {**self.record, "step": learner.step, "epoch": rec["epoch"],
+                       "val_acc15": self.best})
+
+    def save_checkpoint(self, learner: Learner, epoch: int, batch_in_epoch: int = 0) -> None:
+        if self.master:
+            step = learner.step
+            ckpt.save(self.out, learner.model,
+                      {**self.record, "step": step, "epoch": epoch, "batch": batch_in_epoch},
+                      {"optimizer": learner.opt.state_dict(),
+                       "scheduler": learner.sched.state_dict(), "step": step, "epoch": epoch,
+                       "batch": batch_in_epoch, "torch_rng": torch.get_rng_state()})
+
+    def close(self) -> None:
+        if self.writer:
+            self.writer.close()
+
+
+# ------------------------------------------------------------------ the epoch loop
+def _train_step(learner: Learner, cfg: dict, device, q, t, tmask, epoch: int, out: Path):
+    """One optimiser step on a batch of pairs; the loss."""
+    q, t, tmask = q.to(device), t.to(device), tmask.to(device)
+    # bf16 autocast (cfg "amp"): about 2x faster convolutions on CPUs with AVX512-BF16
+    # and on CUDA; weights, optimiser and the similarity / loss stay float32.
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(cfg["amp"])):
+        feats = learner.net(torch.cat([q, t]))
+    feats = feats.float()
+    fq, ft = feats[:len(q)], feats[len(q):]
+    if cfg["loss"] == "triplet":
+        loss = triplet_pairwise(fq, ft, ft.roll(1, 0), cfg["triplet_margin"])
+    else:
+        loss = info_nce(pair_scores(learner.model, fq, ft, tmask, cfg), cfg["tau"],
+                        cfg["exclude_positive"])
+    if not torch.isfinite(loss):
+        raise TrainingError(f"loss is {loss.item()} at step {learner.step} (epoch {epoch + 1}): "
+                            f"stopped; {out} keeps the last good checkpoint (lower lr?)")
+    learner.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg["grad_clip"]:
+        torch.nn.utils.clip_grad_norm_(learner.model.parameters(), cfg["grad_clip"])
+    learner.opt.step()
+    learner.sched.step()
+    learner.step += 1
+    return loss.item()
+
+
+def _one_epoch(learner, cfg, procs, loader, run_dir, epoch, done_batches):
+    """Train over the epoch's batches; (batches done, pairs seen, losses, t0, stopped)."""
+    from tqdm import tqdm
+
+    bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg['epochs']}",
+               disable=not (procs.master and cfg["progress"]), leave=False)
+    t0, seen, losses = time.perf_counter(), 0, []
+    for q, t, tmask, _ in bar:
+        losses.append(_train_step(learner, cfg, procs.device, q, t, tmask, epoch, run_dir.out))
+        seen += len(q) * procs.world
+        done_batches += 1
+        step = learner.step
+        rate = seen / max(time.perf_counter() - t0, 1e-9)
+        bar.set_postfix(loss=f"{losses[-1]:.4f}", pairs_s=f"{rate:.0f}")
+        if procs.master and step % cfg["log_every"] == 0:
+            rec = {"kind": "train", "step": step, "epoch": epoch + 1,
+                   "loss": float(np.mean(losses[-cfg["log_every"]:])),
+                   "lr": learner.sched.get_last_lr()[0], "pairs_per_s": rate}
+            run_dir.log(rec)
+            if run_dir.writer:
+                run_dir.writer.add_scalar("loss", rec["loss"], step)
+        if cfg["max_steps"] is not None and step >= cfg["max_steps"]:
+            return done_batches, seen, losses, t0, True
+        if cfg["checkpoint_every"] and step % cfg["checkpoint_every"] == 0:
+            run_dir.save_checkpoint(learner, epoch, done_batches)
+    return done_batches, seen, losses, t0, False
+
+
+def train_epochs(learner, cfg, procs, data, sampler, loader, batch, run_dir) -> None:
+    """Epochs of (steps, validation Acc15, checkpoint) until ``epochs`` or ``max_steps``."""
+    dataset = loader.dataset
+    done = cfg["max_steps"] is not None and learner.step >= cfg["max_steps"]
+    epoch, batch0 = learner.epoch0, learner.batch0
+    while epoch < cfg["epochs"] and not done:
+        sampler.set_epoch(epoch)
+        dataset.set_epoch(epoch)
+        sampler.skip = batch0 * batch  # resumed mid-epoch: the same order, minus what was done
+        done_batches, seen, losses, t0, done = _one_epoch(learner, cfg, procs, loader, run_dir,
+                                                          epoch, batch0)
+        batch0 = 0
+        if done_batches < len(loader):  # stopped mid-epoch (max_steps): resumable from here
+            run_dir.save_checkpoint(learner, epoch, done_batches)
+            break
+        epoch += 1
+        if procs.master:
+            rec = {"kind": "epoch", "epoch": epoch, "step": learner.step,
+                   "loss": float(np.mean(losses)) if losses else math.nan,
+                   "pairs_per_s": seen / max(time.perf_counter() - t0, 1e-9)}
+            if data.do_val and (epoch % cfg["val_every_epochs"] == 0 or done
+                                or epoch == cfg["epochs"]):
+                rec.update(validate(learner.model, data.index, data.val, cfg, procs.device))
+                if run_dir.writer:
+                    run_dir.writer.add_scalar("acc15", rec["acc15"], learner.step)
+            run_dir.log(rec)
+            run_dir.save_best(rec, learner)
+        run_dir.save_checkpoint(learner, epoch)
+        if procs.distributed:
+            dist.barrier()
+
+
+# ------------------------------------------------------------------ the run
+def run(args) -> int:
+    """A training run, in its steps: config, processes, data and pairs, model (or resume),
+    run directory, the epoch loop (with validation and checkpoints)."""
+    out = Path(args.out)
+    guard.check_run_out(out, args.resume, args.overwrite)  # a trained model is never replaced
+    cfg = resolve_config(args, out)
+    procs = start_processes(cfg)
+    data = build_data(args, cfg)
+    _, sampler, loader, batch = make_loader(data, cfg, procs)
+    learner = build_learner(args, cfg, procs, out)
+    run_dir = RunDir(args, cfg, procs, out)
+    run_dir.start(args, data, procs, batch)
+    if procs.master and data.do_val and not args.resume:
+        rec = {"kind": "val", "epoch": 0, "step": 0,
+               **validate(learner.model, data.index, data.val, cfg, procs.device)}
+        run_dir.log(rec)
+        run_dir.save_best(rec, learner)
+    train_epochs(learner, cfg, procs, data, sampler, loader, batch, run_dir)
+    run_dir.close()
+    if procs.distributed:
+        dist.destroy_process_group()
+    return 0
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+
+    def interrupted():
+        return (f"{args.out} keeps its last checkpoint; --resume continues from it"
+                if (Path(args.out) / "state.pt").is_file() else "no checkpoint was written")
+
+    # 2: bad input (before the loop); 1: the run failed (loss not finite); 130: interrupted.
+    return guard.run_cli("matcher.train", lambda: run(args), on_interrupt=interrupted,
+                         bad_input=(ConfigError, DataError, ckpt.CheckpointError, BankError,
+                                    guard.OutputError), failed=(TrainingError,))
+
+
+__all__ = ["DEFAULTS", "main", "run"]
+
+if __name__ == "__main__":
+    sys.exit(main())
