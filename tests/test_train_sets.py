@@ -87,3 +87,15 @@ def test_an_object_in_training_and_validation_templates_is_refused(tmp_path, ban
     assert main(["--templates", t, "--val-templates", t, "--queries", q, "--out",
                  str(tmp_path / "run"), *FAST]) == 2
     assert "in both --templates and --val-templates" in capsys.readouterr().err
+
+
+def test_queries_without_templates_are_counted_in_the_refusal(tmp_path, banks, capsys):
+    """Queries of an object no bank holds used to vanish from the count ('0 without templates
+    of their object' while all of them had none)."""
+    _, t, _, _, _ = banks
+    q = trainbanks.write(tmp_path / "q9.h5", (9,), 32, level=1, queries=True, seed=6)
+    assert main(["--templates", t, "--queries", str(q), "--out", str(tmp_path / "run"),
+                 *FAST]) == 2
+    err = capsys.readouterr().err
+    n = len(trainbanks.render_rows((9,), 32, level=1, queries=True, seed=6)["obj_id"])
+    assert f"{n} queries of the files have no template of their object" in err

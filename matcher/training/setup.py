@@ -173,13 +173,16 @@ def _collect_pairs(args, cfg, qbanks, index, train_objs, val_objs, vbanks):
             self_bank = tpaths.index(rp) if rp in tpaths else None
         kept, pos, c = pair_queries(qb, index, rows, cfg["max_positive_deg"], self_bank)
         pairs.append(np.stack([np.full(len(kept), qi), kept, pos], 1))
+        # queries whose object has no template in any bank never reach pair_queries: count them
+        c["no_object"] += int((~np.isin(q_obj, index.obj)).sum())
         counts = {k: counts[k] + c[k] for k in counts}
     pairs = np.concatenate(pairs) if pairs else np.zeros((0, 3), np.int64)
     if len(pairs) < 2:
         raise DataError(f"no usable training pairs ({counts['queries']} queries of the "
-                        f"training objects {train_objs}, {counts['no_object']} without "
-                        f"templates of their object, {counts['no_positive']} without a "
-                        f"template within {cfg['max_positive_deg']} deg)")
+                        f"training objects {train_objs}, {counts['no_positive']} of them without "
+                        f"a template within {cfg['max_positive_deg']} deg; "
+                        f"{counts['no_object']} queries of the files have no template of their "
+                        f"object in the banks)")
     return pairs, counts, val_rows
 
 
