@@ -97,9 +97,16 @@ def test_resume_after_sigkill_loses_and_duplicates_nothing(tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     partial = tmp_path / "bank.h5.partial"
     deadline = time.time() + 120
+    # SIGKILL must land where the file on disk is consistent: a kill in the middle of an HDF5
+    # metadata write damages the file (the writer then says so and starts over, which is right
+    # but not what this test checks). So: stop the writer, look at the file, kill only if it
+    # reads with >= 6 committed rows, else let it go on and look again.
     while time.time() < deadline and proc.poll() is None:
-        if partial.exists() and _rows_committed(partial) >= 6:
-            break
+        if partial.exists():
+            proc.send_signal(signal.SIGSTOP)
+            if _rows_committed(partial) >= 6:
+                break
+            proc.send_signal(signal.SIGCONT)
         time.sleep(0.05)
     assert proc.poll() is None, "the render finished before it could be killed"
     proc.send_signal(signal.SIGKILL)

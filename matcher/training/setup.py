@@ -179,8 +179,8 @@ def _collect_pairs(args, cfg, qbanks, index, train_objs, val_objs, vbanks):
     pairs = np.concatenate(pairs) if pairs else np.zeros((0, 3), np.int64)
     if len(pairs) < 2:
         raise DataError(f"no usable training pairs ({counts['queries']} queries of the "
-                        f"training objects {train_objs}, {counts['no_positive']} of them without "
-                        f"a template within {cfg['max_positive_deg']} deg; "
+                        f"training objects {train_objs}, {counts['no_positive']} without a "
+                        f"template within {cfg['max_positive_deg']} deg; "
                         f"{counts['no_object']} queries of the files have no template of their "
                         f"object in the banks)")
     return pairs, counts, val_rows
