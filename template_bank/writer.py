@@ -248,6 +248,10 @@ class BankWriter:
         ids, counts = np.unique(arrays["obj_id"], return_counts=True)
         for obj_id, count in zip(ids.tolist(), counts.tolist(), strict=True):
             self._counts[obj_id] = self._counts.get(obj_id, 0) + count
+        # Two phases: the rows reach the file before the count that commits them, so a process
+        # killed in between leaves the old count (the extra rows are dropped on resume), never a
+        # count over rows that were not written.
+        self._h5.flush()
         group.attrs["rows_committed"] = start + n  # the batch counts only once this is written
         self._order = order
         self._write_objects()
