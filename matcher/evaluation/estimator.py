@@ -10,7 +10,9 @@ geometry as the templates (``template_bank.crops``: virtual box or box crop); ``
 its intrinsics in px; ``box_xywh`` the object's box in the crop in px (integer pixel centres;
 e.g. from a detector's mask via ``matcher.evaluation.pose.bbox_of_mask``). Output: ``Hypothesis``
 list, ``R_m2c`` (3, 3) and ``t_m2c`` (3,) mm in the crop camera (OpenCV), object to camera;
-``t_m2c`` by projective distance (supplementary Eqs. 8-10).
+``t_m2c`` by projective distance (supplementary Eqs. 8-10). Banks and crops whose image size
+differs from the model's input size are refused (``ValueError``) unless ``resize=True`` (the
+rule: ``matcher.nets.image_input.fit``).
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ import torch
 
 from matcher.evaluation.evaluator import Evaluation
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
-from matcher.nets.image_input import fit, to_tensor
+from matcher.nets.image_input import fit, size_message, to_tensor
+
+RESIZE_HOW = "pass resize=True to resize"
 
 
 @dataclass
@@ -36,17 +40,22 @@ class Hypothesis:
 
 
 class PoseEstimator:
-    def __init__(self, checkpoint, banks, *, device: str = "cpu", objects=None):
+    def __init__(self, checkpoint, banks, *, device: str = "cpu", objects=None,
+                 resize: bool = False):
         self._ev = Evaluation(checkpoint, [str(b) for b in banks], device=device,
-                              progress=False, objects=objects)
+                              progress=False, objects=objects, resize=resize, how=RESIZE_HOW)
+        self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
 
     def features(self, crop_rgb: np.ndarray) -> np.ndarray:
         model = self._ev.model
         if crop_rgb.ndim != 3 or crop_rgb.shape[2] != 3:
             raise ValueError(f"crop_rgb must be (H, W, 3) RGB, got {crop_rgb.shape}")
+        size = model.input_size
+        if crop_rgb.shape[:2] != (size, size) and not self.resize:
+            raise ValueError(size_message("crop_rgb", crop_rgb.shape[:2], size, RESIZE_HOW))
         with torch.no_grad():
-            x = fit(to_tensor(crop_rgb), model.input_size)[None].to(self._ev.device)
+            x = fit(to_tensor(crop_rgb), size)[None].to(self._ev.device)
             return model(x).float().cpu().numpy()
 
     def _template_box(self, row: int) -> np.ndarray:

@@ -14,7 +14,9 @@ looks finished. Every report holds ``eval_report.json`` (the files eval wrote): 
 ``--out`` is replaced only with ``--overwrite`` and only when it is such a report holding
 nothing else; any other non-empty folder or a file is refused (``matcher/guard.py``). All
 arguments and input files (geometry of every bank, ``--objects``, each query set's objects,
-``--vsd`` meshes) are checked before any compute.
+``--vsd`` meshes) are checked before any compute. Banks (templates or queries) whose image size
+differs from the model's input size are refused unless ``--resize`` (the rule:
+``matcher.nets.image_input.fit``).
 
 Exit codes: 0 done, 2 bad input (the message names the file or argument), 1 a failed run,
 130 interrupted (``OUT.partial`` removed).
@@ -36,6 +38,8 @@ from matcher.evaluation.metrics import summarize
 from matcher.evaluation.report import _deg
 from matcher.evaluation.seen_checks import set_warnings, trained_objects
 from matcher.nets.checkpoint import CheckpointError, read_config
+from matcher.nets.image_input import check_size
+from matcher.search.feature_store import RESIZE_HOW
 from matcher.search.similarity import DEFAULT_DELTA
 from template_bank import BankError
 
@@ -78,6 +82,8 @@ def parse_args(argv=None):
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--resize", action="store_true", help="resize bank and query images that are "
+                    "not at the model's input size (bilinear RGB, nearest masks); else refused")
     return ap.parse_args(argv)
 
 
@@ -176,7 +182,7 @@ def evaluate(args) -> Path:
     t0 = time.perf_counter()
     ev = Evaluation(args.checkpoint, args.bank, device=args.device, reindex=args.reindex,
                     progress=not args.no_progress, batch=args.batch, objects=objects,
-                    unmasked=args.ablations)
+                    unmasked=args.ablations, resize=args.resize)
     tmp = guard.start_report(out)
     cfg = read_config(args.checkpoint)
     results = {"method": args.label or ev.model.config["name"], "model": ev.model.config,
@@ -223,12 +229,17 @@ def evaluate(args) -> Path:
     return guard.finish_report(tmp, out, args.overwrite)
 
 
+def _check_size(bank, size, resize: bool) -> None:
+    if size is not None:  # a config without it is refused when the model is loaded
+        check_size(bank, int(size), resize, RESIZE_HOW)
+
+
 def _preflight(args, out: Path):
     """Refuse bad arguments and input files before the features and the search are computed:
     the output folder, the checkpoint, every bank's geometry, --objects, each query set's
     objects, the --vsd meshes."""
     guard.check_report_out(out, args.overwrite)
-    read_config(args.checkpoint)
+    size = (read_config(args.checkpoint).get("model") or {}).get("input_size")  # else: load
     if args.batch < 1:
         raise inputs.InputError(f"--batch {args.batch}: must be >= 1")
     try:  # parsed again per query set; a bad token must fail now, not after the first set
@@ -238,12 +249,17 @@ def _preflight(args, out: Path):
     objects = inputs.parse_objects(args.objects)
     tbanks = inputs.open_banks(args.bank, "--bank")
     have = inputs.bank_objects(tbanks)
-    for b in tbanks:
-        b.close()  # the features may be (re)written into these files next
+    try:
+        for b in tbanks:
+            _check_size(b, size, args.resize)
+    finally:
+        for b in tbanks:
+            b.close()  # the features may be (re)written into these files next
     inputs.check_objects(objects, have, args.bank)
     qbanks = inputs.open_banks(args.queries, "--queries")
     for qb in qbanks:
         inputs.check_query_set(qb, have, objects)
+        _check_size(qb, size, args.resize)
     if args.vsd:
         want = have if objects is None else have & set(objects)
         inputs.check_meshes(args.models, inputs.bank_objects(qbanks) & want)

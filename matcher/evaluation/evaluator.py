@@ -28,8 +28,8 @@ from matcher.data.template_table import TemplateTable
 from matcher.evaluation.metrics import query_errors
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.nets.checkpoint import load_model
-from matcher.nets.image_input import fit, to_tensor
-from matcher.search.feature_store import checkpoint_sha, index_bank
+from matcher.nets.image_input import check_size, fit, to_tensor
+from matcher.search.feature_store import RESIZE_HOW, checkpoint_sha, index_bank
 from matcher.search.search_index import SearchIndex
 from matcher.search.similarity import DEFAULT_DELTA
 from template_bank import Bank, BankError
@@ -62,33 +62,42 @@ def ablation_variants(deltas=(0.0, 0.1, 0.3, 0.4)) -> list[Variant]:
     return out
 
 
-def _features(model, sha: str, path: str, reindex: bool, progress: bool):
+def _features(model, sha: str, path: str, reindex: bool, progress: bool, resize: bool, how: str):
     bank = Bank(path)
     if bank.kind != "templates":
         raise EvalError(f"{path}: holds {bank.kind}; --bank needs a template bank")
     if not len(bank):
         raise EvalError(f"{path}: the template bank is empty")
+    try:  # also when the features are stored: one rule for templates and queries
+        check_size(bank, model.input_size, resize, how)
+    except ValueError:
+        bank.close()
+        raise
     fs = bank.features
     if fs is not None and fs.complete and fs.checkpoint_sha256 == sha:
         return fs
     if fs is not None and fs.checkpoint_sha256 != sha and not reindex:
         fs.require(sha)  # raises, naming the checkpoint that made them
     bank.close()  # none yet, an interrupted run of this checkpoint (resumed), or --reindex
-    return index_bank(model, sha, path, progress=progress)
+    return index_bank(model, sha, path, progress=progress, resize=resize, how=how)
 
 
 class Evaluation:
     def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
                  progress: bool = True, batch: int = 64, objects=None,
-                 unmasked: bool = False):
+                 unmasked: bool = False, resize: bool = False, how: str = RESIZE_HOW):
+        """``resize``: accept banks (templates and queries) whose image size differs from the
+        model's input and resize them (``matcher.nets.image_input.fit``); else they are refused
+        (``check_size``; ``how`` names the way to ask for it in the caller's interface)."""
         self.device = device
+        self.resize, self.how = resize, how
         self.model = load_model(checkpoint, map_location=device).to(device)
         self.sha = checkpoint_sha(checkpoint)
         self.batch = batch
         self.progress = progress
         maps, masks, banks = [], [], []
         for path in bank_paths:
-            fs = _features(self.model, self.sha, str(path), reindex, progress)
+            fs = _features(self.model, self.sha, str(path), reindex, progress, resize, how)
             maps.append(fs.maps())
             masks.append(fs.masks())
             banks.append(Bank(path))
@@ -108,6 +117,7 @@ class Evaluation:
         from tqdm import tqdm
 
         size, out = self.model.input_size, []
+        check_size(qbank, size, self.resize, self.how)
         for s in tqdm(range(0, len(rows), self.batch), desc=f"queries {qbank.path.name}",
                       disable=not self.progress):
             imgs = torch.stack([fit(to_tensor(qbank.read("rgb", int(r))), size)

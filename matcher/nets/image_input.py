@@ -1,7 +1,10 @@
 """Images as network inputs: HWC uint8 -> CHW float tensors, and the size rule.
 
 One rule for an image whose size differs from the network's input size, for training, indexing
-and evaluation alike (:func:`check_size`): an error unless resizing was asked for.
+and evaluation alike (:func:`check_size`): an error naming the file, its size and the model's
+input size, unless resizing was asked for (training: config ``resize=true``; ``matcher.index``
+and ``matcher.eval``: ``--resize``; ``PoseEstimator(..., resize=True)``). How an image is
+resized is stated once, in :func:`fit`.
 """
 
 from __future__ import annotations
@@ -23,15 +26,28 @@ def to_tensor(rgb: np.ndarray) -> torch.Tensor:
 
 
 def fit(image: torch.Tensor, size: int, mode: str = "bilinear") -> torch.Tensor:
+    """``image`` (C, H, W) at ``size x size``: the one resize rule of the project.
+
+    RGB: ``mode="bilinear"`` (``align_corners=False``, antialiased when shrinking); masks:
+    ``mode="nearest"``. An image already at ``size`` is returned as it is. Callers resize only
+    when the user asked for it (:func:`check_size`).
+    """
     if image.shape[-1] == size and image.shape[-2] == size:
         return image
     kw = {"align_corners": False, "antialias": True} if mode == "bilinear" else {}
     return F.interpolate(image[None], size=(size, size), mode=mode, **kw)[0]
 
 
-def check_size(bank: Bank, size: int, resize: bool) -> None:
-    if tuple(bank.image_size) != (size, size) and not resize:
-        raise DataError(f"{bank.path}: images are {bank.image_size[0]}x{bank.image_size[1]} but "
-                        f"the model takes {size}x{size}; crop the bank at the model's size "
-                        f"(as the paper), set input_size={bank.image_size[0]}, or set "
-                        f"resize=true")
+def size_message(what, hw, size: int, how: str) -> str:
+    return (f"{what}: images are {hw[0]}x{hw[1]} but the model takes {size}x{size}; crop at "
+            f"the model's size (as the paper), or {how} (bilinear RGB, nearest masks)")
+
+
+def check_size(bank: Bank, size: int, resize: bool, how: str | None = None) -> None:
+    """Refuse ``bank`` (templates or queries) when its images are not ``size x size`` and
+    ``resize`` is false; ``how`` says how to ask for resizing in the caller's interface
+    (default: the training config's keys)."""
+    hw = tuple(bank.image_size)
+    if hw != (size, size) and not resize:
+        how = how or f"set input_size={hw[0]}, or resize=true to resize"
+        raise DataError(size_message(bank.path, hw, size, how))

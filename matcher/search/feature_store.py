@@ -1,6 +1,7 @@
 """Feature banks: template features of a checkpoint, stored in the bank's ``/features`` group.
 
     python -m matcher.index --checkpoint runs/base --bank bank.h5 [--batch 64] [--dtype float16]
+                            [--resize]
 
 Writes ``/features/maps`` (N, C, h, w) float16 (default) and ``/features/masks`` (N, h, w) uint8
 (the template mask mapped to the grid by ``matcher.search.similarity.grid_mask``, mask_rule below),
@@ -10,7 +11,8 @@ it, because HDF5 never gives a deleted group's space back (the file grew by the 
 features at every swap). An interrupted run (SIGKILL included) resumes at ``rows_committed``
 and gives the same features as an uninterrupted one; SIGINT exits 130. Global models store their
 descriptor as (N, D, 1, 1) with mask_rule ``"global"``. Template images are fed as RGB in
-[0, 1] at the model's input size (resized when the bank was rendered at another size).
+[0, 1]; a bank whose image size differs from the model's input size is refused (exit 2,
+naming the file and both sizes) unless ``--resize`` (the rule: ``matcher.nets.image_input.fit``).
 
 Exit codes: 0 done, 2 bad input (named file and cause), 130 interrupted.
 """
@@ -29,7 +31,7 @@ import torch
 
 from matcher import guard
 from matcher.nets.checkpoint import CheckpointError, load_model, sha256_file
-from matcher.nets.image_input import fit, to_tensor
+from matcher.nets.image_input import check_size, fit, to_tensor
 from matcher.search.similarity import grid_mask
 from template_bank import Bank, BankError, FeatureSet, check_header
 from template_bank.features import FeatureWriter
@@ -67,15 +69,25 @@ def features_of(model, images: torch.Tensor, masks: torch.Tensor | None):
     return f.contiguous(), (grid_mask(masks, grid) if masks is not None else None)
 
 
+RESIZE_HOW = "pass --resize to resize"
+
+
 def index_bank(model, sha: str, bank_path, *, batch: int = 64, dtype: str = "float16",
-               device: str = "cpu", progress: bool = True) -> FeatureSet:
-    """Compute (or finish) the features of every template of ``bank_path``; returns them."""
+               device: str = "cpu", progress: bool = True, resize: bool = False,
+               how: str = RESIZE_HOW) -> FeatureSet:
+    """Compute (or finish) the features of every template of ``bank_path``; returns them.
+    Images not at the model's input size are refused unless ``resize`` (``check_size``)."""
     from tqdm import tqdm
 
     bank = Bank(bank_path)
     if bank.kind != "templates":
         raise BankError(f"{bank_path}: holds {bank.kind}, not templates")
     n, size = len(bank), model.input_size
+    try:
+        check_size(bank, size, resize, how)
+    except ValueError:
+        bank.close()
+        raise
     probe, _ = features_of(model, torch.zeros(1, 3, size, size, device=device), None)
     channels, grid = probe.shape[1], tuple(probe.shape[2:])
     rule = "global" if model.is_global else MASK_RULE
@@ -143,6 +155,8 @@ def parse_args(argv=None):
     ap.add_argument("--batch", type=int, default=64, help="templates per forward (default 64)")
     ap.add_argument("--dtype", default="float16", choices=["float16", "float32"])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--resize", action="store_true", help="resize bank images that are not at "
+                    "the model's input size (bilinear RGB, nearest masks); else they are refused")
     return ap.parse_args(argv)
 
 
@@ -159,9 +173,10 @@ def main(argv=None) -> int:
             with Bank(path) as b:
                 if b.kind != "templates":
                     raise BankError(f"{path}: holds {b.kind}, not templates")
+                check_size(b, model.input_size, args.resize, RESIZE_HOW)
         for path in args.bank:
             fs = index_bank(model, sha, path, batch=args.batch, dtype=args.dtype,
-                            device=args.device)
+                            device=args.device, resize=args.resize)
             print(f"{path}: features {fs.shape} {fs.dtype} of {fs.extractor} "
                   f"(checkpoint {sha[:12]})")
 
