@@ -1,16 +1,16 @@
 """Rendering configuration: a commented default dict, merged with user overrides.
 
 Every key is listed here with its unit; :func:`make_config` refuses unknown keys (with the
-closest known names) and values of the wrong type, so a typo never silently falls back to a
-default. The merged config is stored in the bank (``/meta/config``) and compared on ``--resume``.
+closest known names) and values of the wrong type (``template_bank.config_merge``, the merger
+of matcher.train as well), so a typo never silently falls back to a default. The merged config
+is stored in the bank (``/meta/config``) and compared on ``--resume``.
 Units: lengths in mm, angles in degrees, light energy in W (Blender point-light Watts, for the
 metre-scale scene this package builds), colours linear RGB in [0, 1].
 """
 
 from __future__ import annotations
 
-import copy
-import difflib
+from template_bank.config_merge import merge_config
 
 # LINEMOD camera (FACTS.md, "Rendering"), used by full-frame renders unless K is given.
 LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
@@ -73,43 +73,6 @@ CHOICES = {
     "denoise_quality": ("HIGH", "BALANCED", "FAST"),
     "workbench_aa": ("OFF", "FXAA", "5", "8", "11", "16", "32"),
 }
-
-
-def _check_type(key: str, value, default) -> object:
-    """``value`` converted to the type of ``default``; ValueError when it cannot be."""
-    number = isinstance(value, int | float) and not isinstance(value, bool)
-    if isinstance(default, bool) and isinstance(value, bool):
-        return value
-    if isinstance(default, float) and number:
-        return float(value)
-    if isinstance(default, int) and not isinstance(default, bool) and number \
-            and float(value).is_integer():
-        return int(value)
-    if isinstance(default, str) and isinstance(value, str):
-        return value
-    if isinstance(default, list) and isinstance(value, list | tuple):
-        return list(value)
-    if isinstance(default, dict) and isinstance(value, dict):
-        return dict(value)
-    raise ValueError(f"{key!r}: expected {type(default).__name__} like {default!r}, "
-                     f"got {value!r}")
-
-
-def merge_config(defaults: dict, overrides: dict | None, what: str = "config",
-                 error: type[Exception] = ValueError) -> dict:
-    """A deep copy of ``defaults`` updated with ``overrides``; unknown keys and values of the
-    wrong type raise ``error`` (``what`` names the config in the message)."""
-    config = copy.deepcopy(defaults)
-    for key, value in (overrides or {}).items():
-        if key not in defaults:
-            near = difflib.get_close_matches(key, defaults, n=3)
-            hint = f"; did you mean {', '.join(near)}?" if near else ""
-            raise error(f"unknown {what} key {key!r}{hint} (known keys: {', '.join(defaults)})")
-        try:
-            config[key] = _check_type(key, value, defaults[key])
-        except ValueError as err:
-            raise error(f"{what} {err}") from None
-    return config
 
 
 def make_config(overrides: dict | None = None) -> dict:

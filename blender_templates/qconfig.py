@@ -13,8 +13,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from template_bank.config_merge import merge_config
+
 from . import procedural
-from .config import merge_config
 from .errors import InputError
 
 BACKGROUNDS = ("auto", "photos", "hdri", "mixed", "none")

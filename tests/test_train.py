@@ -109,7 +109,8 @@ def test_no_positive_anywhere_is_an_error(tmp_path, capsys):
     assert main(["--templates", str(t), "--queries", str(q), "--out", str(tmp_path / "o"),
                  *FAST]) == 2
     err = capsys.readouterr().err
-    assert "no usable training pairs" in err and "3 of them without a template within 5.0 deg" in err
+    assert "no usable training pairs" in err
+    assert "3 of them without a template within 5.0 deg" in err
 
 
 def test_no_matching_objects(tmp_path, tiny, capsys):

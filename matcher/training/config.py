@@ -1,6 +1,8 @@
 """Training configuration: one commented default dict, merged with a JSON file then key=value.
 
-Unknown keys are rejected (a typo never silently trains with a default). Values given as
+Unknown keys are rejected, with the closest known names (a typo never silently trains with a
+default): the merge is ``template_bank.config_merge.merge_config``, the renderer's as well;
+values are checked by :func:`check` (ranges and types, naming the key). Values given as
 ``key=value`` are parsed as JSON when they parse (``lr=1e-3``, ``grid=[12,12]``,
 ``augment=true``), else kept as strings (``model=resnet18``).
 """
@@ -9,6 +11,8 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+
+from template_bank.config_merge import merge_config
 
 DEFAULTS: dict = {
     # ---- model (matcher.nets.models registry)
@@ -68,11 +72,9 @@ def parse_value(text: str):
 
 
 def merge(base: dict, overrides: dict, source: str) -> dict:
-    unknown = sorted(set(overrides) - set(DEFAULTS))
-    if unknown:
-        raise ConfigError(f"{source}: unknown config key(s) {unknown}; known keys: "
-                          f"{sorted(DEFAULTS)}")
-    return {**base, **overrides}
+    """``base`` updated with ``overrides`` (from ``source``); unknown keys raise ConfigError."""
+    return merge_config(DEFAULTS, overrides, "config", ConfigError, base=base, typed=False,
+                        source=source)
 
 
 def resolve(config_file: str | None = None, pairs: list[str] = ()) -> dict:

@@ -1,0 +1,77 @@
+"""Merging a config with overrides: the one rule of the renderer and of training.
+
+A config is a dict of defaults, every key listed (and commented) where the dict is defined
+(``blender_templates.config.DEFAULT_CONFIG``, ``blender_templates.qconfig.QUERY_DEFAULTS``,
+``matcher.training.config.DEFAULTS``). :func:`merge_config` returns a deep copy of a base (the
+defaults, or a config already merged) updated with overrides:
+
+* a key that is not in the defaults is refused, every unknown key of the overrides at once,
+  each with its closest known names ("did you mean ..."), then the known keys, so that a typo
+  never silently falls back to a default;
+* ``typed=True``: a value takes the type of its default (an integral number for an int, any
+  number for a float, a list or tuple for a list) or is refused, naming the key, the expected
+  type and the default; a default of ``None`` takes any value (the caller checks it).
+  ``typed=False`` leaves the values to the caller's own checks (training: ``config.check``).
+
+Pure Python: template_bank stays numpy + h5py only, and both sides import it.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+
+
+def check_type(key: str, value, default) -> object:
+    """``value`` converted to the type of ``default``; ValueError when it cannot be."""
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if default is None:
+        return value
+    if isinstance(default, bool) and isinstance(value, bool):
+        return value
+    if isinstance(default, float) and number:
+        return float(value)
+    if isinstance(default, int) and not isinstance(default, bool) and number \
+            and float(value).is_integer():
+        return int(value)
+    if isinstance(default, str) and isinstance(value, str):
+        return value
+    if isinstance(default, list) and isinstance(value, list | tuple):
+        return list(value)
+    if isinstance(default, dict) and isinstance(value, dict):
+        return dict(value)
+    raise ValueError(f"{key!r}: expected {type(default).__name__} like {default!r}, "
+                     f"got {value!r}")
+
+
+def unknown_keys_message(unknown, known, what: str = "config") -> str:
+    """``unknown config key 'sampels' (did you mean samples?); known keys: ...``."""
+    parts = []
+    for key in unknown:
+        near = difflib.get_close_matches(str(key), [str(k) for k in known], n=3)
+        parts.append(f"{key!r}" + (f" (did you mean {', '.join(near)}?)" if near else ""))
+    plural = "s" if len(parts) > 1 else ""
+    return f"unknown {what} key{plural} {', '.join(parts)}; known keys: {', '.join(known)}"
+
+
+def merge_config(defaults: dict, overrides: dict | None, what: str = "config",
+                 error: type[Exception] = ValueError, *, base: dict | None = None,
+                 typed: bool = True, source: str | None = None) -> dict:
+    """A deep copy of ``base`` (default: ``defaults``) updated with ``overrides``; unknown keys
+    and (``typed``) values of the wrong type raise ``error``. ``what`` names the config in the
+    message, ``source`` (e.g. ``--config run.json``) where the overrides came from."""
+    overrides = overrides or {}
+    prefix = f"{source}: " if source else ""
+    unknown = [k for k in overrides if k not in defaults]
+    if unknown:
+        raise error(prefix + unknown_keys_message(unknown, list(defaults), what))
+    config = copy.deepcopy(defaults if base is None else base)
+    for key, value in overrides.items():
+        if not typed:
+            config[key] = copy.deepcopy(value)
+            continue
+        try:
+            config[key] = check_type(key, value, defaults[key])
+        except ValueError as err:
+            raise error(f"{prefix}{what} {err}") from None
+    return config
