@@ -55,8 +55,10 @@ def _unit_cells(maps: np.ndarray) -> np.ndarray:
 
 class SearchIndex:
     def __init__(self, maps, masks=None, obj_ids=None, *, backend: str = "auto",
-                 device: str | torch.device = "cpu", batch: int = 64, unmasked: bool = False):
+                 device: str | torch.device = "cpu", batch: int = 64, unmasked: bool = False,
+                 dtype: torch.dtype | None = None):
         maps = _np(maps)
+        self._dtype = dtype  # torch backend: None = float16 on CUDA, float32 on CPU
         self.is_global = maps.ndim == 2
         if maps.ndim not in (2, 4):
             raise ValueError(f"template features must be (N, C, h, w) or (N, D), got "
@@ -103,7 +105,8 @@ class SearchIndex:
                           if self.unmasked else None)
         else:
             cells = _unit_cells(maps)
-            dtype = torch.float16 if self.device.type == "cuda" else torch.float32
+            dtype = self._dtype or (torch.float16 if self.device.type == "cuda"
+                                    else torch.float32)
             self._cells = torch.from_numpy(cells.reshape(n, self.channels, *self.grid)).to(
                 self.device, dtype)
             self._tmask = torch.from_numpy(masks).to(self.device, dtype)

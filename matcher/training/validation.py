@@ -2,8 +2,9 @@
 
 :func:`pair_scores` is the (B, B) score matrix the losses take (``score`` = Sim* or Sim of the
 local networks, the cosine of the global ones); :func:`validate` searches the templates of the
-validation objects with the same score and counts Acc15 by
-:func:`matcher.evaluation.metrics.query_errors`, the evaluation's own definition.
+validation objects with the same score through the evaluation's search
+(:class:`matcher.search.search_index.SearchIndex`, torch backend in float32 on every device) and
+counts Acc15 by :func:`matcher.evaluation.metrics.query_errors`, the evaluation's own definition.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import torch.nn.functional as F
 
 from matcher.evaluation.metrics import query_errors
 from matcher.nets.image_input import fit, to_tensor
+from matcher.search.search_index import SearchIndex
 from matcher.search.similarity import grid_mask, sim, sim_star
 from matcher.training.pairs import TemplateDataset
 
@@ -37,6 +39,16 @@ def _template_features(model, index, tids, device, batch):
     return torch.cat(t_feats), torch.cat(t_masks)
 
 
+def _search_index(model, tf, tm, device) -> SearchIndex:
+    """The validation templates as a float32 torch :class:`SearchIndex` (the evaluation's
+    search; float32 on every device, as the training scores)."""
+    maps = tf.float().cpu().numpy()
+    if model.is_global:
+        return SearchIndex(maps, backend="torch", device=device, dtype=torch.float32)
+    grid = grid_mask(tm, tuple(tf.shape[-2:])).cpu().numpy()
+    return SearchIndex(maps, grid, backend="torch", device=device, dtype=torch.float32)
+
+
 @torch.no_grad()
 def validate(model, index, val, cfg, device, batch=64) -> dict:
     """Acc15: top-1 template over all templates of the validation objects; correct when the
@@ -45,6 +57,8 @@ def validate(model, index, val, cfg, device, batch=64) -> dict:
     size = model.input_size
     tids = val["templates"]
     tf, tm = _template_features(model, index, tids, device, batch)
+    search = _search_index(model, tf, tm, device)
+    occlusion = cfg["score"] == "sim_star"
     best, gt_obj, gt_dir = [], [], []
     for qb, rows in val["queries"]:
         obj = qb.read("obj_id").astype(np.int64)
@@ -52,8 +66,9 @@ def validate(model, index, val, cfg, device, batch=64) -> dict:
         for start in range(0, len(rows), batch):
             r = rows[start:start + batch]
             imgs = torch.stack([fit(to_tensor(qb.read("rgb", int(i))), size) for i in r])
-            scores = pair_scores(model, model(imgs.to(device)), tf, tm, cfg)
-            best.append(tids[scores.argmax(1).cpu().numpy()])
+            fq = model(imgs.to(device))
+            top = search.topk(fq.float().cpu().numpy(), 1, use_occlusion=occlusion).rows[:, 0]
+            best.append(tids[top])
             gt_obj.append(obj[r])
             gt_dir.append(dirs[r])
     model.train()
