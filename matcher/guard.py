@@ -65,9 +65,7 @@ def check_report_out(out: Path, overwrite: bool) -> None:
     """
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out}: is a file, not a report folder")
-    tmp = partial_dir(out)
-    if tmp.exists() and (not tmp.is_dir() or (any(tmp.iterdir()) and _marker(tmp) is None)):
-        raise OutputError(f"{tmp}: exists and was not written by matcher.eval; remove it")
+    _check_partial(partial_dir(out))
     if not out.is_dir() or not any(out.iterdir()):
         return
     marker = _marker(out)
@@ -85,6 +83,12 @@ def check_report_out(out: Path, overwrite: bool) -> None:
                           f"({len(foreign)} such file(s)); move them away to replace the report")
 
 
+def _check_partial(tmp: Path) -> None:
+    """``OUT.partial`` may be removed only when it is eval's own (marked) or empty."""
+    if tmp.exists() and (not tmp.is_dir() or (any(tmp.iterdir()) and _marker(tmp) is None)):
+        raise OutputError(f"{tmp}: exists and was not written by matcher.eval; remove it")
+
+
 def partial_dir(out: Path) -> Path:
     return out.with_name(out.name + ".partial")
 
@@ -93,8 +97,7 @@ def start_report(out: Path) -> Path:
     """A fresh ``OUT.partial`` folder, marked as eval's so that a later run may clear it."""
     tmp = partial_dir(out)
     if tmp.exists():
-        if not tmp.is_dir() or (any(tmp.iterdir()) and _marker(tmp) is None):
-            raise OutputError(f"{tmp}: exists and was not written by matcher.eval; remove it")
+        _check_partial(tmp)
         shutil.rmtree(tmp)  # a crashed run's leftover (marked as eval's)
     tmp.mkdir(parents=True)
     (tmp / REPORT_MARKER).write_text(json.dumps({"tool": "matcher.eval", "complete": False}))

@@ -172,10 +172,8 @@ def summary(out: Path, chosen: dict, args) -> str:
                       ("untrained", "report_untrained")):
         m = json.loads((out / rep / "metrics.json").read_text())
         c = chosen[name]
+        # the local report holds the ablations; the global and untrained ones one variant
         for variant, s in next(iter(m["sets"].values()))["variants"].items():
-            if name != "local" and variant != next(iter(next(iter(m["sets"].values()))[
-                    "variants"])):
-                continue
             r = s["recognition"]
             lines.append(f"| {m['method']} ({variant}) | lr {c['lr']}, epoch {c['epoch']} | "
                          f"{100 * c['val_acc15']:.1f} % | {100 * s['acc15']:.1f} +- "
