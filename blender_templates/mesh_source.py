@@ -23,6 +23,9 @@ class MeshSource:
     info: dict = field(default_factory=dict)
     recenter: bool = False  # re-centre this mesh even without --recenter (training objects)
     mm_per_unit: float = 0.0  # > 0: the file's scale in mm per unit, instead of ``units``
+    # training objects: the material to give the mesh (``materials.appearance_material``);
+    # {} keeps the file's own colours / texture, else the grey default
+    appearance: dict = field(default_factory=dict)
 
     @property
     def label(self) -> str:

@@ -22,6 +22,7 @@ from template_bank import ObjectInfo
 from template_bank.h5util import sha256_file
 
 from . import builtin, materials
+from .backgrounds import pool_photos
 from .camera import MM_TO_SCENE
 from .errors import InputError
 from .geometry import diameter
@@ -137,10 +138,26 @@ def _check_geometry(source: MeshSource, mesh, v: np.ndarray) -> None:
                          f"units, total face area {float(area.sum()):.3g}): nothing to render")
 
 
+def photo_folder(name: str, label: str) -> Path:
+    """The folder of the packaged training-pool photo ``name`` (appearance kind "photo")."""
+    for p in pool_photos("train"):
+        if p.name == name:
+            return p.parent
+    raise InputError(f"{label}: appearance photo {name!r} is not a packaged training-pool "
+                     f"photo (blender_templates.backgrounds)")
+
+
 def _material(source: MeshSource, obj, cfg: dict) -> str:
     """Pick and assign the material; returns the Workbench colour type."""
     mesh = obj.data
     rough = cfg["roughness"]
+    if source.appearance:  # a training object's randomized appearance replaces the file's
+        photo_dir = None
+        if source.appearance.get("kind") == "photo":
+            photo_dir = photo_folder(source.appearance["photo"], source.label)
+        materials.assign(obj, materials.appearance_material(f"{source.name}_look",
+                                                            source.appearance, photo_dir))
+        return "MATERIAL"
     texture = ply_texture_file(source.path) if source.path is not None else None
     if texture is not None:
         if not texture.is_file():

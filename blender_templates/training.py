@@ -99,7 +99,8 @@ def sources_of(data: dict, group: str = "all", base: Path = ROOT) -> list[MeshSo
                 continue
             raise InputError(f"training object {obj_id} ({name}): no such file {path}")
         out.append(MeshSource(obj_id, name, path, None, o.get("units", "auto"), {},
-                              bool(o.get("recenter", False)), float(o.get("mm_per_unit", 0.0))))
+                              bool(o.get("recenter", False)), float(o.get("mm_per_unit", 0.0)),
+                              dict(o.get("appearance", {}))))
     refuse_test_objects(out)
     return out
 

@@ -27,6 +27,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from matcher.nets.checkpoint import read_config
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -59,7 +61,7 @@ def main(argv=None) -> int:
     bop, out, py = Path(args.bop), Path(args.out), sys.executable
     if not (bop / "lm" / "models").is_dir():
         sys.exit(f"eval_bop_mini: {bop} is not the bop_mini folder (no lm/models)")
-    cfg = json.loads((Path(args.checkpoint) / "config.json").read_text())
+    cfg = read_config(args.checkpoint)  # a run directory or pretrained[:NAME]
     size = str(cfg["model"]["input_size"])
     out.mkdir(parents=True, exist_ok=True)
     models = bop / "lm" / "models"

@@ -51,7 +51,8 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m matcher.eval", description=__doc__.split(
         "\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="training run directory")
+    ap.add_argument("--checkpoint", required=True,
+                    help="training run directory, or pretrained[:NAME] (a shipped model)")
     ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
     ap.add_argument("--queries", required=True, nargs="+", help="query set(s) (.h5)")
     ap.add_argument("--out", required=True, help="report folder, new or empty (a previous "

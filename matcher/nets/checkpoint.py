@@ -9,6 +9,11 @@ A run directory holds
 * ``state.pt`` -- optimizer, scheduler, step, epoch and RNG state, plain tensors and numbers:
   loadable with ``torch.load(weights_only=True)``; ``--resume`` continues from it.
 
+``--checkpoint pretrained`` (or ``pretrained:<name>``) names a checkpoint shipped inside the
+package, ``matcher/pretrained/<name>/`` (``DEFAULT_PRETRAINED`` for plain ``pretrained``; each
+with its ``MODEL_CARD.md``); ``resolve_checkpoint`` maps the name to that folder, and every
+reader below calls it, so each command that takes a checkpoint takes the name.
+
 Files are written to ``*.tmp`` and renamed, so an interrupt never leaves a half-written file;
 ``checkpoint.json`` (step, epoch, batch and the sha256 of the three files) is written and
 renamed last, so a kill between two renames (weights of step N, state of step N - k) is detected:
@@ -37,6 +42,31 @@ from template_bank.h5util import sha256_file
 
 class CheckpointError(ValueError):
     pass
+
+
+PRETRAINED_DIR = Path(__file__).resolve().parents[1] / "pretrained"
+DEFAULT_PRETRAINED = "lite0-occlusion"
+
+
+def shipped_checkpoints() -> list[str]:
+    """Names of the checkpoints shipped in ``matcher/pretrained``."""
+    if not PRETRAINED_DIR.is_dir():
+        return []
+    return sorted(p.name for p in PRETRAINED_DIR.iterdir()
+                  if (p / "model.safetensors").is_file() and (p / "config.json").is_file())
+
+
+def resolve_checkpoint(spec: str | os.PathLike) -> Path:
+    """A run directory, or the folder of ``pretrained`` / ``pretrained:<name>``."""
+    text = str(spec)
+    if text != "pretrained" and not text.startswith("pretrained:"):
+        return Path(spec)
+    name = text.split(":", 1)[1] if ":" in text else DEFAULT_PRETRAINED
+    folder = PRETRAINED_DIR / name
+    if name not in shipped_checkpoints():
+        raise CheckpointError(f"--checkpoint {text}: no shipped checkpoint {name!r} in "
+                              f"{PRETRAINED_DIR} (shipped: {shipped_checkpoints() or 'none'})")
+    return folder
 
 
 MANIFEST = "checkpoint.json"
@@ -136,7 +166,7 @@ def verify(run_dir: str | os.PathLike) -> str | None:
 
 
 def read_config(run_dir: str | os.PathLike) -> dict:
-    path = Path(run_dir) / "config.json"
+    path = resolve_checkpoint(run_dir) / "config.json"
     if not path.is_file():
         raise CheckpointError(f"{run_dir}: no config.json (not a training run directory)")
     try:
@@ -151,6 +181,7 @@ def load_model(run_dir: str | os.PathLike, expect: str | None = None,
 
     ``expect``: the architecture name the caller needs; another one is refused.
     """
+    run_dir = resolve_checkpoint(run_dir)
     record = read_config(run_dir)
     version = str(record.get("schema_version", "?"))
     if version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
@@ -161,7 +192,7 @@ def load_model(run_dir: str | os.PathLike, expect: str | None = None,
     if expect is not None and name != expect:
         raise CheckpointError(f"{run_dir}: checkpoint is a {name!r} network, expected "
                               f"{expect!r}")
-    model = build_model(name, **cfg)
+    model = build_model(name, imagenet=False, **cfg)  # the file's weights replace them
     path = Path(run_dir) / "model.safetensors"
     if not path.is_file():
         raise CheckpointError(f"{path}: missing (not a training run directory)")

@@ -40,6 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from matcher.nets.efficientnet_lite import LiteMixin, LiteTrunk
 from matcher.nets.pointwise import PointwiseMLP
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -200,6 +201,45 @@ class ResNetGlobal(ResNetLocal):
                                   nn.Linear(256, int(config["feature_dim"])))
 
 
+class Lite0Local(LiteMixin, FeatureNet):
+    """EfficientNet-Lite0 local features (see ``matcher.nets.efficientnet_lite``)."""
+
+    name = "lite0"
+    s16 = True   # concatenate the upsampled stride-16 features
+    raw = False  # no head: the frozen stride-8 features themselves
+
+    def __init__(self, config, imagenet: bool = True):
+        super().__init__(config)
+        self.trunk = LiteTrunk(s16=self.s16, imagenet=imagenet)
+        # The blocks end in a linear projection (signed features): no ReLU before the head.
+        self.head = (nn.Identity() if self.raw else
+                     PointwiseMLP(sum(self.trunk.channels), 256, int(config["feature_dim"])))
+        if self.raw:
+            self.freeze_backbone()
+
+    def natural_grid(self):
+        s = (self.input_size + 7) // 8  # TF "same" padding: ceil(size / 8)
+        return (s, s)
+
+    def features(self, x):
+        maps = self.trunk_features(x)
+        if len(maps) == 2:
+            maps[1] = F.interpolate(maps[1], size=maps[0].shape[2:], mode="bilinear",
+                                    align_corners=False)
+        return self.head(torch.cat(maps, 1) if len(maps) == 2 else maps[0])
+
+
+class Lite0Global(Lite0Local):
+    name = "lite0-global"
+    is_global = True
+
+    def __init__(self, config, imagenet: bool = True):
+        super().__init__(config, imagenet)
+        ch = sum(self.trunk.channels)
+        self.head = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(ch, 256),
+                                  nn.ReLU(), nn.Linear(256, int(config["feature_dim"])))
+
+
 def _subclass(parent, name, arch, **attrs):
     return type(f"{parent.__name__}_{arch}", (parent,), {"name": name, "arch": arch, **attrs})
 
@@ -211,6 +251,10 @@ MODELS: dict[str, type] = {
     "resnet50-global": _subclass(ResNetGlobal, "resnet50-global", "resnet50"),
     "resnet18": _subclass(ResNetLocal, "resnet18", "resnet18"),
     "resnet18-global": _subclass(ResNetGlobal, "resnet18-global", "resnet18"),
+    "lite0": Lite0Local,
+    "lite0-s8": _subclass(Lite0Local, "lite0-s8", "lite0", s16=False),
+    "lite0-raw": _subclass(Lite0Local, "lite0-raw", "lite0", s16=False, raw=True),
+    "lite0-global": Lite0Global,
 }
 
 # name -> defaults (input size, C, learning rate of the paper).
@@ -221,6 +265,10 @@ MODEL_DEFAULTS: dict[str, dict] = {
     "resnet50-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-4},
     "resnet18": {"input_size": 224, "feature_dim": 16, "lr": 1e-4},
     "resnet18-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-4},
+    "lite0": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
+    "lite0-s8": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
+    "lite0-raw": {"input_size": 224, "feature_dim": 40, "lr": 1e-3},
+    "lite0-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
 }
 
 
@@ -241,13 +289,19 @@ def model_config(name: str, **cfg) -> dict:
         raise ValueError(f"model {name!r}: input_size {out['input_size']} is too small (>= 16)")
     if out["feature_dim"] < 1:
         raise ValueError(f"model {name!r}: feature_dim must be >= 1")
+    if name == "lite0-raw" and out["feature_dim"] != 40:
+        raise ValueError(f"model {name!r}: feature_dim is the trunk's 40 channels (no head), "
+                         f"got {out['feature_dim']}")
     return out
 
 
-def build_model(name: str, **cfg) -> FeatureNet:
-    """Build the named network (random weights) from its config (see ``model_config``)."""
+def build_model(name: str, imagenet: bool = True, **cfg) -> FeatureNet:
+    """Build the named network from its config (see ``model_config``): random weights, or for
+    the ``lite0*`` models the ImageNet trunk (``imagenet=False``: random, e.g. when a
+    checkpoint's weights replace them next, so the weights package is not needed)."""
     config = model_config(name, **cfg)
-    model = MODELS[name](config)
+    cls = MODELS[name]
+    model = cls(config, imagenet) if issubclass(cls, LiteMixin) else cls(config)
     model = model.to(memory_format=model.memory_format)
     model.config = config
     return model

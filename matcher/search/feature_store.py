@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from matcher import guard
-from matcher.nets.checkpoint import CheckpointError, load_model, sha256_file
+from matcher.nets.checkpoint import CheckpointError, load_model, resolve_checkpoint, sha256_file
 from matcher.nets.image_input import check_size, fit, to_tensor
 from matcher.search.similarity import grid_mask
 from template_bank import Bank, BankError, FeatureSet, check_header
@@ -42,7 +42,7 @@ MASK_RULE = ("image mask resized (nearest) to the model input, then area-pooled 
 
 
 def checkpoint_sha(run_dir) -> str:
-    path = Path(run_dir) / "model.safetensors"
+    path = resolve_checkpoint(run_dir) / "model.safetensors"
     if not path.is_file():
         raise CheckpointError(f"{run_dir}: no model.safetensors (not a training run directory)")
     return sha256_file(path)
@@ -150,7 +150,8 @@ def drop_features(path) -> None:
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m matcher.index", description=__doc__.split(
         "\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="training run directory")
+    ap.add_argument("--checkpoint", required=True,
+                    help="training run directory, or pretrained[:NAME] (a shipped model)")
     ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
     ap.add_argument("--batch", type=int, default=64, help="templates per forward (default 64)")
     ap.add_argument("--dtype", default="float16", choices=["float16", "float32"])

@@ -16,7 +16,11 @@ from template_bank.config_merge import merge_config
 
 DEFAULTS: dict = {
     # ---- model (matcher.nets.models registry)
-    "model": "base",            # base | base-global | resnet50[-global] | resnet18[-global]
+    "model": "base",            # base | base-global | resnet50[-global] | resnet18[-global] |
+    #                             lite0 | lite0-s8 | lite0-global (ImageNet EfficientNet-Lite0)
+    "freeze_backbone": True,    # lite0*: the ImageNet trunk stays fixed, only the head learns
+    "trunk_cache_gb": 0.0,      # frozen trunk: memoise its outputs by image content, up to this
+    #                             many GiB (exact; pair with augment_versions); 0: off
     "feature_dim": None,        # C (local) or D (global); None: the model's default (16)
     "input_size": None,         # square input side; None: model default (64 Base, 224 ResNets)
     "grid": None,               # [h, w] feature grid; None: the network's natural grid
@@ -28,6 +32,8 @@ DEFAULTS: dict = {
     "augment": False,           # Pillow-style query augmentations (blur, contrast, brightness,
     "augment_p": 0.5,           #   colour, sharpness; each with probability augment_p) + noise
     "noise_std": 0.02,          # std of the additive Gaussian noise (in [0, 1] units) when augment
+    "augment_versions": 0,      # > 0: epoch e re-uses the augmentations of epoch e % N (so a
+    #                             trunk cache holds N versions per query); 0: new every epoch
     "workers": 0,               # DataLoader worker processes (each opens its own Bank handles)
     "val_fraction": 0.0,        # without a dataset split: hold out this fraction of query rows
     "max_val_queries": 2000,    # cap on validation queries (evaluated in order)
@@ -120,6 +126,8 @@ _RANGES = {
     "log_every": (int, 1, True, None, False), "val_every_epochs": (int, 0, True, None, False),
     "seed": (int, 0, True, None, False), "feature_dim": (int, 1, True, None, True),
     "input_size": (int, 8, True, None, True),
+    "trunk_cache_gb": (float, 0, True, None, False),
+    "augment_versions": (int, 0, True, None, False),
 }
 
 
@@ -137,6 +145,7 @@ def check(cfg: dict) -> None:
         if value < low or (value == low and not closed) or (high is not None and value > high):
             span = f"{'>=' if closed else '>'} {low}" + (f" and <= {high}" if high else "")
             raise ConfigError(f"{key}={value!r}: must be {span}")
-    for key in ("resize", "augment", "exclude_positive", "amp", "progress", "tensorboard"):
+    for key in ("freeze_backbone", "resize", "augment", "exclude_positive", "amp", "progress",
+                "tensorboard"):
         if not isinstance(cfg[key], bool):
             raise ConfigError(f"{key}={cfg[key]!r}: expected true or false")

@@ -48,6 +48,7 @@ import torch.distributed as dist
 
 from matcher import guard
 from matcher.nets import checkpoint as ckpt
+from matcher.nets.efficientnet_lite import TrunkCache
 from matcher.nets.image_input import DataError
 from matcher.nets.models import MODEL_DEFAULTS, build_model
 from matcher.training.config import DEFAULTS, ConfigError, describe
@@ -140,7 +141,8 @@ def make_loader(data: TrainingData, cfg: dict, procs: Processes):
     """(dataset, sampler, loader, batch per process) of the training pairs."""
     torch.manual_seed(cfg["seed"])
     dataset = PairDataset(data.qbanks, data.pairs, data.index, data.input_size, cfg["augment"],
-                          cfg["seed"], cfg["augment_p"], cfg["noise_std"])
+                          cfg["seed"], cfg["augment_p"], cfg["noise_std"],
+                          cfg["augment_versions"])
     sampler = ResumableSampler(dataset, num_replicas=procs.world, rank=procs.rank, shuffle=True,
                                seed=cfg["seed"])
     batch = min(cfg["batch_size"], len(dataset) // procs.world)
@@ -192,8 +194,17 @@ def build_learner(args, cfg: dict, procs: Processes, out: Path) -> Learner:
     model_cfg = {"input_size": cfg["input_size"], "feature_dim": cfg["feature_dim"],
                  "grid": cfg["grid"]}
     model = build_model(cfg["model"], **model_cfg).to(procs.device)
+    if cfg["freeze_backbone"] and hasattr(model, "freeze_backbone"):
+        model.freeze_backbone()  # ImageNet trunk fixed (matcher.nets.efficientnet_lite)
+    if cfg["trunk_cache_gb"] and getattr(model, "frozen", False):
+        model.trunk_cache = TrunkCache(int(cfg["trunk_cache_gb"] * 2**30))
+    trained = [p for p in model.parameters() if p.requires_grad]
+    if not trained and cfg["epochs"] > 0:
+        raise ConfigError(f"model={cfg['model']}: nothing to train (no parameter learns); "
+                          f"evaluate it with epochs=0")
     lr = cfg["lr"] or MODEL_DEFAULTS[cfg["model"]]["lr"]
-    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=cfg["weight_decay"])
+    opt = torch.optim.Adam(trained or list(model.parameters()), lr=lr,  # epochs=0: unused
+                           weight_decay=cfg["weight_decay"])
     learner = Learner(model, model, opt, torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg)))
     if args.resume:
         _resume(learner, cfg, out, lr)

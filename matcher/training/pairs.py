@@ -90,8 +90,9 @@ class PairDataset(torch.utils.data.Dataset):
 
     def __init__(self, qbanks: list[Bank], pairs: np.ndarray, index: TemplateTable, size: int,
                  augment: bool = False, seed: int = 0, augment_p: float = 0.5,
-                 noise_std: float = 0.02):
+                 noise_std: float = 0.02, augment_versions: int = 0):
         self.qbanks, self.pairs, self.index, self.size = qbanks, pairs, index, size
+        self.versions = int(augment_versions)  # > 0: epoch e augments as epoch e % versions
         self.augment, self.seed = augment, seed
         self.augment_p, self.noise_std = augment_p, noise_std
         self.epoch = 0
@@ -108,7 +109,8 @@ class PairDataset(torch.utils.data.Dataset):
         if self.augment:
             from matcher.training.augment import augment_rgb
 
-            rng = np.random.default_rng([self.seed, self.epoch, i])
+            epoch = self.epoch % self.versions if self.versions else self.epoch
+            rng = np.random.default_rng([self.seed, epoch, i])
             rgb = augment_rgb(rgb, rng, self.augment_p, self.noise_std)
         tbank = self.index.banks[self.index.bank[t]]
         trow = int(self.index.row[t])

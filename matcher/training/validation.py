@@ -50,6 +50,7 @@ def _search_index(model, tf, tm, device) -> SearchIndex:
 
 
 @torch.no_grad()
+@torch.no_grad()
 def validate(model, index, val, cfg, device, batch=64) -> dict:
     """Acc15: top-1 template over all templates of the validation objects; correct when the
     object is right and the (symmetry-aware) view angle is below 15 deg."""
