@@ -26,7 +26,11 @@ when the demo is run again, so an interrupted demo resumes):
    untrained network's validation as the floor;
 4. choose each network's run and checkpoint on the validation objects (``selection.json``);
 5. evaluate the chosen networks and the untrained one on the test objects, once; write the
-   report ``OUT/report/report.md`` and the summary ``OUT/summary.md`` (the README's table).
+   report ``OUT/report/report.md`` and the summary ``OUT/summary.md`` (the README's table);
+6. the shipped model (``--checkpoint pretrained``: ImageNet EfficientNet-Lite0 + a head trained
+   on 140 objects, ``matcher/pretrained/``) on the same test objects, rendered at its 224 px
+   (``OUT/report_pretrained``), beside the quick training in the summary (``--no-pretrained``
+   skips it).
 """
 
 from __future__ import annotations
@@ -73,6 +77,8 @@ def parse_args(argv=None):
     ap.add_argument("--train-objects", default=ids(SPLIT["train"]))
     ap.add_argument("--val-objects", default=ids(SPLIT["val"]))
     ap.add_argument("--test-objects", default=ids(SPLIT["test"]))
+    ap.add_argument("--no-pretrained", action="store_true",
+                    help="skip stage 6 (the shipped model on the test objects at 224 px)")
     ap.add_argument("--level", type=int, help="icosphere level of the templates (upper "
                                               "hemisphere; default: the lm preset, level 3)")
     args = ap.parse_args(argv)
@@ -164,19 +170,49 @@ def eval_stages(args, out: Path, f: dict, chosen: dict, log: list) -> None:
           out / "report" / "comparison.md", log)
 
 
+def pretrained_stages(args, out: Path, log: list) -> bool:
+    """Stage 6: the test objects at 224 px and the shipped model's evaluation on them."""
+    from matcher.nets.checkpoint import shipped_checkpoints
+
+    if args.no_pretrained or not shipped_checkpoints():
+        return False
+    py, render = sys.executable, ROOT / "scripts" / "render.py"
+    common = ["--models", "training:all", "--size", "224", "--obj-ids", args.test_objects]
+    bank, queries = out / "templates_test_224.h5", out / "queries_test_224.h5"
+    views = (["--preset", "lm"] if args.level is None else
+             ["--preset", "custom", "--level", str(args.level), "--hemisphere", "upper"])
+    stage("templates of the test objects, 224 px", [py, render, *common, *views, "--out", bank],
+          bank, log)
+    stage("test query scenes, 224 px (occluded)",
+          [py, render, *common, "--mode", "queries", "--num-queries", args.test_queries,
+           "--scene-seed", "1", "--test-set", "--out", queries], queries, log)
+    rep = out / "report_pretrained"
+    stage("test: evaluate the shipped model (pretrained)",
+          [py, "-m", "matcher.eval", "--bank", bank, "--queries", queries, "--objects",
+           args.test_objects, "--checkpoint", "pretrained", "--label", "shipped (lite0)",
+           "--out", rep], rep / "metrics.json", log)
+    return True
+
+
 def summary(out: Path, chosen: dict, args) -> str:
     """The README's table: test numbers with their standard errors, validation beside them."""
     lines = ["| network (variant) | chosen on validation | validation Acc15 | test Acc15 | "
              "test recognition | test queries |", "|---|---|---|---|---|---|"]
+    chosen = {**chosen, "pretrained": {"val_acc15": None}}
     for name, rep in (("local", "report"), ("global", "report_global"),
-                      ("untrained", "report_untrained")):
+                      ("untrained", "report_untrained"), ("pretrained", "report_pretrained")):
+        if not (out / rep / "metrics.json").is_file():
+            continue  # no stage 6
         m = json.loads((out / rep / "metrics.json").read_text())
         c = chosen[name]
         # the local report holds the ablations; the global and untrained ones one variant
         for variant, s in next(iter(m["sets"].values()))["variants"].items():
             r = s["recognition"]
-            lines.append(f"| {m['method']} ({variant}) | lr {c['lr']}, epoch {c['epoch']} | "
-                         f"{100 * c['val_acc15']:.1f} % | {100 * s['acc15']:.1f} +- "
+            val = "-" if c["val_acc15"] is None else f"{100 * c['val_acc15']:.1f} %"
+            how = ("shipped (its MODEL_CARD.md), 224 px" if name == "pretrained" else
+                   f"lr {c['lr']}, epoch {c['epoch']}")
+            lines.append(f"| {m['method']} ({variant}) | {how} | "
+                         f"{val} | {100 * s['acc15']:.1f} +- "
                          f"{100 * s['acc15_se']:.1f} % | {100 * r['overall']:.1f} +- "
                          f"{100 * s['recognition_se']:.1f} % | {s['queries']} |")
     head = (f"Test objects {args.test_objects} (scored once), search over their templates; "
@@ -197,6 +233,7 @@ def main(argv=None) -> int:
     f = render_stages(args, out, log)
     chosen = select(train_stages(args, out, f, log), out)
     eval_stages(args, out, f, chosen, log)
+    pretrained_stages(args, out, log)
     print("\n" + summary(out, chosen, args))
     total = time.perf_counter() - t0
     (out / "demo_log.json").write_text(json.dumps({"stages": log, "seconds": total}, indent=1))

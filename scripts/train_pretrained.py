@@ -74,19 +74,22 @@ def train_stages(args, out: Path, f: dict, log: list) -> dict:
     fit = ["batch_size=64", "warmup_iters=20", "augment=true", "augment_versions=2",
            "trunk_cache_gb=6", "amp=true", "max_positive_deg=10", "seed=0",
            "tensorboard=false", "progress=false"]
+    # one cache file per trunk (lite0 and lite0-global share theirs; lite0-raw stops at /8)
+    cache = {m: f"trunk_cache_file={out}/trunk_cache{'_s8' if m == 'lite0-raw' else ''}"
+                f".safetensors" for m in ("lite0", "lite0-global", "lite0-raw")}
     runs: dict = {}
     for name, model, lrs in (("local", "lite0", args.lrs), ("global", "lite0-global",
                                                              args.global_lrs)):
         for lr in lrs.split(","):
             run = out / f"run_{name}_lr{lr}"
             stage(f"train {model}, lr {lr}", [*train, "--out", run, f"model={model}",
-                                              f"epochs={args.epochs}", f"lr={lr}", *fit],
-                  run / "model.safetensors", log)
+                                              f"epochs={args.epochs}", f"lr={lr}", *fit,
+                                              cache[model]], run / "model.safetensors", log)
             runs.setdefault(name, []).append(run)
     for name, model in (("raw", "lite0-raw"), ("untrained", "lite0")):
         run = out / f"run_{name}"
         stage(f"{model} untrained (validation floor)",
-              [*train, "--out", run, f"model={model}", "epochs=0", *fit],
+              [*train, "--out", run, f"model={model}", "epochs=0", *fit, cache[model]],
               run / "best" / "config.json", log)
         runs[name] = [run]
     return runs

@@ -118,6 +118,46 @@ class TrunkCache:
     def __init__(self, max_bytes: int):
         self.max_bytes, self.bytes, self.hits, self.misses = int(max_bytes), 0, 0, 0
         self.store: dict[bytes, list[torch.Tensor]] = {}
+        self.saved = 0  # entries already in the file (save writes only when it grew)
+
+    def save(self, path, trunk_digest: str) -> None:
+        """Write the cache to a safetensors file (``*.tmp`` + rename), tagged with the trunk's
+        digest: another trunk's cache is never used."""
+        import os
+
+        from safetensors.torch import save_file
+
+        if len(self.store) == self.saved:
+            return
+        tensors = {f"{k.hex()}.{i}": t.contiguous() for k, ts in self.store.items()
+                   for i, t in enumerate(ts)}
+        tmp = f"{path}.tmp"
+        save_file(tensors, tmp, metadata={"trunk": trunk_digest})
+        os.replace(tmp, path)
+        self.saved = len(self.store)
+
+    def load(self, path, trunk_digest: str) -> bool:
+        """Add the entries of a file written by ``save`` for the same trunk; False when the file
+        is missing or belongs to another trunk (then it is ignored and later overwritten)."""
+        from safetensors import safe_open
+
+        try:
+            with safe_open(str(path), "pt") as f:
+                if (f.metadata() or {}).get("trunk") != trunk_digest:
+                    return False
+                groups: dict[bytes, dict[int, torch.Tensor]] = {}
+                for name in f.keys():
+                    key, level = name.split(".")
+                    groups.setdefault(bytes.fromhex(key), {})[int(level)] = f.get_tensor(name)
+        except (OSError, ValueError):
+            return False
+        for key, levels in groups.items():
+            ts = [levels[i] for i in sorted(levels)]
+            size = sum(t.numel() * t.element_size() for t in ts)
+            if key not in self.store and self.bytes + size <= self.max_bytes:
+                self.store[key], self.bytes = ts, self.bytes + size
+        self.saved = len(self.store)
+        return True
 
     @staticmethod
     def key(image: torch.Tensor) -> bytes:
@@ -154,6 +194,14 @@ class LiteMixin:
         """No gradients and fixed BatchNorm statistics in the ImageNet trunk."""
         self.frozen = True
         _frozen_eval(self.trunk)
+
+    def trunk_digest(self) -> str:
+        """sha256 of the trunk's weights and buffers (names the trunk a cache file belongs to)."""
+        h = hashlib.sha256()
+        for name, t in self.trunk.state_dict().items():
+            h.update(name.encode())
+            h.update(t.detach().float().contiguous().cpu().numpy().tobytes())
+        return h.hexdigest()
 
     def train(self, mode: bool = True):
         super().train(mode)

@@ -21,6 +21,8 @@ DEFAULTS: dict = {
     "freeze_backbone": True,    # lite0*: the ImageNet trunk stays fixed, only the head learns
     "trunk_cache_gb": 0.0,      # frozen trunk: memoise its outputs by image content, up to this
     #                             many GiB (exact; pair with augment_versions); 0: off
+    "trunk_cache_file": None,   # also keep that cache in this safetensors file (shared by the
+    #                             runs of one trunk: each distinct image is computed once)
     "feature_dim": None,        # C (local) or D (global); None: the model's default (16)
     "input_size": None,         # square input side; None: model default (64 Base, 224 ResNets)
     "grid": None,               # [h, w] feature grid; None: the network's natural grid

@@ -198,6 +198,8 @@ def build_learner(args, cfg: dict, procs: Processes, out: Path) -> Learner:
         model.freeze_backbone()  # ImageNet trunk fixed (matcher.nets.efficientnet_lite)
     if cfg["trunk_cache_gb"] and getattr(model, "frozen", False):
         model.trunk_cache = TrunkCache(int(cfg["trunk_cache_gb"] * 2**30))
+        if cfg["trunk_cache_file"]:
+            model.trunk_cache.load(cfg["trunk_cache_file"], model.trunk_digest())
     trained = [p for p in model.parameters() if p.requires_grad]
     if not trained and cfg["epochs"] > 0:
         raise ConfigError(f"model={cfg['model']}: nothing to train (no parameter learns); "
@@ -212,6 +214,13 @@ def build_learner(args, cfg: dict, procs: Processes, out: Path) -> Learner:
         learner.net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[procs.device.index] if procs.want_cuda else None)
     return learner
+
+
+def save_trunk_cache(model, cfg: dict, procs: Processes) -> None:
+    """Keep the frozen trunk's cached outputs in ``trunk_cache_file`` (rank 0)."""
+    cache = getattr(model, "trunk_cache", None)
+    if procs.master and cache is not None and cfg["trunk_cache_file"]:
+        cache.save(cfg["trunk_cache_file"], model.trunk_digest())
 
 
 # ------------------------------------------------------------------ run directory
@@ -365,6 +374,7 @@ def train_epochs(learner, cfg, procs, data, sampler, loader, batch, run_dir) -> 
             run_dir.log(rec)
             run_dir.save_best(rec, learner)
         run_dir.save_checkpoint(learner, epoch)
+        save_trunk_cache(learner.model, cfg, procs)
         if procs.distributed:
             dist.barrier()
 
@@ -387,6 +397,7 @@ def run(args) -> int:
                **validate(learner.model, data.index, data.val, cfg, procs.device)}
         run_dir.log(rec)
         run_dir.save_best(rec, learner)
+        save_trunk_cache(learner.model, cfg, procs)
     train_epochs(learner, cfg, procs, data, sampler, loader, batch, run_dir)
     run_dir.close()
     if procs.distributed:
