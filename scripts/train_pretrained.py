@@ -30,15 +30,11 @@ import sys
 import time
 from pathlib import Path
 
-from demo import stage  # scripts/ is on sys.path when this file runs
+from demo import ids, select, stage  # scripts/ is on sys.path when this file runs
 
 ROOT = Path(__file__).resolve().parents[1]
 SPLIT = json.loads((ROOT / "datasets" / "training_objects.json").read_text())["pretrained_split"]
 SIZE = "224"
-
-
-def ids(objs) -> str:
-    return ",".join(str(o) for o in objs)
 
 
 def render_stages(args, out: Path, log: list) -> dict:
@@ -93,21 +89,6 @@ def train_stages(args, out: Path, f: dict, log: list) -> dict:
               run / "best" / "config.json", log)
         runs[name] = [run]
     return runs
-
-
-def select(runs: dict, out: Path) -> dict:
-    """Per network, the run and checkpoint (DIR/best) of the highest validation Acc15."""
-    chosen = {}
-    for name, dirs in runs.items():
-        tried = []
-        for d in dirs:
-            best = json.loads((d / "best" / "config.json").read_text())
-            tried.append({"run": str(d), "lr": best["train"]["lr"], "epoch": best["epoch"],
-                          "val_acc15": best["val_acc15"]})
-        top = max(tried, key=lambda x: x["val_acc15"])
-        chosen[name] = {**top, "checkpoint": str(Path(top["run"]) / "best"), "tried": tried}
-    (out / "selection.json").write_text(json.dumps(chosen, indent=1) + "\n")
-    return chosen
 
 
 def export(chosen: dict, name: str) -> Path:
