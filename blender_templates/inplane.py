@@ -1,4 +1,4 @@
-"""In-plane rotations of a rendered template, exact, in numpy.
+"""In-plane rotations of a rendered template, with OpenCV (``cv2.warpPerspective``).
 
 A template at in-plane angle theta (the image rotated counter-clockwise as displayed by theta
 about the principal point; pose ``R' = Rz(-theta) @ R``, see ``template_bank.poses``) is the
@@ -11,9 +11,23 @@ direction and no image rotation could reproduce the render.) To keep the corners
 image, the base is rendered on a larger *canvas* (same focal length, principal point moved by
 the padding) that contains the output frame rotated by any angle (:func:`canvas_for`).
 
-Resampling: bilinear for the linear premultiplied RGBA (so that colours and coverage are
-filtered before the sRGB encoding and the alpha threshold), nearest for z-depth (depth is not
-interpolated across silhouettes); outside the canvas everything is 0 (no object).
+Pixel centres: integer pixel (u, v) has its centre at (u, v) px, pixel (0, 0) covers
+[-0.5, 0.5] x [-0.5, 0.5] (OpenCV / BOP, ``template_bank.poses``); the rotation is about the
+principal point ``K[:2, 2]`` in these coordinates. Each output pixel centre is mapped back into
+the canvas (inverse mapping) and the canvas is sampled there:
+
+* linear premultiplied RGBA: bilinear (colours and coverage are filtered before the sRGB
+  encoding and the alpha threshold). OpenCV rounds the sampling position to 1/32 px
+  (``INTER_BITS = 5``), so a value differs from exact bilinear interpolation by at most 1/32 of
+  the value range of its 2 x 2 neighbourhood;
+* z-depth: nearest pixel, ``rint`` of the position (ties to even; depth is not interpolated
+  across silhouettes), exact;
+* outside the canvas everything is 0 (no object), also the out-of-canvas neighbours of a
+  bilinear sample (``BORDER_CONSTANT``).
+
+``warpPerspective`` rather than ``warpAffine``: for nearest sampling ``warpAffine`` first
+rounds the position to 1/1024 px and then rounds half up, ``warpPerspective`` rounds the
+double-precision position itself (checked with OpenCV 4.6 and 4.10).
 """
 
 from __future__ import annotations
@@ -21,6 +35,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 
@@ -56,47 +71,28 @@ def canvas_for(K: np.ndarray, width: int, height: int) -> Canvas:
     return Canvas(Kc, width + left + right, height + top + bottom, left, top)
 
 
-def _source_coords(theta_deg: float, canvas: Canvas, K_out: np.ndarray, width: int,
-                   height: int) -> tuple[np.ndarray, np.ndarray]:
-    """Canvas coordinates (x, y) sampled by each output pixel, each (height, width) float64.
+def _output_to_canvas(theta_deg: float, canvas: Canvas, K_out: np.ndarray) -> np.ndarray:
+    """(3, 3) map of output pixel coordinates to the canvas coordinates they show (px -> px).
 
     Output pixel p' shows canvas point ``M^T (p' - c_out) + c_canvas`` where ``M`` is the
     rotation part of ``poses.inplane_image_rotation_2x3`` (source -> rotated image).
     """
     a = math.radians(theta_deg)
     c, s = math.cos(a), math.sin(a)
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    du, dv = u - K_out[0, 2], v - K_out[1, 2]
     # M = [[c, s], [-s, c]]  ->  M^T = [[c, -s], [s, c]]
-    x = c * du - s * dv + canvas.K[0, 2]
-    y = s * du + c * dv + canvas.K[1, 2]
-    return x, y
-
-
-def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Sample (H, W, C) ``image`` at float coords; zero outside. Returns (h, w, C) float32."""
-    h, w = image.shape[:2]
-    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
-    out = np.zeros(x.shape + image.shape[2:], np.float32)
-    for dy, wy in ((0, 1 - fy), (1, fy)):
-        for dx, wx in ((0, 1 - fx), (1, fx)):
-            xi, yi = x0 + dx, y0 + dy
-            ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-            vals = np.zeros_like(out)
-            vals[ok] = image[yi[ok], xi[ok]]
-            out += (wx * wy * vals).astype(np.float32)
+    Mt = np.array([[c, -s], [s, c]])
+    out = np.eye(3)
+    out[:2, :2] = Mt
+    out[:2, 2] = canvas.K[:2, 2] - Mt @ K_out[:2, 2]
     return out
 
 
-def _nearest(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Sample (H, W) ``image`` at the nearest pixel; zero outside."""
-    h, w = image.shape[:2]
-    xi, yi = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
-    ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    out = np.zeros(x.shape, image.dtype)
-    out[ok] = image[yi[ok], xi[ok]]
-    return out
+def _warp(image: np.ndarray, out_to_canvas: np.ndarray, width: int, height: int,
+          interpolation: int) -> np.ndarray:
+    """``image`` sampled at ``out_to_canvas`` of each output pixel centre; 0 outside."""
+    return cv2.warpPerspective(np.ascontiguousarray(image), out_to_canvas, (width, height),
+                               flags=interpolation | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def rotate(rgba: np.ndarray, depth: np.ndarray, theta_deg: float, canvas: Canvas,
@@ -115,8 +111,9 @@ def rotate(rgba: np.ndarray, depth: np.ndarray, theta_deg: float, canvas: Canvas
     -------
     rgba_out : (height, width, 4) float32; depth_out : (height, width), dtype of ``depth``.
     """
-    x, y = _source_coords(theta_deg, canvas, np.asarray(K_out, np.float64), width, height)
-    return _bilinear(rgba, x, y), _nearest(depth, x, y)
+    M = _output_to_canvas(theta_deg, canvas, np.asarray(K_out, np.float64))
+    rgba_out = _warp(np.asarray(rgba, np.float32), M, width, height, cv2.INTER_LINEAR)
+    return rgba_out, _warp(depth, M, width, height, cv2.INTER_NEAREST)
 
 
 def crop_center(rgba: np.ndarray, depth: np.ndarray, canvas: Canvas, width: int,

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 NO_HIT_M = 1e5  # depth-pass values at or above this (Blender writes 1e10) mean "no object"
@@ -35,11 +36,10 @@ def _fill_missing(depth: np.ndarray, need: np.ndarray, iterations: int = 3) -> n
         holes = need & (depth <= 0)
         if not holes.any():
             break
-        padded = np.pad(np.where(depth > 0, depth, np.inf), 1, constant_values=np.inf)
-        h, w = depth.shape
-        neighbours = np.stack([padded[dy:dy + h, dx:dx + w] for dy in range(3)
-                               for dx in range(3)])
-        best = neighbours.min(axis=0)
+        # cv2.erode with a 3x3 box is the exact 3x3 minimum; the replicated border adds only
+        # copies of pixels already in the window (its default border, FLT_MAX, would be finite)
+        best = cv2.erode(np.where(depth > 0, depth, np.inf), np.ones((3, 3), np.uint8),
+                         borderType=cv2.BORDER_REPLICATE)
         fill = holes & np.isfinite(best)
         depth[fill] = best[fill]
     return depth

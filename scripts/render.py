@@ -5,7 +5,8 @@
 
 With the ``blender`` binary only the arguments after ``--`` are the script's. The repository
 root is put on ``sys.path``, so nothing needs installing besides bpy (PyPI, ``pip install
-.[render]``) or a Blender whose Python has numpy and h5py. Run ``--help`` for every option.
+.[render]``) or a Blender whose Python has numpy, h5py and OpenCV (Debian: ``apt-get install
+python3-numpy python3-h5py python3-opencv``). Run ``--help`` for every option.
 """
 
 from __future__ import annotations
@@ -33,16 +34,22 @@ def _blender_binary() -> str:
     return getattr(bpy.app, "binary_path", "") or ""
 
 
+# What the renderer imports besides bpy: module -> (Debian package, pip requirement); the OpenCV
+# pin is pyproject.toml's (4.11+ wheels need numpy 2, bpy 5.0 pins numpy < 2).
+NEEDED = {"numpy": ("python3-numpy", "numpy"), "h5py": ("python3-h5py", "h5py"),
+          "cv2": ("python3-opencv", "opencv-python-headless==4.10.0.84")}
+
+
 def _missing_modules() -> int:
-    """Print how to install what is missing (numpy, h5py, bpy); 0 when all are there."""
+    """Print how to install what is missing (numpy, h5py, cv2, bpy); 0 when all are there."""
     blender = _blender_binary()
-    for module in ("numpy", "h5py"):
+    for module, (apt, pip) in NEEDED.items():
         try:
             __import__(module)
         except ImportError:
             debian = blender.startswith("/usr/bin/") or sys.executable.startswith("/usr/bin/")
-            fix = (f"apt-get install python3-{module}" if debian
-                   else f"{sys.executable} -m pip install {module}")
+            fix = (f"apt-get install {apt}" if debian
+                   else f"{sys.executable} -m pip install {pip}")
             print(f"error: this Python ({sys.executable}, {sys.version.split()[0]}) has no "
                   f"{module}; install it with:\n  {fix}", file=sys.stderr)
             if blender and sys.prefix != "/usr" and blender.startswith("/usr/bin/"):

@@ -13,7 +13,7 @@ STDLIB = set(sys.stdlib_module_names)
 ALLOWED = {
     "template_bank": {"numpy", "h5py", "template_bank"},
     "blender_templates": {"numpy", "h5py", "bpy", "mathutils", "template_bank",
-                          "blender_templates", "tqdm", "ray", "PIL",
+                          "blender_templates", "tqdm", "ray", "PIL", "cv2",
                           "addon_utils", "bmesh", "_cycles"},  # Blender's own modules
     "matcher": {"numpy", "h5py", "torch", "torchvision", "template_bank", "matcher", "tqdm",
                 "safetensors", "PIL", "cv2", "matplotlib", "tensorboard",

@@ -15,7 +15,7 @@ from bopgen import write_models_info, write_png, write_scene
 
 import template_bank as tb
 from matcher.data.bop import BopScene, read_depth_mm, read_mask
-from matcher.data.crop_warp import CropSampler, crop_depth_mm
+from matcher.data.crop_warp import CropSampler
 from matcher.data.prepare import main
 from matcher.data.query_rows import bop_silhouette
 from matcher.data.raster import render_silhouette
@@ -191,12 +191,6 @@ def test_lmo_rows_depth_and_masks(mini, lmo_bank):
     assert "mask: CAD model silhouette at the GT pose (mask/ missing)" in config["mask_sources"]
 
 
-def test_crop_depth_matches_rotation_free_case():
-    sampler = CropSampler(np.diag([0.5, 0.5, 1.0]), 4, (8, 8))
-    depth = np.arange(64, dtype=float).reshape(8, 8)
-    np.testing.assert_array_equal(crop_depth_mm(depth, sampler, np.eye(3)), depth[::2, ::2])
-
-
 def _copy_lm(mini, dst, *, im_ids=(0,), K=None, t=None, keep_masks=True):
     """A one-scene LINEMOD folder built from lm/test/000006, optionally with a changed K / t."""
     src = mini / "lm" / "test" / "000006"
@@ -352,36 +346,6 @@ def test_tless_bbox_crop_off_centre(mini, tmp_path, capsys):
     root = _tless_folder(mini, tmp_path / "tless", (150.0, 120.0))[0]
     code, text = _run(capsys, *_tless_args(root, tmp_path / "tless.h5"))
     assert code == 0, text
-
-
-def test_sampler_pads_outside_and_keeps_inside():
-    image = np.arange(1, 101, dtype=np.uint8).reshape(10, 10)
-    inside = CropSampler(np.eye(3), 10, (10, 10))
-    assert not inside.padded
-    np.testing.assert_array_equal(inside.nearest(image), image)
-    np.testing.assert_array_equal(inside.bilinear(image), image)
-    bigger = CropSampler(np.eye(3), 12, (10, 10))
-    assert bigger.padded
-    out = bigger.nearest(image)
-    assert (out[10:] == 0).all() and (out[:, 10:] == 0).all()
-    half = CropSampler(np.array([[1.0, 0, -0.5], [0, 1, 0], [0, 0, 1]]), 9, (10, 10))
-    np.testing.assert_allclose(half.bilinear(image.astype(float))[:, :9],
-                               (image[:9, :9] + image[:9, 1:10]) / 2.0)
-
-
-def test_bilinear_warp_matches_opencv():
-    cv2 = pytest.importorskip("cv2")
-    rng = np.random.default_rng(1)
-    image = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
-    K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]])
-    R = np.array([[0.0950661, 0.983309, -0.155129], [0.741596, -0.173913, -0.647911],
-                  [-0.664076, -0.0534488, -0.745752]])
-    crop = virtual_box_crop(K, R, np.array([71.6, -158.2, 1050.8]), 224)
-    ours = CropSampler(crop.H, 224, (480, 640)).bilinear(image).astype(int)
-    theirs = cv2.warpPerspective(image, crop.H, (224, 224), flags=cv2.INTER_LINEAR,
-                                 borderMode=cv2.BORDER_CONSTANT).astype(int)
-    diff = np.abs(ours - theirs)[2:-2, 2:-2]  # OpenCV rounds coordinates to 1/32 px: on noise
-    assert diff.max() <= 8 and diff.mean() < 1.0  # a few levels; a 0.5 px shift gives ~40
 
 
 def test_truncated_occluded_crop_validates(mini, tmp_path, capsys):

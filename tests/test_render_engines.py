@@ -40,10 +40,10 @@ def test_workbench_bank_validates(tmp_path):
         assert len(bank) == 12 and bank.read("rgb").max() > 50
 
 
-def _fake_h5py(tmp_path):
+def _fake_module(tmp_path, module="h5py"):
     fake = tmp_path / "fake"
-    fake.mkdir()
-    (fake / "h5py.py").write_text("raise ImportError('simulated: no h5py')\n")
+    fake.mkdir(exist_ok=True)
+    (fake / f"{module}.py").write_text(f"raise ImportError('simulated: no {module}')\n")
     return fake
 
 
@@ -83,7 +83,7 @@ def test_blender_binary_renders_the_linemod_models(tmp_path):
 
 @needs_blender
 def test_blender_binary_without_h5py_says_how_to_install_it(tmp_path):
-    env = {**BLENDER_ENV, "PYTHONPATH": str(_fake_h5py(tmp_path))}
+    env = {**BLENDER_ENV, "PYTHONPATH": str(_fake_module(tmp_path))}
     proc = subprocess.run([BLENDER, "--background", "--factory-startup", "--python",
                            str(SCRIPT), "--", "--models", "builtin:torus", "--out",
                            str(tmp_path / "x.h5")], cwd=ROOT, env=env, capture_output=True,
@@ -93,10 +93,13 @@ def test_blender_binary_without_h5py_says_how_to_install_it(tmp_path):
     assert "apt-get install python3-h5py" in proc.stderr
 
 
-def test_python_without_h5py_says_how_to_install_it(tmp_path):
-    env = {**os.environ, "PYTHONPATH": str(_fake_h5py(tmp_path))}
+@pytest.mark.parametrize("module, pip", [("h5py", "h5py"),
+                                         ("cv2", "opencv-python-headless==4.10.0.84")])
+def test_python_without_a_module_says_how_to_install_it(tmp_path, module, pip):
+    env = {**os.environ, "PYTHONPATH": str(_fake_module(tmp_path, module))}
     proc = subprocess.run([sys.executable, str(SCRIPT), "--models", "builtin:torus", "--out",
                            str(tmp_path / "x.h5")], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 1
-    assert f"{sys.executable} -m pip install h5py" in proc.stderr, proc.stderr
+    assert f"has no {module}" in proc.stderr, proc.stderr
+    assert f"{sys.executable} -m pip install {pip}" in proc.stderr, proc.stderr

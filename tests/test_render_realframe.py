@@ -11,6 +11,7 @@ test_render_geometry.py.)
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from test_render_util import (
@@ -27,17 +28,6 @@ from template_bank.crops import virtual_box_crop
 
 pytestmark = [pytest.mark.render, needs_bpy]
 FRAMES = (0, 32, 500)
-
-
-def _warp_nearest(image: np.ndarray, H: np.ndarray, size: int) -> np.ndarray:
-    """``cv2.warpPerspective(image, H, (size, size), INTER_NEAREST)`` in numpy (0 outside)."""
-    v, u = np.mgrid[0:size, 0:size]
-    src = np.linalg.inv(H) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-    x, y = np.rint(src[:2] / src[2]).astype(int)
-    ok = (x >= 0) & (x < image.shape[1]) & (y >= 0) & (y < image.shape[0])
-    out = np.zeros(size * size, image.dtype)
-    out[ok] = image[y[ok], x[ok]]
-    return out.reshape(size, size)
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +66,8 @@ def test_crop_template_matches_the_warped_real_mask(cat_renderer, frame):
     K, R, t = scene_gt(frame)
     real = read_png_bpy(LM_FRAMES / "mask" / f"{frame:06d}_000000.png")[..., 0] > 0.5
     crop = virtual_box_crop(K, R, t, size)
-    warped = _warp_nearest(real.astype(np.uint8), crop.H, size)
+    warped = cv2.warpPerspective(real.astype(np.uint8), crop.H, (size, size),
+                                 flags=cv2.INTER_NEAREST)  # 0 outside
     cat_renderer.set_intrinsics(crop.K_crop, size, size)
     raw = cat_renderer.render(crop.R_m2c, crop.t_m2c)
     mask = finalize(raw.rgba, raw.depth_m)["mask"]

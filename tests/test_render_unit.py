@@ -155,6 +155,25 @@ def test_inplane_rotation_sense_matches_the_contract():
     np.testing.assert_allclose(crop, same, atol=1e-6)
 
 
+def test_depth_fill_takes_the_nearest_3x3_minimum_also_at_the_border():
+    from blender_templates.outputs import _fill_missing
+
+    depth = np.zeros((5, 6), np.float32)
+    depth[0, 1], depth[1, 1], depth[4, 5] = 500.0, 400.0, 700.0
+    need = np.zeros((5, 6), bool)
+    need[0, 0] = need[2, 2] = need[3, 5] = True  # corner, interior, edge
+    out = _fill_missing(depth, need, iterations=1)
+    assert out.dtype == np.float32
+    assert (out[0, 0], out[2, 2], out[3, 5]) == (400.0, 400.0, 700.0)
+    out[[0, 2, 3], [0, 2, 5]] = 0
+    np.testing.assert_array_equal(out, depth)  # nothing else changed
+    far = np.zeros((5, 6), bool)
+    far[0, 5] = True  # no depth in its 3x3 window, and its neighbours are not to be filled
+    assert _fill_missing(depth, far, iterations=3)[0, 5] == 0
+    # no depth anywhere: stays 0 (an image border of FLT_MAX would have "filled" it)
+    assert _fill_missing(np.zeros((3, 3), np.float32), np.ones((3, 3), bool)).max() == 0
+
+
 def test_check_fit_flags_large_and_off_centre_objects():
     views = get_preset("lm").views()
     K = template_K(64)

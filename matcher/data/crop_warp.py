@@ -1,14 +1,21 @@
-"""Image warping for crops defined by a homography (``template_bank.crops``), in numpy.
+"""Image warping for crops defined by a homography (``template_bank.crops``), with OpenCV.
 
-A crop is a homography ``H`` (3, 3) from source pixels (u, v, 1) to crop pixels, both with
-integer pixel centres (OpenCV / BOP). Every crop pixel centre is mapped back through
-``inv(H)`` (inverse mapping) and the source is sampled there:
+A crop is a homography ``H`` (3, 3) from source pixels (u, v, 1) to crop pixels. Pixel
+centres: integer pixel (u, v) has its centre at (u, v) px in both images, pixel (0, 0) covers
+[-0.5, 0.5] x [-0.5, 0.5] (OpenCV / BOP, ``template_bank.poses``). Every crop pixel centre is
+mapped back through ``inv(H)`` (inverse mapping) and the source is sampled there by
+``cv2.warpPerspective``:
 
 * colour: bilinear, between the pixel centres of the source; a sample inside the source's
   extent [-0.5, W - 0.5] x [-0.5, H - 0.5] but beyond its outermost pixel centres takes the
-  edge pixel, so the image border is not darkened;
-* masks and depth: nearest pixel (``floor(x + 0.5)``), identical for all of them, so that
-  masks and depth stay aligned;
+  edge pixel (``BORDER_REPLICATE``), so the image border is not darkened. OpenCV rounds the
+  sampling position to 1/32 px (``INTER_BITS = 5``): a value differs from exact bilinear
+  interpolation by at most 1/32 of the value range of its 2 x 2 neighbourhood (uint8: plus the
+  rounding to an integer level);
+* masks and depth: nearest pixel, ``rint`` of the double-precision position (ties, a position
+  exactly half-way between two pixel centres, go to the even pixel), identical for all of them,
+  so that masks and depth stay aligned; :attr:`CropSampler.iu` / ``iv`` are the source pixels
+  it chose (read back from OpenCV, so they agree with it by construction);
 * outside the source extent (or behind the source camera): 0, and the crop counts as
   *padded* (``template_bank.schema.CROP_PADDED``).
 
@@ -19,13 +26,16 @@ the crop camera's optical axis (the point is unprojected at its source pixel and
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 _W_EPS = 1e-9
+# dtypes cv2.warpPerspective samples (bool is viewed as uint8); others are refused.
+_CV_DTYPES = (np.uint8, np.uint16, np.int16, np.float32, np.float64)
 
 
 class CropSampler:
-    """Source coordinates of every pixel centre of a square crop.
+    """Samples a square crop of a source image (see the module docstring for the rules).
 
     Parameters
     ----------
@@ -39,18 +49,22 @@ class CropSampler:
     Attributes
     ----------
     uv : np.ndarray
-        (S, S, 2) float64 source coordinates (u, v) of crop pixel (row, col) = (v', u').
+        (S, S, 2) float64 source coordinates (u, v) px of crop pixel (row, col) = (v', u').
     inside : np.ndarray
         (S, S) bool, the source coordinate lies in the source extent (and in front).
     padded : bool
         Some crop pixel falls outside the source image.
+    iu, iv : np.ndarray
+        (S, S) int64 source column / row that :meth:`nearest` takes, clamped to the image.
     """
 
     def __init__(self, H: np.ndarray, size_px: int, source_hw: tuple[int, int]):
         self.size = int(size_px)
         self.height, self.width = (int(v) for v in source_hw)
+        # crop -> source, computed once: OpenCV gets the same matrix (WARP_INVERSE_MAP)
+        self.H_inv = np.linalg.inv(np.asarray(H, dtype=np.float64))
         v, u = np.mgrid[0:self.size, 0:self.size].astype(np.float64)
-        p = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(np.asarray(H, float)).T
+        p = np.stack([u, v, np.ones_like(u)], axis=-1) @ self.H_inv.T
         front = p[..., 2] > _W_EPS
         w = np.where(front, p[..., 2], 1.0)
         self.uv = np.where(front[..., None], p[..., :2] / w[..., None], -1e9)
@@ -58,8 +72,12 @@ class CropSampler:
         self.inside = (front & (us >= -0.5) & (us <= self.width - 0.5)
                        & (vs >= -0.5) & (vs <= self.height - 0.5))
         self.padded = not bool(self.inside.all())
-        self.iu = np.clip(np.floor(us + 0.5), 0, self.width - 1).astype(np.int64)
-        self.iv = np.clip(np.floor(vs + 0.5), 0, self.height - 1).astype(np.int64)
+        # pixel indices as float32 images (exact below 2**24) sampled like any image
+        cols = np.broadcast_to(np.arange(self.width, dtype=np.float32), (self.height, self.width))
+        rows = np.broadcast_to(np.arange(self.height, dtype=np.float32)[:, None],
+                               (self.height, self.width))
+        self.iu = self._warp(cols, cv2.INTER_NEAREST).astype(np.int64)
+        self.iv = self._warp(rows, cv2.INTER_NEAREST).astype(np.int64)
 
     def _check(self, image: np.ndarray) -> np.ndarray:
         image = np.asarray(image)
@@ -68,31 +86,33 @@ class CropSampler:
                              f"size {self.height}x{self.width}")
         return image
 
+    def _warp(self, image: np.ndarray, interpolation: int) -> np.ndarray:
+        """``image`` sampled at :attr:`uv` (edge pixels beyond the border), same shape."""
+        out = cv2.warpPerspective(np.ascontiguousarray(image), self.H_inv, (self.size,) * 2,
+                                  flags=interpolation | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape((self.size, self.size) + image.shape[2:])  # cv2 drops a 1-channel axis
+
     def nearest(self, image: np.ndarray) -> np.ndarray:
         """Nearest-pixel crop of (H, W) or (H, W, C) ``image``; same dtype, 0 outside."""
         image = self._check(image)
-        out = image[self.iv, self.iu]
+        if image.dtype == np.bool_:
+            return self.nearest(image.view(np.uint8)).view(np.bool_)
+        if image.dtype not in _CV_DTYPES:
+            raise TypeError(f"cannot crop an image of dtype {image.dtype} (OpenCV samples "
+                            f"{', '.join(np.dtype(t).name for t in _CV_DTYPES)} and bool)")
+        out = self._warp(image, cv2.INTER_NEAREST)
         out[~self.inside] = 0
         return out
 
     def bilinear(self, image: np.ndarray) -> np.ndarray:
-        """Bilinear crop of (H, W) or (H, W, C) ``image``; uint8 input is rounded back to
-        uint8, float input stays float64; 0 outside."""
+        """Bilinear crop of (H, W) or (H, W, C) ``image``; uint8 stays uint8 (rounded), any
+        other input is sampled as float64; 0 outside."""
         image = self._check(image)
-        u = np.clip(self.uv[..., 0], 0, self.width - 1)
-        v = np.clip(self.uv[..., 1], 0, self.height - 1)
-        u0 = np.minimum(np.floor(u).astype(np.int64), self.width - 2).clip(0)
-        v0 = np.minimum(np.floor(v).astype(np.int64), self.height - 2).clip(0)
-        u1, v1 = np.minimum(u0 + 1, self.width - 1), np.minimum(v0 + 1, self.height - 1)
-        a, b = u - u0, v - v0
-        if image.ndim == 3:
-            a, b = a[..., None], b[..., None]
-        src = image.astype(np.float64)
-        out = ((1 - a) * (1 - b) * src[v0, u0] + a * (1 - b) * src[v0, u1]
-               + (1 - a) * b * src[v1, u0] + a * b * src[v1, u1])
+        if image.dtype != np.uint8:
+            image = image.astype(np.float64)
+        out = self._warp(image, cv2.INTER_LINEAR)
         out[~self.inside] = 0
-        if image.dtype == np.uint8:
-            return np.clip(np.rint(out), 0, 255).astype(np.uint8)
         return out
 
 
