@@ -114,7 +114,8 @@ class FeatureWriter:
         stop = start + len(maps)
         self._group["maps"][start:stop] = maps
         self._group["masks"][start:stop] = masks
-        self._group.attrs["rows_committed"] = stop
+        # in place: `attrs[...] = v` deletes, then recreates it (an interrupt between loses it)
+        self._group.attrs.modify("rows_committed", stop)
         self._h5.flush()
 
     def close(self) -> None:

@@ -83,3 +83,32 @@ def read_objects(group: h5py.Group) -> tuple[list[ObjectInfo], np.ndarray, np.nd
     objects = [ObjectInfo(int(ids[i]), names[i], float(diam[i]), json.loads(sym[i]), sha[i],
                           units[i]) for i in range(len(ids))]
     return objects, group["row_start"][()], group["row_count"][()]
+
+
+def update_ranges(group: h5py.Group, obj_ids: list[int], row_start: np.ndarray,
+                  row_count: np.ndarray) -> bool:
+    """Overwrite the row ranges in place if the table lists ``obj_ids`` in this order; False
+    when it does not (then :func:`write_objects` rewrites it). Unlike the rewrite, which deletes
+    the table first, an interrupt here cannot leave a half-written table (and lose the bank's
+    object metadata, so that a resume has to start over)."""
+    if not obj_ids or any(c not in group for c in OBJECT_COLUMNS_REQUIRED):
+        return False
+    if not np.array_equal(group["obj_id"][()], obj_ids):
+        return False
+    group["row_start"][...] = np.asarray(row_start, np.int64)
+    group["row_count"][...] = np.asarray(row_count, np.int64)
+    return True
+
+
+def object_runs(obj_ids: np.ndarray) -> tuple[list[int], list[int]]:
+    """(object ids in row order, their row counts) of rows whose objects are contiguous: the
+    row ranges that the rows themselves imply. Raises ``ValueError`` if they are not contiguous."""
+    ids = np.asarray(obj_ids)
+    if len(ids) == 0:
+        return [], []
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    order = ids[starts].tolist()
+    if len(set(order)) != len(order):
+        raise ValueError(f"the rows of an object are not contiguous (objects in row order: "
+                         f"{order})")
+    return order, np.diff(np.r_[starts, len(ids)]).tolist()

@@ -33,7 +33,7 @@ from .exceptions import BankError, NotABankError, ValidationError
 from .h5util import attr_str, open_h5, read_json, write_json
 from .header import check_header
 from .lock import WriterLock
-from .objects import ObjectInfo, read_objects, write_objects
+from .objects import ObjectInfo, object_runs, read_objects, update_ranges, write_objects
 
 MODES = ("create", "resume", "append")
 _SMALL_CHUNK = 4096  # rows per chunk for per-row scalars and poses
@@ -198,10 +198,20 @@ class BankWriter:
         n = int(group.attrs["rows_committed"])
         for name in group:  # drop rows of a batch that was interrupted before it was committed
             group[name].resize(n, axis=0)
-        objects, _, counts = read_objects(self._h5["objects"])
+        objects, _, _ = read_objects(self._h5["objects"])
         self._objects = {o.obj_id: o for o in objects}
-        self._order = [o.obj_id for o, c in zip(objects, counts, strict=True) if c > 0]
-        self._counts = {o.obj_id: int(c) for o, c in zip(objects, counts, strict=True)}
+        # The committed rows, not the table's row ranges, say which rows each object has: the
+        # ranges are written after the commit (see append), so an interrupt in between leaves
+        # them one batch behind, and a resume that trusted them wrote a bank that fails
+        # validation ("/objects row ranges cover 67 rows, the bank has 71").
+        try:
+            self._order, counts = object_runs(group["obj_id"][:n])
+        except ValueError as err:
+            raise NotABankError(f"{path}: /{self.kind}/obj_id: {err}") from err
+        undeclared = sorted(set(self._order) - set(self._objects))
+        if undeclared:
+            raise NotABankError(f"{path}: rows of objects {undeclared} that /objects lacks")
+        self._counts = dict(zip(self._order, counts, strict=True))
         if "depth" in group:
             self._depth_scale = float(group["depth"].attrs["depth_scale_mm"])
 
@@ -248,11 +258,15 @@ class BankWriter:
         ids, counts = np.unique(arrays["obj_id"], return_counts=True)
         for obj_id, count in zip(ids.tolist(), counts.tolist(), strict=True):
             self._counts[obj_id] = self._counts.get(obj_id, 0) + count
-        # Two phases: the rows reach the file before the count that commits them, so a process
-        # killed in between leaves the old count (the extra rows are dropped on resume), never a
-        # count over rows that were not written.
+        # Commit order: (1) the rows, flushed; (2) rows_committed, the one commit point; (3) the
+        # /objects row ranges, derived data. A process stopped before (2) leaves the old count
+        # (the extra rows are dropped on resume), never a count over rows that were not written;
+        # one stopped between (2) and (3) leaves ranges one batch behind, which resume does not
+        # read: it derives them from obj_id of the committed rows (_load_existing).
         self._h5.flush()
-        group.attrs["rows_committed"] = start + n  # the batch counts only once this is written
+        # modify() writes in place; `attrs[...] = v` deletes the attribute, then recreates it,
+        # and an interrupt in between would lose the count and with it every committed row.
+        group.attrs.modify("rows_committed", start + n)
         self._order = order
         self._write_objects()
         self._h5.flush()
@@ -319,7 +333,9 @@ class BankWriter:
         order = self._order + [i for i in self._objects if i not in self._order]
         counts = np.array([self._counts.get(i, 0) for i in order], np.int64)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-        write_objects(self._h5["objects"], [self._objects[i] for i in order], starts, counts)
+        # in place when only the ranges changed (every append): a rewrite deletes the table first
+        if not update_ranges(self._h5["objects"], order, starts, counts):
+            write_objects(self._h5["objects"], [self._objects[i] for i in order], starts, counts)
 
     # ----------------------------------------------------------------- finishing
     def close(self) -> Path:
