@@ -5,7 +5,8 @@
 pybullet's wheel ships 1,000 random shapes (``pybullet_data/random_urdfs/NNN/NNN.obj``, zlib
 licence). Each entry gets a seeded random size and appearance (``blender_templates.materials``:
 plain matte / glossy / metallic colours, two-colour noise patterns, box-projected training-pool
-photos), so the set is reproducible from this file. Shapes 002-121 are training objects
+photos), so the set is reproducible from this file. Shapes 002-101 are training objects,
+scaled to a bounding-box diagonal of 90-170 mm (inside LINEMOD's 200 mm box)
 (``pretrained_split.train``), 950-957 validation objects (``pretrained_split.val``); shapes 000
 and 001 are the demo's validation objects (ids 1300-1302 keep their own entries).
 """
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-TRAIN_SHAPES = range(2, 122)
+TRAIN_SHAPES = range(2, 102)
 VAL_SHAPES = range(950, 958)
 PHOTOS = ("astronaut.png", "coffee.png", "rocket.jpg", "hubble_deep_field.jpg", "logo.png",
           "color.png")  # the packaged training pool (blender_templates.backgrounds)
@@ -41,14 +42,28 @@ def appearance(rng) -> dict:
             "scale": round(float(rng.uniform(3, 12)), 1)}
 
 
+def _diameter_units(shape: int) -> float:
+    """Largest vertex-to-vertex distance bound: the bounding-box diagonal, in file units."""
+    import pybullet_data
+
+    path = Path(pybullet_data.getDataPath()) / "random_urdfs" / f"{shape:03d}" / f"{shape:03d}.obj"
+    v = np.array([line.split()[1:4] for line in path.read_text().splitlines()
+                  if line.startswith("v ")], float)
+    return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+
+
 def entry(shape: int, role: str, rng) -> dict:
-    mm = round(float(rng.uniform(14, 26)), 1)  # random_urdfs span about 8 units: 110-210 mm
+    if shape in VAL_SHAPES:  # rendered with this rule before the training entries changed
+        mm = round(float(rng.uniform(14, 26)), 1)  # about 110-210 mm: some overflow the box
+    else:  # training: a bounding-box diagonal of 90-170 mm, inside LINEMOD's 200 mm box
+        mm = round(float(rng.uniform(90, 170)) / _diameter_units(shape), 2)
     return {"obj_id": 2000 + shape, "name": f"pybullet_random_{shape:03d}",
             "source": "pip:pybullet_data", "file": f"random_urdfs/{shape:03d}/{shape:03d}.obj",
             "recenter": True, "mm_per_unit": mm, "optional": True,
             "install": "pip install pybullet", "licence": "zlib (Bullet Physics SDK data)",
             "provenance": f"pybullet_data/random_urdfs/{shape:03d}/{shape:03d}.obj in the "
-                          f"pybullet wheel; re-centred, {mm} mm per unit; appearance drawn by "
+                          f"pybullet wheel; re-centred, {mm} mm per unit; size and appearance "
+                          f"drawn by "
                           f"datasets/random_urdfs.py (seed {shape})",
             "role": role, "appearance": appearance(rng)}
 
