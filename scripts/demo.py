@@ -28,7 +28,7 @@ when the demo is run again, so an interrupted demo resumes):
 5. evaluate the chosen networks and the untrained one on the test objects, once; write the
    report ``OUT/report/report.md`` and the summary ``OUT/summary.md`` (the README's table);
 6. the shipped model (``--checkpoint pretrained``: ImageNet EfficientNet-Lite0 + a head trained
-   on 140 objects, ``matcher/pretrained/``) on the same test objects, rendered at its 224 px
+   on 120 objects, ``matcher/pretrained/``) on the same test objects, rendered at its 224 px
    (``OUT/report_pretrained``), beside the quick training in the summary (``--no-pretrained``
    skips it).
 """

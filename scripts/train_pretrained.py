@@ -5,7 +5,7 @@
 
 Three disjoint object sets (``datasets/training_objects.json`` ``pretrained_split``):
 
-* training: the demo's 20 training objects + 120 pybullet random_urdfs shapes with randomized
+* training: the demo's 20 training objects + 100 pybullet random_urdfs shapes with randomized
   appearance (``datasets/random_urdfs.py``); templates on the level-2 upper hemisphere (71
   views, so positives are accepted within ``max_positive_deg=10``), 15 occluded scenes each;
 * validation: the demo's 3 validation objects + 8 random_urdfs shapes, 301 templates (the
