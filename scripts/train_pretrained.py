@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out/pretrained")
     ap.add_argument("--train-queries", default="15", help="scenes per training object")
     ap.add_argument("--val-queries", default="20", help="scenes per validation object")
-    ap.add_argument("--epochs", default="20")
+    ap.add_argument("--epochs", default="15")
     ap.add_argument("--lrs", default="1e-3,3e-3", help="learning rates of lite0 (val picks)")
     ap.add_argument("--global-lrs", default="1e-3", help="learning rates of lite0-global")
     ap.add_argument("--export", metavar="NAME", nargs="?", const="lite0-occlusion",
