@@ -62,7 +62,8 @@ def stage(title: str, cmd: list, done: Path, log: list) -> None:
     t0 = time.perf_counter()
     rc = subprocess.call([str(c) for c in cmd], cwd=ROOT)
     if rc != 0:
-        sys.exit(f"demo: stage '{title}' failed (exit {rc}); rerun the demo to resume")
+        me = Path(sys.argv[0]).name
+        sys.exit(f"{me}: stage '{title}' failed (exit {rc}); rerun {me} to resume")
     log.append({"stage": title, "command": shown, "seconds": round(time.perf_counter() - t0, 1)})
 
 

@@ -18,8 +18,9 @@ occlusion mask). Registered variants (``matcher.nets.models.MODELS``):
 * ``lite0-s8``: stage 3 only (40 ch) + the 1x1 head.
 * ``lite0-raw``: stage-3 features as they are (C = 40, no head, nothing trained): the floor any
   training must beat (the issue's "frozen ImageNet Lite0" column).
-* ``lite0-global`` (224 -> D): stages up to 5, global average pool, FC 256, ReLU, FC D: the
-  global baseline on the same backbone.
+* ``lite0-global`` (224 -> D): the same trunk features, global average pool, BatchNorm1d
+  (centring: see ``models.Lite0Global``), FC 256, ReLU, FC D: the global baseline on the same
+  backbone.
 
 Training (``matcher.train``, config ``freeze_backbone``, default true for these models): the
 ImageNet trunk is frozen (no gradients, BatchNorm in eval mode), only the head learns. Deviation

@@ -236,8 +236,12 @@ class Lite0Global(Lite0Local):
     def __init__(self, config, imagenet: bool = True):
         super().__init__(config, imagenet)
         ch = sum(self.trunk.channels)
-        self.head = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(ch, 256),
-                                  nn.ReLU(), nn.Linear(256, int(config["feature_dim"])))
+        # BatchNorm1d centres the pooled ImageNet features: pooled over whole crops they share a
+        # large common mean, and without it the head did not learn (loss stayed at log(B - 1),
+        # validation Acc15 1 %, measured in scripts/train_pretrained.py).
+        self.head = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.BatchNorm1d(ch),
+                                  nn.Linear(ch, 256), nn.ReLU(),
+                                  nn.Linear(256, int(config["feature_dim"])))
 
 
 def _subclass(parent, name, arch, **attrs):
