@@ -17,6 +17,8 @@ import shutil
 import sys
 from pathlib import Path
 
+from template_bank import interrupt
+
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 REPORT_MARKER = "eval_report.json"
 RUN_FILES = ("model.safetensors", "state.pt", "config.json", "checkpoint.json")
@@ -27,9 +29,16 @@ class OutputError(ValueError):
 
 
 def run_cli(prog: str, work, bad_input: tuple, failed: tuple = (), on_interrupt=None) -> int:
-    """Run ``work()`` under the exit-code convention; errors become one line on stderr."""
+    """Run ``work()`` under the exit-code convention; errors become one line on stderr.
+
+    SIGINT / SIGTERM go through ``template_bank.interrupt``'s recording handler: a Ctrl-C that an
+    h5py callback swallowed ("Exception ignored") still ends the command with 130 (seen in the
+    eval SIGINT test: the run went on and exited 0); ``finish_report`` checks it before the
+    report is renamed into place."""
     try:
-        rc = work()
+        with interrupt.handling():
+            rc = work()
+            interrupt.check()
     except KeyboardInterrupt:
         note = on_interrupt() if on_interrupt else ""
         print(f"{prog}: interrupted{': ' + note if note else ''}", file=sys.stderr)
@@ -106,6 +115,7 @@ def start_report(out: Path) -> Path:
 
 def finish_report(tmp: Path, out: Path, overwrite: bool) -> Path:
     """List the report's files in its marker (written last), then rename it to ``out``."""
+    interrupt.check()  # a swallowed Ctrl-C: the report is not put in place
     files = [f for f in _files(tmp) if f != REPORT_MARKER]
     (tmp / REPORT_MARKER).write_text(json.dumps(
         {"tool": "matcher.eval", "complete": True, "files": files}, indent=1) + "\n")

@@ -100,12 +100,14 @@ def test_sigint_exits_130_keeping_the_committed_rows(setup, tmp_path):
     local = _copy(bank, tmp_path, "t.h5")
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TQDM_MININTERVAL": "0"}
     proc = subprocess.Popen([sys.executable, "-m", "matcher.index", "--checkpoint", a, "--bank",
-                             str(local), "--batch", "2"], cwd=ROOT, env=env,
+                             str(local), "--batch", "1"], cwd=ROOT, env=env,
                             stderr=subprocess.PIPE)
     text = b""
     while proc.poll() is None:
         text += proc.stderr.read(1)
-        if (m := re.findall(rb"(\d+)/602", text)) and int(m[-1]) >= 20:
+        # the tail only: a search of the whole text per byte read was slower than the index
+        # (it finished all 602 rows before the signal, on an idle machine)
+        if (m := re.findall(rb"(\d+)/602", text[-40:])) and int(m[-1]) >= 20:
             proc.send_signal(signal.SIGINT)
             break
     text += proc.communicate(timeout=60)[1]
