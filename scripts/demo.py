@@ -173,8 +173,9 @@ def eval_stages(args, out: Path, f: dict, chosen: dict, log: list) -> None:
 
 def pretrained_stages(args, out: Path, log: list) -> bool:
     """Stage 6: the test objects at 224 px and the shipped model's evaluation on them."""
-    shipped = ROOT / "matcher" / "pretrained" / "lite0-occlusion" / "model.safetensors"
-    if args.no_pretrained or not shipped.is_file():
+    from matcher.nets.checkpoint import DEFAULT_PRETRAINED, shipped_checkpoints
+
+    if args.no_pretrained or DEFAULT_PRETRAINED not in shipped_checkpoints():
         return False
     py, render = sys.executable, ROOT / "scripts" / "render.py"
     common = ["--models", "training:all", "--size", "224", "--obj-ids", args.test_objects]

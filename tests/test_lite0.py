@@ -169,3 +169,16 @@ def test_training_a_frozen_lite0_changes_only_the_head(tmp_path):
         assert same == key.startswith("trunk."), key
     rec = json.loads((out / "config.json").read_text())
     assert rec["train"]["freeze_backbone"] is True and rec["model"]["name"] == "lite0"
+
+
+def test_trunk_cache_without_a_frozen_trunk_is_refused(tmp_path, capsys):
+    t = trainbanks.write(tmp_path / "t.h5", (1, 2), 32, level=1)
+    q = trainbanks.write(tmp_path / "q.h5", (1, 2), 32, level=1, queries=True, seed=3)
+    common = ["--templates", str(t), "--queries", str(q), "input_size=32", "epochs=1",
+              "progress=false", "tensorboard=false"]
+    assert train_main([*common, "--out", str(tmp_path / "a"), "trunk_cache_gb=1"]) == 2
+    assert "no frozen trunk" in capsys.readouterr().err
+    assert train_main([*common, "--out", str(tmp_path / "b"), "model=lite0", "resize=true",
+                       f"trunk_cache_file={tmp_path / 'c.safetensors'}"]) == 2
+    assert "needs trunk_cache_gb" in capsys.readouterr().err
+    assert not (tmp_path / "a" / "model.safetensors").exists()

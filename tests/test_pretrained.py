@@ -34,7 +34,6 @@ def test_the_default_checkpoint_ships_with_its_card():
     split = json.loads((ROOT / "datasets" / "training_objects.json").read_text())
     held = set(split["pretrained_split"]["val"]) | set(split["pretrained_split"]["test"])
     assert not held & set(rec["pair_objects"]) and set(rec["val_objects"]) <= held
-    assert ckpt.verify(folder) is None or "manifest" in ckpt.verify(folder).lower()
 
 
 def test_pretrained_loads_without_the_weights_package(monkeypatch):

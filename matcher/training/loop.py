@@ -196,7 +196,12 @@ def build_learner(args, cfg: dict, procs: Processes, out: Path) -> Learner:
     model = build_model(cfg["model"], **model_cfg).to(procs.device)
     if cfg["freeze_backbone"] and hasattr(model, "freeze_backbone"):
         model.freeze_backbone()  # ImageNet trunk fixed (matcher.nets.efficientnet_lite)
-    if cfg["trunk_cache_gb"] and getattr(model, "frozen", False):
+    if (cfg["trunk_cache_gb"] or cfg["trunk_cache_file"]) and not getattr(model, "frozen", False):
+        raise ConfigError(f"trunk_cache_gb / trunk_cache_file: model={cfg['model']} has no "
+                          f"frozen trunk to cache (lite0* models with freeze_backbone=true)")
+    if cfg["trunk_cache_file"] and not cfg["trunk_cache_gb"]:
+        raise ConfigError("trunk_cache_file needs trunk_cache_gb > 0 (the cache's size)")
+    if cfg["trunk_cache_gb"]:
         model.trunk_cache = TrunkCache(int(cfg["trunk_cache_gb"] * 2**30))
         if cfg["trunk_cache_file"]:
             model.trunk_cache.load(cfg["trunk_cache_file"], model.trunk_digest())
