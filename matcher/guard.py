@@ -138,9 +138,11 @@ def add_to_report(folder: Path, paths) -> None:
 
 
 def drop_partial(out: Path) -> None:
-    """Remove eval's own ``OUT.partial`` (after an interrupt or a failure)."""
+    """Remove eval's own ``OUT.partial`` (after an interrupt or a failure): marked, or holding
+    nothing but the marker being written (a Ctrl-C between ``start_report``'s mkdir and its
+    marker write left an unmarked folder behind)."""
     tmp = partial_dir(out)
-    if tmp.is_dir() and _marker(tmp) is not None:
+    if tmp.is_dir() and (_marker(tmp) is not None or set(_files(tmp)) <= {REPORT_MARKER}):
         shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -164,3 +164,26 @@ def test_sigint_exits_130_and_removes_the_partial_report(setup, tmp_path):
     assert err.strip().splitlines()[-1].startswith("matcher.eval: interrupted")
     assert "Traceback" not in err
     assert not partial.exists() and not out.exists()
+
+
+def test_interrupt_inside_start_report_leaves_no_partial(tmp_path, monkeypatch):
+    """Ctrl-C between start_report's mkdir and its marker write: drop_partial still cleans."""
+    from matcher import guard
+
+    out = tmp_path / "ev"
+
+    def interrupted(self, *a, **k):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(Path, "write_text", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            guard.start_report(out)
+    assert guard.partial_dir(out).is_dir()
+    guard.drop_partial(out)
+    assert not guard.partial_dir(out).exists()
+    foreign = guard.partial_dir(out)
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    guard.drop_partial(out)  # another tool's folder stays
+    assert (foreign / "notes.txt").exists()
