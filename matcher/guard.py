@@ -57,16 +57,17 @@ def _files(folder: Path) -> list[str]:
     return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if not p.is_dir())
 
 
-def _marker(folder: Path) -> dict | None:
+def _marker(folder: Path, tool: str = "matcher.eval") -> dict | None:
     try:
         data = json.loads((folder / REPORT_MARKER).read_text())
     except (OSError, ValueError):
         return None
-    return data if isinstance(data, dict) and data.get("tool") == "matcher.eval" else None
+    return data if isinstance(data, dict) and data.get("tool") == tool else None
 
 
-def check_report_out(out: Path, overwrite: bool) -> None:
-    """Refuse, before any compute, an ``--out`` that eval would have to delete foreign data in.
+def check_report_out(out: Path, overwrite: bool, tool: str = "matcher.eval") -> None:
+    """Refuse, before any compute, an ``--out`` that ``tool`` (matcher.eval, matcher.predict)
+    would have to delete foreign data in.
 
     Accepted: a missing path, an empty folder, or (with ``--overwrite``) a previous report that
     holds only the files its marker lists. A file, a folder of other data, or a report with
@@ -74,12 +75,12 @@ def check_report_out(out: Path, overwrite: bool) -> None:
     """
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out}: is a file, not a report folder")
-    _check_partial(partial_dir(out))
+    _check_partial(partial_dir(out), tool)
     if not out.is_dir() or not any(out.iterdir()):
         return
-    marker = _marker(out)
+    marker = _marker(out, tool)
     if marker is None:
-        raise OutputError(f"--out {out}: a non-empty folder that is not a report of matcher.eval"
+        raise OutputError(f"--out {out}: a non-empty folder that is not a report of {tool}"
                           f" (no {REPORT_MARKER}); refused, also with --overwrite: choose a "
                           f"new folder")
     if not overwrite:
@@ -88,38 +89,38 @@ def check_report_out(out: Path, overwrite: bool) -> None:
     own = set(marker.get("files", [])) | {REPORT_MARKER}
     foreign = [f for f in _files(out) if f not in own]
     if foreign:
-        raise OutputError(f"--out {out}: {out / foreign[0]} was not written by matcher.eval "
+        raise OutputError(f"--out {out}: {out / foreign[0]} was not written by {tool} "
                           f"({len(foreign)} such file(s)); move them away to replace the report")
 
 
-def _check_partial(tmp: Path) -> None:
-    """``OUT.partial`` may be removed only when it is eval's own (marked) or empty."""
-    if tmp.exists() and (not tmp.is_dir() or (any(tmp.iterdir()) and _marker(tmp) is None)):
-        raise OutputError(f"{tmp}: exists and was not written by matcher.eval; remove it")
+def _check_partial(tmp: Path, tool: str = "matcher.eval") -> None:
+    """``OUT.partial`` may be removed only when it is the tool's own (marked) or empty."""
+    if tmp.exists() and (not tmp.is_dir() or (any(tmp.iterdir()) and _marker(tmp, tool) is None)):
+        raise OutputError(f"{tmp}: exists and was not written by {tool}; remove it")
 
 
 def partial_dir(out: Path) -> Path:
     return out.with_name(out.name + ".partial")
 
 
-def start_report(out: Path) -> Path:
-    """A fresh ``OUT.partial`` folder, marked as eval's so that a later run may clear it."""
+def start_report(out: Path, tool: str = "matcher.eval") -> Path:
+    """A fresh ``OUT.partial`` folder, marked as the tool's so that a later run may clear it."""
     tmp = partial_dir(out)
     if tmp.exists():
-        _check_partial(tmp)
+        _check_partial(tmp, tool)
         shutil.rmtree(tmp)  # a crashed run's leftover (marked as eval's)
     tmp.mkdir(parents=True)
-    (tmp / REPORT_MARKER).write_text(json.dumps({"tool": "matcher.eval", "complete": False}))
+    (tmp / REPORT_MARKER).write_text(json.dumps({"tool": tool, "complete": False}))
     return tmp
 
 
-def finish_report(tmp: Path, out: Path, overwrite: bool) -> Path:
+def finish_report(tmp: Path, out: Path, overwrite: bool, tool: str = "matcher.eval") -> Path:
     """List the report's files in its marker (written last), then rename it to ``out``."""
     interrupt.check()  # a swallowed Ctrl-C: the report is not put in place
     files = [f for f in _files(tmp) if f != REPORT_MARKER]
     (tmp / REPORT_MARKER).write_text(json.dumps(
-        {"tool": "matcher.eval", "complete": True, "files": files}, indent=1) + "\n")
-    check_report_out(out, overwrite)  # again: files may have appeared during the run
+        {"tool": tool, "complete": True, "files": files}, indent=1) + "\n")
+    check_report_out(out, overwrite, tool)  # again: files may have appeared during the run
     if out.is_dir():
         shutil.rmtree(out)  # empty, or only the previous report's own files (checked above)
     tmp.rename(out)
@@ -137,12 +138,12 @@ def add_to_report(folder: Path, paths) -> None:
     (folder / REPORT_MARKER).write_text(json.dumps(marker, indent=1) + "\n")
 
 
-def drop_partial(out: Path) -> None:
+def drop_partial(out: Path, tool: str = "matcher.eval") -> None:
     """Remove eval's own ``OUT.partial`` (after an interrupt or a failure): marked, or holding
     nothing but the marker being written (a Ctrl-C between ``start_report``'s mkdir and its
     marker write left an unmarked folder behind)."""
     tmp = partial_dir(out)
-    if tmp.is_dir() and (_marker(tmp) is not None or set(_files(tmp)) <= {REPORT_MARKER}):
+    if tmp.is_dir() and (_marker(tmp, tool) is not None or set(_files(tmp)) <= {REPORT_MARKER}):
         shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -139,6 +139,20 @@ def _virtual_rotation(R_m2c: np.ndarray, ray: np.ndarray, align_up: bool) -> np.
     return np.stack([x, y, ray])
 
 
+def ray_rotation(t_m2c: np.ndarray) -> np.ndarray:
+    """``R_c2v`` (3, 3) float64: from the camera frame to a virtual camera at the same centre
+    whose optical axis passes through the point ``t_m2c`` (3,) mm, with the camera's up (-y)
+    direction kept (orthogonalised against the ray), the rotation of ``virtual_box_crop(...,
+    align_up=False)``. A box crop (scale + shift, no rotation) of an object off the optical axis
+    shows about what this virtual camera sees with the object on its axis, so a rotation read
+    from an on-axis template is ``R_c2v @ R_m2c``, and ``R_m2c = R_c2v.T @ R_template``."""
+    t = np.asarray(t_m2c, dtype=np.float64).reshape(3)
+    norm = float(np.linalg.norm(t))
+    if not norm > 0:
+        raise ValueError(f"t_m2c must be a non-zero point, got {t.tolist()}")
+    return _virtual_rotation(np.eye(3), t / norm, align_up=False)
+
+
 def virtual_box_crop(K: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, size_px: int,
                      box_side_mm: float = 200.0, align_up: bool = True) -> VirtualCrop:
     """Object-centred square crop through a virtual camera looking at the object origin.

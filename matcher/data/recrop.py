@@ -49,17 +49,25 @@ def recrop_rows(bank: Bank, rows: range, size: int, scale: float) -> dict:
     return out
 
 
+def source_stamp(src) -> dict:
+    """What identifies the source bank's version for a cached re-crop (``matcher.predict``):
+    its resolved path, size in bytes and modification time in ns (a rewrite changes them)."""
+    st = Path(src).stat()
+    return {"source": str(Path(src).resolve()), "source_bytes": st.st_size,
+            "source_mtime_ns": st.st_mtime_ns}
+
+
 def recrop(src, dst, size: int, scale: float = 1.0, block: int = 256,
-           progress: bool = True) -> Path:
+           progress: bool = True, overwrite: bool = False) -> Path:
     from tqdm import tqdm
 
     bank = Bank(src)
     if bank.kind != "templates":
         raise BankError(f"{src}: holds {bank.kind}, not templates")
     config = {**bank.config, "recrop": {"method": "bbox", "size_px": size, "scale": scale,
-                                        "source": str(src)}}
+                                        **source_stamp(src)}}
     with BankWriter(dst, "templates", (size, size), config=config,
-                    producer="matcher.recrop 1.0") as writer:
+                    producer="matcher.recrop 1.0", overwrite=overwrite) as writer:
         for obj in bank.objects:
             writer.add_object(obj)
         for s in tqdm(range(0, len(bank), block), desc="recrop", unit="block",

@@ -41,9 +41,10 @@ class Hypothesis:
 
 class PoseEstimator:
     def __init__(self, checkpoint, banks, *, device: str = "cpu", objects=None,
-                 resize: bool = False):
+                 resize: bool = False, progress: bool = False):
+        """``progress``: a tqdm bar while a bank's missing features are computed."""
         self._ev = Evaluation(checkpoint, [str(b) for b in banks], device=device,
-                              progress=False, objects=objects, resize=resize, how=RESIZE_HOW)
+                              progress=progress, objects=objects, resize=resize, how=RESIZE_HOW)
         self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
 
@@ -58,7 +59,8 @@ class PoseEstimator:
             x = fit(to_tensor(crop_rgb), size)[None].to(self._ev.device)
             return model(x).float().cpu().numpy()
 
-    def _template_box(self, row: int) -> np.ndarray:
+    def template_box(self, row: int) -> np.ndarray:
+        """Pixel-edge box (x, y, w, h) of template ``row``'s mask (``bbox_of_mask``), cached."""
         if row not in self._box_cache:
             self._box_cache[row] = bbox_of_mask(self._ev.templates.image(row, "mask"))
         return self._box_cache[row]
@@ -66,15 +68,32 @@ class PoseEstimator:
     def estimate(self, crop_rgb: np.ndarray, K_crop: np.ndarray | None = None,
                  box_xywh=None, k: int = 1, obj_id: int | None = None) -> list[Hypothesis]:
         """Top-``k`` pose hypotheses; ``obj_id`` restricts the search to one object."""
+        return self.search(self.features(crop_rgb), K_crop, box_xywh, k, obj_id)
+
+    @property
+    def obj_ids(self) -> list[int]:
+        """The objects of the banks, sorted."""
+        return sorted(int(o) for o in np.unique(self._ev.templates.obj))
+
+    @property
+    def templates(self):
+        """The banks' rows (``matcher.data.template_table.TemplateTable``), in search order."""
+        return self._ev.templates
+
+    def search(self, feats: np.ndarray, K_crop: np.ndarray | None = None, box_xywh=None,
+               k: int = 1, obj_id: int | None = None) -> list[Hypothesis]:
+        """:meth:`estimate` from the crop's features (``features(crop_rgb)``, (1, ...))."""
         ev = self._ev
+        if obj_id is not None and obj_id not in self.obj_ids:
+            raise ValueError(f"object {obj_id} is not in the banks (objects {self.obj_ids})")
         rows = ev.index.rows_of([obj_id]) if obj_id is not None else ev.search_rows
-        hits = ev.index.topk(self.features(crop_rgb), k, rows=rows)
+        hits = ev.index.topk(feats, k, rows=rows)
         t = ev.templates
         out = []
         for row, score in zip(hits.rows[0], hits.scores[0], strict=True):
             trans = None
             if box_xywh is not None and K_crop is not None:
-                trans = projective_translation(t.t_m2c[row], t.K[row], self._template_box(row),
+                trans = projective_translation(t.t_m2c[row], t.K[row], self.template_box(row),
                                                K_crop, box_xywh)
             out.append(Hypothesis(int(t.obj[row]), int(row), float(score), t.R_m2c[row].copy(),
                                   trans, t.view_dir[row].copy()))

@@ -1,0 +1,252 @@
+"""``python -m matcher.predict``: poses from 2D boxes, without ground truth, in BOP's format.
+
+    # one photo, one box (x, y, w, h px), within one object of the bank
+    python -m matcher.predict --checkpoint pretrained --bank cat_bank.h5 --image rgb.png \\
+        --K 572.41,573.57,325.26,242.05 --box 331,130,64,63 --obj-id 6 --out out/pred
+    # a BOP split folder and BOP default detections (CNOS, the BOP challenge's)
+    python -m matcher.predict --checkpoint pretrained --bank bank.h5 --bop /data/lmo/test \\
+        --detections dets.json --topk 5 --out out/pred_lmo
+
+Writes ``OUT/results.csv`` (BOP results format, ``matcher.prediction.results``: top-k per
+detection, score = Sim*, time = seconds for the image: ours plus the detection's), ``poses.json``
+(the same with the detection, the template's bank, row and in-plane angle, the time split),
+``overlays/SSSSSS_IIIIII.png`` per image (``matcher.prediction.overlay``) and ``timing.json``
+(medians of the split: crop, network, search, pose). With ``--obj-id`` / a detection's
+``category_id`` the search is within that object; ``--any-object`` searches all objects of the
+banks (recognition). The banks are box-cropped and indexed once (``matcher.prediction.templates``).
+
+Everything is written to ``OUT.partial`` and renamed at the end; bad input (a missing image, a
+K that is not 4 numbers, a box of zero size or outside the image, detections in another format,
+an object not in the banks) exits 2 before any work, naming the argument or file, with nothing
+written to ``--out``; 130 when interrupted (nothing written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from matcher import guard
+from matcher.nets.checkpoint import CheckpointError
+from matcher.prediction.inputs import (
+    Detection,
+    PredictError,
+    check_box,
+    parse_box,
+    parse_K,
+    read_detections,
+    read_image,
+)
+from template_bank import Bank, BankError
+
+TOOL = "matcher.predict"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m matcher.predict",
+                                 description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--checkpoint", default="pretrained",
+                    help="a run directory, run/best, or pretrained[:NAME] (default: pretrained)")
+    ap.add_argument("--bank", nargs="+", required=True, help="template bank(s) (HDF5)")
+    ap.add_argument("--out", required=True, help="output folder")
+    one = ap.add_argument_group("one image")
+    one.add_argument("--image", help="RGB photo (PNG, JPEG)")
+    one.add_argument("--K", help="intrinsics fx,fy,cx,cy in px")
+    one.add_argument("--box", help="the object's box x,y,w,h in px (BOP convention)")
+    one.add_argument("--obj-id", type=int, help="search only this object's templates")
+    one.add_argument("--scene-id", type=int, default=0, help="scene_id written to the results")
+    one.add_argument("--im-id", type=int, default=0, help="im_id written to the results")
+    bop = ap.add_argument_group("a BOP split folder")
+    bop.add_argument("--bop", help="split folder (e.g. lmo/test) with SSSSSS/rgb, scene_camera")
+    bop.add_argument("--detections", help="BOP default-detections JSON")
+    bop.add_argument("--min-score", type=float, default=0.0, help="skip weaker detections")
+    ap.add_argument("--any-object", action="store_true",
+                    help="search every object of the banks, not the detection's category")
+    ap.add_argument("--topk", type=int, default=1, help="estimates per detection")
+    ap.add_argument("--box-scale", type=float, default=1.0,
+                    help="crop square side = max(w, h) * this (queries and templates)")
+    ap.add_argument("--models", help="folder of obj_XXXXXX.ply meshes for the overlays "
+                                     "(default: the folder the bank was rendered from)")
+    ap.add_argument("--no-overlays", action="store_true", help="skip the overlay images")
+    ap.add_argument("--cache-dir", help="where box-cropped banks are cached (default: beside "
+                                        "each bank)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--overwrite", action="store_true", help="replace a previous prediction")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    single = [a for a in ("image", "K", "box") if getattr(args, a) is not None]
+    if args.bop or args.detections:
+        if single or args.obj_id is not None:
+            ap.error("--bop/--detections exclude --image/--K/--box/--obj-id")
+        if not (args.bop and args.detections):
+            ap.error("--bop and --detections go together")
+    elif len(single) != 3:
+        ap.error("give --image, --K and --box (one image) or --bop and --detections")
+    if args.topk < 1:
+        ap.error(f"--topk must be >= 1, got {args.topk}")
+    return args
+
+
+# ------------------------------------------------------------------ inputs, checked first
+def _bank_objects(paths) -> set[int]:
+    have = set()
+    for p in paths:
+        if not Path(p).is_file():
+            raise PredictError(f"--bank {p}: no such file")
+        with Bank(p) as bank:
+            if bank.kind != "templates":
+                raise PredictError(f"--bank {p}: holds {bank.kind}, not templates")
+            have |= {o.obj_id for o in bank.objects}
+    return have
+
+
+def _frame(split: Path, scene_id: int, im_id: int):
+    from matcher.data.bop import BopScene
+
+    scene = BopScene(split, scene_id)
+    path = scene.rgb_path(im_id)
+    if path is None:
+        raise PredictError(f"--bop {split}: no rgb image {im_id} in scene {scene_id}")
+    return path, np.asarray(scene.frame_camera(im_id).K, np.float64)
+
+
+def plan(args) -> list[dict]:
+    """Every image to process: path, K, scene / image ids and its detections (all checked)."""
+    have = _bank_objects(args.bank)
+    if args.image:
+        rgb = read_image(args.image)
+        check_box(parse_box(args.box), rgb.shape[:2], "--box")
+        if args.obj_id is not None and args.obj_id not in have:
+            raise PredictError(f"--obj-id {args.obj_id}: not in the banks (objects "
+                               f"{sorted(have)})")
+        det = Detection(args.scene_id, args.im_id, args.obj_id, parse_box(args.box))
+        return [{"path": Path(args.image), "K": parse_K(args.K), "dets": [det]}]
+    split = Path(args.bop)
+    if not split.is_dir():
+        raise PredictError(f"--bop {split}: not a folder")
+    by_image = defaultdict(list)
+    for i, d in enumerate(read_detections(args.detections)):
+        if d.score < args.min_score:
+            continue
+        if not args.any_object and d.obj_id not in have:
+            raise PredictError(f"{args.detections}: entry {i}: category_id {d.obj_id} is not in "
+                               f"the banks (objects {sorted(have)}); use --any-object")
+        by_image[(d.scene_id, d.im_id)].append(d)
+    images = []
+    for (scene_id, im_id), dets in sorted(by_image.items()):
+        path, K = _frame(split, scene_id, im_id)
+        hw = read_image(path).shape[:2]
+        for d in dets:
+            check_box(d.bbox, hw, f"{args.detections}: scene {scene_id} image {im_id}")
+        images.append({"path": path, "K": K, "dets": dets})
+    return images
+
+
+# ------------------------------------------------------------------ the work
+def _overlay_items(pred, det, predictor, meshes, args) -> dict:
+    from matcher.prediction.overlay import find_mesh
+
+    top = pred.estimates[0]
+    if top.obj_id not in meshes:
+        with Bank(top.bank) as bank:
+            cfg = bank.config
+            obj = {o.obj_id: o for o in bank.objects}[top.obj_id]
+        meshes[top.obj_id] = (find_mesh(top.obj_id, obj.mesh_units, args.models, cfg),
+                              obj.diameter_mm)
+    mesh, diameter = meshes[top.obj_id]
+    return {"box": det.bbox, "label": f"obj {top.obj_id} {top.score:.2f}", "crop": pred.crop_rgb,
+            "template": predictor.est.templates.image(top.template), "R_m2c": top.R_m2c,
+            "t_m2c": top.t_m2c, "mesh": mesh, "diameter_mm": diameter}
+
+
+def _one_image(image: dict, predictor, args, tmp: Path, meshes: dict):
+    from matcher.prediction.overlay import overlay_image, save_png
+    from matcher.prediction.results import ResultRow
+
+    t0 = time.perf_counter()
+    rgb = read_image(image["path"])
+    preds = [predictor.predict(rgb, image["K"], d.bbox, k=args.topk,
+                               obj_id=None if args.any_object else d.obj_id)
+             for d in image["dets"]]
+    elapsed = time.perf_counter() - t0
+    det_time = max([d.time_s for d in image["dets"]] + [0.0])
+    rows, records = [], []
+    for n, (d, pred) in enumerate(zip(image["dets"], preds, strict=True)):
+        for rank, e in enumerate(pred.estimates):
+            rows.append(ResultRow(d.scene_id, d.im_id, e.obj_id, e.score, e.R_m2c, e.t_m2c,
+                                  elapsed + det_time))
+            records.append({"scene_id": d.scene_id, "im_id": d.im_id, "detection": n,
+                            "det_obj_id": d.obj_id, "det_bbox": list(d.bbox),
+                            "det_score": d.score, "rank": rank, "obj_id": e.obj_id,
+                            "score": e.score, "R_m2c": e.R_m2c, "t_m2c_mm": e.t_m2c,
+                            "template_bank": e.bank, "template_row": e.bank_row,
+                            "inplane_deg": e.inplane_deg, "timing_s": pred.timing})
+    if not args.no_overlays:
+        d0 = image["dets"][0]
+        items = [_overlay_items(p, d, predictor, meshes, args)
+                 for d, p in zip(image["dets"], preds, strict=True)]
+        (tmp / "overlays").mkdir(exist_ok=True)
+        save_png(tmp / "overlays" / f"{d0.scene_id:06d}_{d0.im_id:06d}.png",
+                 overlay_image(rgb, image["K"], items))
+    return rows, records, [p.timing for p in preds]
+
+
+def predict(args) -> Path:
+    from tqdm import tqdm
+
+    from matcher.prediction.predictor import Predictor
+    from matcher.prediction.results import save_poses_json, save_results_csv
+
+    out = Path(args.out)
+    images = plan(args)
+    guard.check_report_out(out, args.overwrite, TOOL)
+    predictor = Predictor(args.checkpoint, args.bank, box_scale=args.box_scale,
+                          cache_dir=args.cache_dir, device=args.device, progress=not args.quiet)
+    tmp = guard.start_report(out, TOOL)
+    rows, records, timings, meshes = [], [], [], {}
+    for image in tqdm(images, desc="predict", unit="image", disable=args.quiet):
+        r, rec, tim = _one_image(image, predictor, args, tmp, meshes)
+        rows += r
+        records += rec
+        timings += tim
+    save_results_csv(tmp / "results.csv", rows)
+    save_poses_json(tmp / "poses.json", records)
+    split = {k: float(np.median([t[k] for t in timings])) for k in timings[0]}
+    (tmp / "timing.json").write_text(json.dumps(
+        {"detections": len(timings), "median_s": split, "total_median_s": sum(split.values()),
+         "checkpoint": str(args.checkpoint), "banks": [str(b) for b in predictor.banks]},
+        indent=1) + "\n")
+    return guard.finish_report(tmp, out, args.overwrite, TOOL)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    done = {}
+
+    def work():
+        done["out"] = predict(args)
+
+    def interrupted():
+        guard.drop_partial(Path(args.out), TOOL)
+        return f"nothing written to {args.out}"
+
+    rc = guard.run_cli(TOOL, work, on_interrupt=interrupted, bad_input=(
+        PredictError, BankError, CheckpointError, guard.OutputError, OSError, ValueError))
+    if rc == 0:
+        out = done["out"]
+        print(f"{out / 'results.csv'}: {len(open(out / 'results.csv').readlines()) - 1} "
+              f"estimates; overlays in {out / 'overlays'}")
+    else:
+        guard.drop_partial(Path(args.out), TOOL)
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,63 @@
+"""Template banks cropped by the queries' rule: the square of the object's 2D box.
+
+``matcher.predict`` crops a photo by its detection box only (``template_bank.crops.bbox_crop``:
+a square of side ``max(w, h) * scale`` around the box), so the templates must be cropped the
+same way (``matcher.recrop``: each template by the box of its own mask). A bank that is already
+such a crop at the model's input size and scale is used as it is; any other bank is re-cropped
+once into ``CACHE/<stem>.bbox<size>s<scale>.h5`` (``CACHE``: ``--cache-dir``, default the bank's
+folder) and reused while the source's path, size and modification time are unchanged
+(``matcher.data.recrop.source_stamp``). The network's features are then stored in that file
+(``matcher.index``'s ``/features``), so the first prediction with a new bank and checkpoint pays
+for both, later ones for neither. Render banks at about twice the model's input size: the crop
+then downsamples (a 224 px bank re-cropped at 224 px is enlarged by diameter / box side).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from matcher.data.recrop import recrop, source_stamp
+from template_bank import Bank, BankError
+
+
+def is_bbox_bank(bank: Bank, size: int, scale: float) -> bool:
+    """The bank's rows are box crops at ``size`` px and ``scale`` (``matcher.recrop``)."""
+    rc = bank.config.get("recrop") or {}
+    return (rc.get("method") == "bbox" and int(rc.get("size_px", -1)) == int(size)
+            and abs(float(rc.get("scale", -1.0)) - float(scale)) < 1e-9)
+
+
+def cache_path(src: Path, size: int, scale: float, cache_dir=None) -> Path:
+    folder = Path(cache_dir) if cache_dir else src.parent
+    return folder / f"{src.stem}.bbox{size}s{scale:g}.h5"
+
+
+def _fresh(cache: Path, src: Path, size: int, scale: float) -> bool:
+    if not cache.is_file():
+        return False
+    try:
+        with Bank(cache) as bank:
+            rc = bank.config.get("recrop") or {}
+            return is_bbox_bank(bank, size, scale) and all(
+                rc.get(k) == v for k, v in source_stamp(src).items())
+    except (BankError, OSError):
+        return False  # unreadable: rebuilt
+
+
+def bbox_bank(src, size: int, scale: float = 1.0, cache_dir=None,
+              progress: bool = True) -> Path:
+    """The path of a bank of ``src``'s templates cropped by their boxes (module docstring)."""
+    src = Path(src)
+    with Bank(src) as bank:
+        if bank.kind != "templates":
+            raise BankError(f"--bank {src}: holds {bank.kind}, not templates")
+        if is_bbox_bank(bank, size, scale):
+            return src
+    cache = cache_path(src, size, scale, cache_dir)
+    if not _fresh(cache, src, size, scale):
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        if progress:
+            print(f"matcher.predict: cropping {src} by the templates' boxes -> {cache} "
+                  f"(once per bank)", flush=True)
+        recrop(src, cache, size, scale, progress=progress, overwrite=cache.exists())
+    return cache
