@@ -1,9 +1,32 @@
-"""Load the declarative dataset definitions in the repository's ``datasets/`` folder.
+"""Load the declarative dataset definitions: the repository's ``datasets/`` folder or a user's file.
 
 The folder is not a Python package (a package named ``datasets`` would shadow Hugging Face's).
 Each ``datasets/<name>.json`` declares a dataset's objects, splits, symmetries, camera and crop
 convention; a definition with ``"base"`` inherits its objects and camera from another one (O-LM
 from LINEMOD). ``TEMPLATE_POSE_DATASETS`` overrides the folder's location.
+:func:`load_dataset_def` loads a built-in definition by name, :func:`load_definition_file` a
+user's own file in the same format (``python -m matcher.prepare --definition my.json``); both
+validate alike and every error is a ``ValueError`` whose message names the file.
+
+The format (a JSON object; see ``datasets/lm.json``; unknown keys are refused)
+--------------------------------------------------------------------------------
+* ``name`` (required): the dataset's name; ``lm``, ``lmo`` and ``tless`` select those
+  protocols in ``matcher.prepare``, any other name the generic one
+  (``matcher.data.protocols.definition_test_set``).
+* ``objects`` (required unless ``base``): a list of ``{"obj_id": int, "name": str,
+  "diameter_mm": float, "symmetry": {...}}``; only ``obj_id`` is required; ``symmetry`` is in
+  BOP's ``models_info`` form (``symmetries_continuous`` / ``symmetries_discrete``).
+* ``base`` + ``object_ids``: take these objects (and ``camera``, ``symmetry_doc``) from the
+  built-in definition ``base``.
+* ``splits``: ``{"<split>": {"unseen": [obj_id, ...]}}``; the other objects are seen.
+* ``seen_holdout``: ``{"frames_per_object": int, "seed": int}``, the real frames of each seen
+  object held out for the seen test set (LINEMOD's 109).
+* ``camera``: ``{"width": px, "height": px, "K": 3x3}``; the source images must have this size.
+* ``crop``: ``{"method": "virtual_box", "box_side_mm": mm, "align_up": bool}`` or
+  ``{"method": "bbox"}`` (the ground-truth box's square).
+* Descriptive or used elsewhere: ``title``, ``doc``, ``source``, ``symmetry_doc``,
+  ``templates``, ``metric`` (``min_visib_fract`` for T-LESS), ``test_only``, ``test_list``,
+  ``material``.
 """
 
 from __future__ import annotations
@@ -60,24 +83,76 @@ class DatasetDef:
 
 
 def load_dataset_def(name: str) -> DatasetDef:
-    """Load ``datasets/<name>.json``; raises ``ValueError`` naming the file on any problem."""
+    """Load the built-in ``datasets/<name>.json``; raises ``ValueError`` naming the file."""
     path = definitions_dir() / f"{name}.json"
     if not path.is_file():
         known = sorted(p.stem for p in definitions_dir().glob("*.json"))
         raise ValueError(f"no dataset definition {name!r} ({path}); known: {known}")
-    raw = json.loads(path.read_text())
+    return _parse(path)
+
+
+def load_definition_file(path: str | os.PathLike) -> DatasetDef:
+    """Load a user's definition file (the ``datasets/`` format, module docstring); raises
+    ``ValueError`` naming the file when it is missing, not JSON or not a valid definition. A
+    ``base`` names a built-in definition."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: definition file not found")
+    return _parse(path)
+
+
+def _read(path: Path) -> dict:
+    try:
+        raw = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: a dataset definition is a JSON object, got "
+                         f"{type(raw).__name__}")
     unknown = set(raw) - _KEYS
     if unknown:
-        raise ValueError(f"{path}: unknown keys {sorted(unknown)}")
-    if "base" in raw:
-        base = load_dataset_def(raw["base"])
+        raise ValueError(f"{path}: unknown keys {sorted(unknown)} (known: {sorted(_KEYS)})")
+    if not isinstance(raw.get("name"), str) or not raw["name"]:
+        raise ValueError(f"{path}: 'name' (a non-empty string) is required")
+    return raw
+
+
+def _objects(raw: dict, base: DatasetDef | None, path: Path) -> tuple[dict, dict[int, dict]]:
+    """(raw with the base's camera / symmetry_doc merged in, objects by id)."""
+    if base is not None:
         raw = {**{k: v for k, v in base.raw.items() if k in ("camera", "symmetry_doc")}, **raw}
-        objects = {i: base.objects[i] for i in raw["object_ids"]}
-    else:
-        objects = {int(o["obj_id"]): o for o in raw["objects"]}
-        if len(objects) != len(raw["objects"]):
-            raise ValueError(f"{path}: duplicate obj_id")
-    splits = {k: [int(i) for i in v["unseen"]] for k, v in raw.get("splits", {}).items()}
+        missing = sorted({_as_id(i) for i in raw.get("object_ids", [])} - set(base.objects))
+        if "object_ids" not in raw or missing:
+            raise ValueError(f"{path}: 'base' needs 'object_ids' among {base.name}'s objects"
+                             + (f" (unknown: {missing})" if missing else ""))
+        return raw, {_as_id(i): base.objects[_as_id(i)] for i in raw["object_ids"]}
+    if not isinstance(raw.get("objects"), list) or not raw["objects"]:
+        raise ValueError(f"{path}: 'objects' (a non-empty list of {{\"obj_id\": ...}}) is "
+                         f"required without 'base'")
+    objects = {_as_id(o["obj_id"]): o for o in raw["objects"]}
+    if len(objects) != len(raw["objects"]):
+        raise ValueError(f"{path}: duplicate obj_id")
+    return raw, objects
+
+
+def _as_id(value) -> int:
+    try:
+        return int(value)
+    except ValueError:
+        raise TypeError(f"object id {value!r} is not an integer") from None
+
+
+def _parse(path: Path) -> DatasetDef:
+    raw = _read(path)
+    try:
+        base = load_dataset_def(raw["base"]) if "base" in raw else None
+    except ValueError as err:
+        raise ValueError(f"{path}: 'base': {err}") from None
+    try:
+        raw, objects = _objects(raw, base, path)
+        splits = {k: [_as_id(i) for i in v["unseen"]] for k, v in raw.get("splits", {}).items()}
+    except (KeyError, TypeError, AttributeError) as err:
+        raise ValueError(f"{path}: malformed definition ({type(err).__name__}: {err})") from None
     for split, ids in splits.items():
         missing = set(ids) - set(objects)
         if missing:

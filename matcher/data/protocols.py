@@ -17,6 +17,9 @@ Protocols (Nguyen et al., CVPR 2022, Sec. 4.1 and Table 1; ``datasets/*.json``):
   1,000 images); every ground-truth instance of each target object in its image, seen objects
   1-18 and unseen 19-30. The evaluation counts instances with ``visib_fract >= 0.1`` (stored per
   row); ``min_visib_fract`` filters here instead.
+* A user's definition file of another name (``matcher.prepare --definition``):
+  :func:`definition_test_set`, every instance of the split's objects (seen holdout and target
+  list where given).
 
 Seen holdout algorithm (the reference draws its 109 frames with pandas shuffles that cannot be
 reproduced without its data frames, so we define our own, deterministic one): for each seen
@@ -58,8 +61,9 @@ def by_object(records: Iterable[QueryRecord]) -> list[QueryRecord]:
 
 
 def split_dir_of(dataset: str, root: Path, split_dir: str | None = None) -> Path:
-    """The split folder of a BOP dataset folder (``root/test``, ``root/test_primesense``)."""
-    return Path(root) / (split_dir or SPLIT_DIRS[dataset])
+    """The split folder of a BOP dataset folder: ``root/split_dir`` if given, else
+    ``root/test_primesense`` for tless and ``root/test`` for any other dataset."""
+    return Path(root) / (split_dir or SPLIT_DIRS.get(dataset, "test"))
 
 
 def gt_records(split_dir: Path, obj_ids: Iterable[int] | None = None,
@@ -230,13 +234,47 @@ def tless_test_set(root: Path, test_set: str, *, obj_ids: Iterable[int] | None =
     return by_object(records)
 
 
-def protocol_records(dataset: str, root: Path, split: str, test_set: str,
+def definition_test_set(root: Path, split: str | None, test_set: str, *,
+                        definition: DatasetDef, obj_ids: Iterable[int] | None = None,
+                        split_dir: str | None = None,
+                        targets_path: Path | None = None) -> list[QueryRecord]:
+    """The generic test set of a user's definition (a ``name`` other than lm, lmo, tless).
+
+    Unseen objects of ``split``: every ground-truth instance in the split folder (default
+    ``root/test``). Seen objects: likewise, or, where the definition has ``seen_holdout``, only
+    the held-out records (the LINEMOD rule, :func:`split_holdout`). ``all``: both. A definition
+    without splits (``split=None``) tests every object (its records count as unseen).
+    ``targets_path`` keeps the instances of the images and objects of a BOP target list (the O-LM
+    rule); no visibility filter is applied.
+    """
+    _check_test_set(test_set)
+    path = split_dir_of(definition.name, root, split_dir)
+    unseen = definition.object_ids if split is None else definition.unseen(split)
+    seen = [] if split is None else definition.seen(split)
+    records = []
+    if test_set in ("unseen", "all") and _restrict(unseen, obj_ids):
+        records += gt_records(path, _restrict(unseen, obj_ids))
+    seen = _restrict(seen, obj_ids)
+    if test_set in ("seen", "all") and seen:
+        mine, holdout = gt_records(path, seen), definition.raw.get("seen_holdout")
+        if holdout:
+            mine = split_holdout(mine, seen, int(holdout["frames_per_object"]),
+                                 int(holdout["seed"]))[0]
+        records += mine
+    return by_object(_in_targets(records, targets_path) if targets_path else records)
+
+
+def protocol_records(dataset: str, root: Path, split: str | None, test_set: str,
                      **options) -> list[QueryRecord]:
-    """Dispatch to the test set of ``dataset`` (``lm``, ``lmo`` or ``tless``)."""
+    """Dispatch to the test set of ``dataset`` (``lm``, ``lmo`` or ``tless``); any other name
+    needs ``definition=`` and gets :func:`definition_test_set`."""
     if dataset == "lm":
         return lm_test_set(root, split, test_set, **options)
     if dataset == "lmo":
         return lmo_test_set(root, split, test_set, **options)
     if dataset == "tless":
         return tless_test_set(root, test_set, **options)
-    raise ValueError(f"unknown dataset {dataset!r}; expected one of {sorted(SPLIT_DIRS)}")
+    if options.get("definition") is not None:
+        return definition_test_set(root, split, test_set, **options)
+    raise ValueError(f"unknown dataset {dataset!r}; expected one of {sorted(SPLIT_DIRS)} or a "
+                     f"definition")
