@@ -45,3 +45,19 @@ def test_recrop_bad_input(tmp_path, capsys):
     assert main([str(q), str(tmp_path / "o.h5"), "--size", "32"]) == 2
     assert "not templates" in capsys.readouterr().err
     assert not (tmp_path / "o.h5").exists()
+
+
+def test_templates_clipped_by_the_render_box_are_named(tmp_path, capsys):
+    """A template whose object touches the border was clipped by the render box: its box crop is
+    of the clipped object, which a photo's box crop of the whole object does not match."""
+    from template_bank import save_bank
+
+    rows = trainbanks.render_rows((1, 2), 32, level=1)
+    rows["mask"][:3, :, :2] = 1  # object 1: three templates reach the left border
+    rows["depth_mm"][:3, :, :2] = 400.0
+    src = tmp_path / "t.h5"
+    save_bank(src, "templates", trainbanks.bankgen.objects((1, 2)), rows, config={},
+              producer="test")
+    assert main([str(src), str(tmp_path / "c.h5"), "--size", "32", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "object 1: 3 of" in err and "box_side_mm" in err and "object 2" not in err

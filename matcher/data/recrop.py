@@ -35,6 +35,8 @@ def recrop_rows(bank: Bank, rows: range, size: int, scale: float) -> dict:
     out.update(rgb=np.zeros((len(rows), size, size, 3), np.uint8),
                mask=np.zeros((len(rows), size, size), np.uint8),
                depth_mm=np.zeros((len(rows), size, size), np.float32), K=np.zeros_like(K))
+    out["clipped"] = (mask[:, 0].any(axis=1) | mask[:, -1].any(axis=1) | mask[:, :, 0].any(axis=1)
+                      | mask[:, :, -1].any(axis=1))  # the object touches the render's border
     for i, r in enumerate(rows):
         try:
             box = mask_box(mask[i])
@@ -70,10 +72,28 @@ def recrop(src, dst, size: int, scale: float = 1.0, block: int = 256,
                     producer="matcher.recrop 1.0", overwrite=overwrite) as writer:
         for obj in bank.objects:
             writer.add_object(obj)
+        clipped = np.zeros(0, bool)
         for s in tqdm(range(0, len(bank), block), desc="recrop", unit="block",
                       disable=not progress):
-            writer.append(recrop_rows(bank, range(s, min(len(bank), s + block)), size, scale))
+            rows = recrop_rows(bank, range(s, min(len(bank), s + block)), size, scale)
+            clipped = np.concatenate([clipped, rows.pop("clipped")])
+            writer.append(rows)
+    warn_clipped(src, bank.read("obj_id"), clipped)
     return writer.path
+
+
+def warn_clipped(src, obj_ids: np.ndarray, clipped: np.ndarray) -> None:
+    """Templates whose object touches the render's border: their mask box is the clipped
+    object's, not the whole object's, so the box crop of such a template does not match the
+    box crop of a photo that shows the whole object (the virtual-box crop clips both alike)."""
+    for obj in np.unique(obj_ids):
+        n = int(clipped[obj_ids == obj].sum())
+        if n:
+            print(f"matcher.recrop: warning: {src}: object {int(obj)}: {n} of "
+                  f"{int((obj_ids == obj).sum())} templates touch the render's border (the "
+                  f"object is larger than the render box); their box crops are of the clipped "
+                  f"object: render with box_side_mm above its diameter (scripts/render.py "
+                  f"--set box_side_mm=...)", file=sys.stderr)
 
 
 def main(argv=None) -> int:

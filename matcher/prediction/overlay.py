@@ -30,7 +30,8 @@ class Mesh:
 
 
 def find_mesh(obj_id: int, units: str, models_dir, bank_config: dict) -> Mesh | None:
-    """``obj_XXXXXX.ply`` of ``models_dir`` (else of the folder the bank was rendered from),
+    """``obj_XXXXXX.ply`` of ``models_dir`` (else of the folder the bank was rendered from, or
+    the PLY file itself when the bank was rendered from one file),
     converted from ``units`` (the bank's ``ObjectInfo.mesh_units``) to mm and recentred as the
     renderer did (``recenter``: bounding-box centre at the origin);
     None when there is none (the overlay then draws axes)."""
@@ -40,8 +41,10 @@ def find_mesh(obj_id: int, units: str, models_dir, bank_config: dict) -> Mesh | 
     for folder in folders:
         if not folder or scale is None:
             continue
-        path = Path(str(folder)) / f"obj_{obj_id:06d}.ply"
-        if path.is_file():
+        path = Path(str(folder))
+        if path.is_dir():  # a BOP models folder; else a single mesh file (one-object bank)
+            path = path / f"obj_{obj_id:06d}.ply"
+        if path.is_file() and path.suffix.lower() == ".ply":
             try:
                 mesh = read_ply(path)
             except (PlyError, BopFormatError, OSError):

@@ -1,0 +1,163 @@
+"""Issue 15's targets: the bop_mini real instances from their 2D boxes alone, and the time of one
+prediction on a 640x480 image.
+
+    python benchmarks/predict.py --out out/predict_bench [--checkpoint pretrained] \\
+        [--bank out/predict_bench/lm_bank.h5] [--bop ../shared/data/bop_mini] [--repeats 7]
+
+Renders (once, unless ``--bank``) the LINEMOD can and cat at the model's input size on the upper
+hemisphere, icosphere level 3 (301 views) x 36 in-plane rotations (21,672 templates: box crops
+keep the in-plane angle), writes BOP default detections from the frames' ``scene_gt_info``
+boxes (``bbox_visib``, else ``bbox_obj``: what a detector gives, no pose), runs ``python -m
+matcher.predict`` on the LINEMOD cat frames 0, 32, 500 and the LM-O frame (can + cat), and
+scores the estimates against the ground truth: viewing-direction error (the paper's, Acc15),
+rotation and translation errors, recognition with ``--any-object``. Then times the prediction
+of one detection ``--repeats`` times in one process (medians of crop / network / search / pose).
+Output: ``OUT/predict.md`` and ``OUT/predict.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+FRAMES = {"lm": (6, [0, 32, 500]), "lmo": (2, [3])}  # split: (scene, images)
+OBJECTS = (5, 6)  # can, cat: the bop_mini objects with CAD models
+
+
+def detections(bop: Path, split: str) -> list[dict]:
+    scene, images = FRAMES[split]
+    folder = bop / split / "test" / f"{scene:06d}"
+    gt = json.loads((folder / "scene_gt.json").read_text())
+    info = json.loads((folder / "scene_gt_info.json").read_text())
+    dets = []
+    for im in images:
+        for g, i in zip(gt[str(im)], info[str(im)], strict=True):
+            if g["obj_id"] in OBJECTS:
+                dets.append({"scene_id": scene, "image_id": im, "category_id": g["obj_id"],
+                             "bbox": i.get("bbox_visib", i["bbox_obj"]), "score": 1.0,
+                             "time": 0.0, "gt_R": g["cam_R_m2c"], "gt_t": g["cam_t_m2c"]})
+    return dets
+
+
+def run(cmd) -> None:
+    print("$", " ".join(str(c) for c in cmd).replace(sys.executable, "python"), flush=True)
+    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True)
+
+
+def score(poses: list[dict], dets: list[dict], sym: dict) -> list[dict]:
+    from template_bank.pose_error import geodesic_deg, viewpoint_error_deg
+
+    rows = []
+    for p in (p for p in poses if p["rank"] == 0):
+        d = next(d for d in dets if (d["scene_id"], d["image_id"], d["category_id"]) ==
+                 (p["scene_id"], p["im_id"], p["det_obj_id"]))
+        R, t = np.array(p["R_m2c"]), np.array(p["t_m2c_mm"])
+        R_gt, t_gt = np.array(d["gt_R"]).reshape(3, 3), np.array(d["gt_t"])
+        rows.append({"scene_id": p["scene_id"], "im_id": p["im_id"], "obj_id": d["category_id"],
+                     "found_obj": p["obj_id"], "score": p["score"],
+                     "view_err_deg": float(viewpoint_error_deg(R, t, R_gt, t_gt,
+                                                               sym.get(d["category_id"]))),
+                     "rot_err_deg": float(geodesic_deg(R, R_gt)),
+                     "t_err_mm": float(np.linalg.norm(t - t_gt)), "depth_gt_mm": float(t_gt[2])})
+    return rows
+
+
+def timing(args, bank: Path, bop: Path) -> dict:
+    """One detection (the first LINEMOD cat frame), ``--repeats`` times in one process."""
+    from matcher.prediction.inputs import read_image
+    from matcher.prediction.predictor import Predictor
+
+    d = detections(bop, "lm")[0]
+    cam = json.loads((bop / "lm" / "test" / "000006" / "scene_camera.json").read_text())
+    K = np.array(cam[str(d["image_id"])]["cam_K"]).reshape(3, 3)
+    path = bop / "lm" / "test" / "000006" / "rgb" / f"{d['image_id']:06d}.png"
+    pred = Predictor(args.checkpoint, [bank], progress=False)
+    split, walls = [], []
+    for _ in range(args.repeats + 1):  # the first call warms up (numba, allocator)
+        t0 = time.perf_counter()
+        rgb = read_image(path)
+        p = pred.predict(rgb, K, d["bbox"], obj_id=d["category_id"])
+        walls.append(time.perf_counter() - t0)
+        split.append(p.timing)
+    med = {k: float(np.median([s[k] for s in split[1:]])) for k in split[0]}
+    return {"repeats": args.repeats, "median_s": med, "wall_median_s":
+            float(np.median(walls[1:])), "first_call_s": walls[0], "templates_searched":
+            int(len(pred.est.templates.select([d["category_id"]])))}
+
+
+def table(rows: list[dict]) -> list[str]:
+    out = ["| frame | object | found (any object) | view error | rotation error | "
+           "translation error (depth) | Acc15 |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['split']} {r['scene_id']}/{r['im_id']} | {r['obj_id']} | "
+                   f"{r['any_object']} | {r['view_err_deg']:.1f} deg | {r['rot_err_deg']:.1f} deg"
+                   f" | {r['t_err_mm']:.0f} mm ({r['depth_gt_mm']:.0f} mm) | "
+                   f"{'yes' if r['view_err_deg'] < 15 else 'no'} |")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="out/predict_bench")
+    ap.add_argument("--checkpoint", default="pretrained")
+    ap.add_argument("--bank", help="a rendered template bank of objects 5 and 6")
+    ap.add_argument("--bop", default=str(ROOT.parent / "shared" / "data" / "bop_mini"))
+    ap.add_argument("--inplane-steps", type=int, default=36)
+    ap.add_argument("--repeats", type=int, default=7)
+    args = ap.parse_args(argv)
+    from matcher.nets.checkpoint import read_config
+    from template_bank import Bank
+
+    out, bop, py = Path(args.out), Path(args.bop), sys.executable
+    out.mkdir(parents=True, exist_ok=True)
+    size = int(read_config(args.checkpoint)["model"]["input_size"])
+    bank = Path(args.bank) if args.bank else out / f"lm_bank_{size}.h5"
+    if not bank.exists():
+        run([py, ROOT / "scripts" / "render.py", "--models", bop / "lm" / "models", "--obj-ids",
+             "5,6", "--preset", "custom", "--level", "3", "--hemisphere", "upper",
+             "--inplane-steps", args.inplane_steps, "--size", size, "--out", bank])
+    with Bank(bank) as b:
+        sym = {o.obj_id: o.symmetry for o in b.objects}
+    rows = []
+    for split in FRAMES:
+        dets = detections(bop, split)
+        (out / f"dets_{split}.json").write_text(json.dumps(dets))
+        found = {}
+        for any_obj in (False, True):
+            dest = out / f"pred_{split}{'_any' if any_obj else ''}"
+            run([py, "-m", "matcher.predict", "--checkpoint", args.checkpoint, "--bank", bank,
+                 "--bop", bop / split / "test", "--detections", out / f"dets_{split}.json",
+                 "--out", dest, "--overwrite", "--topk", "5", "--quiet",
+                 *(["--any-object", "--no-overlays"] if any_obj else [])])
+            scored = score(json.loads((dest / "poses.json").read_text()), dets, sym)
+            found[any_obj] = scored
+        for r, a in zip(found[False], found[True], strict=True):
+            rows.append({**r, "split": split, "any_object": a["found_obj"] == a["obj_id"]})
+    speed = timing(args, bank, bop)
+    acc = sum(r["view_err_deg"] < 15 for r in rows)
+    result = {"checkpoint": args.checkpoint, "bank": str(bank), "instances": rows,
+              "acc15": f"{acc} / {len(rows)}", "timing": speed}
+    (out / "predict.json").write_text(json.dumps(result, indent=1) + "\n")
+    med = speed["median_s"]
+    lines = [f"# matcher.predict on bop_mini from 2D boxes ({args.checkpoint})", "",
+             f"Bank: `{bank}` (box-cropped at {size} px). Acc15 **{acc} / {len(rows)}**.", "",
+             *table(rows), "",
+             f"One detection on a 640x480 photo ({speed['templates_searched']} templates of the "
+             f"object searched), medians of {speed['repeats']}: crop {med['crop_s'] * 1e3:.1f} "
+             f"ms, network {med['network_s'] * 1e3:.1f} ms, search {med['search_s'] * 1e3:.1f} "
+             f"ms, pose {med['pose_s'] * 1e3:.1f} ms; with reading the image "
+             f"{speed['wall_median_s'] * 1e3:.0f} ms (first call {speed['first_call_s']:.2f} s)."]
+    (out / "predict.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
