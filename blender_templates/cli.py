@@ -3,8 +3,11 @@
 
 Exit codes: 0 success; 1 runtime failure (Blender error; ``OUT.partial`` is kept for
 ``--resume``); 2 bad arguments or bad input, including options that do not apply and an ``--out``
-that another writer holds (nothing is left behind); 130 interrupted (Ctrl-C / SIGINT; 143 for
-SIGTERM): ``OUT.partial`` is kept for ``--resume`` when it has committed rows, else removed.
+that another writer holds (nothing is left behind; every object is checked before the bank is
+opened, but a refusal met while rendering, e.g. an empty template, after rows were committed
+keeps ``OUT.partial`` for ``--resume`` and the message says so); 130 interrupted (Ctrl-C /
+SIGINT; 143 for SIGTERM): ``OUT.partial`` is kept for ``--resume`` when it has committed rows,
+else removed.
 """
 
 from __future__ import annotations
@@ -39,7 +42,8 @@ presets (icosphere level / hemisphere / in-plane steps; 400 mm):
   tless-dense 4/full/36 (2562x36)   custom: --level --hemisphere --inplane-steps --distance-mm
 
 exit codes: 0 ok, 1 runtime failure (OUT.partial kept: rerun with --resume), 2 bad arguments
-or bad input (nothing written), 130 interrupted (OUT.partial kept if it has rows, else removed)
+or bad input (nothing written; met while rendering after rows were committed: OUT.partial
+kept), 130 interrupted (OUT.partial kept if it has rows, else removed)
 """
 
 
@@ -111,7 +115,8 @@ def _add_images_args(p: argparse.ArgumentParser) -> None:
                                                          "for the Base network)")
     g.add_argument("--box-side-mm", type=float,
                    help="side of the virtual square around the object that spans the crop "
-                        "(default 200)")
+                        "(default 200); a larger object is rendered clipped, as its query "
+                        "crops are")
     g.add_argument("--full-frame", action="store_true",
                    help="render whole camera images (default 640x480 LINEMOD K) instead of "
                         "crops")

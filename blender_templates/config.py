@@ -62,7 +62,16 @@ DEFAULT_CONFIG: dict = {
     # ---- outputs
     "mask_alpha": 0.5,  # a pixel is in the mask when its coverage (alpha) >= this
     # ---- geometry checks and batching
-    "max_outside_fraction": 0.2,  # refuse an object when more of its vertices fall outside a view
+    # An object larger than the virtual box (LM iron 278 mm, lamp 283 mm at 200 mm) is rendered
+    # clipped at the crop border, as its query crops are (fit.py; recorded in config "clipped").
+    # Refused as mistakes: a diameter (mm) below / above these multiples of box_side_mm (of a
+    # full frame: the side of the square its image shows at the camera distance), i.e. wrong
+    # units (10 mm .. 1000 mm at the 200 mm box) ...
+    "min_diameter_boxes": 0.05,
+    "max_diameter_boxes": 5.0,
+    # ... and nearly all of the object outside the image: more than this fraction of its
+    # vertices outside in every view, even the best one (a 280 mm ball at the 200 mm box: 59 %)
+    "max_outside_fraction": 0.9,
     "batch_rows": 16,  # rows per BankWriter.append
 }
 

@@ -1,9 +1,10 @@
 """Errors of ``blender_templates`` and the exit codes the command line maps them to.
 
 ``InputError``: something the user passed is unusable (missing or unsupported file, empty or
-degenerate mesh, NaN vertices, implausible units, missing texture, object outside the crop, bad
-option value). It is raised before or while rendering and maps to exit code 2; the half-written
-bank is removed. ``RenderError``: Blender failed while rendering or reading results back (exit 1;
+degenerate mesh, NaN vertices, implausible units, missing texture, an object out of proportion to
+the crop, bad option value). It is raised before or while rendering and maps to exit code 2; the
+half-written bank is removed unless it holds committed rows (then ``OUT.partial`` is kept for
+``--resume``). ``RenderError``: Blender failed while rendering or reading results back (exit 1;
 ``OUT.partial`` is kept so that ``--resume`` can continue).
 """
 

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from template_bank.poses import project, transform
 from template_bank.sphere import icosphere
 
 
@@ -47,30 +46,45 @@ class FitReport:
 
 
 def check_fit(vertices_mm: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, K: np.ndarray,
-              width: int, height: int, max_vertices: int = 4000) -> FitReport:
-    """Project (a subsample of) the mesh into every view: (N, 3, 3) R, (N, 3) t mm, K px."""
+              width: int, height: int, max_vertices: int = 4000,
+              chunk_views: int = 128) -> FitReport:
+    """Project (a subsample of) the mesh into every view: (N, 3, 3) R, (N, 3) t mm, K px.
+
+    Vectorized over ``chunk_views`` views at a time (about 1 s for the 21672 templates of the
+    tless preset at 4000 vertices)."""
     v = np.asarray(vertices_mm, dtype=np.float64)
     if len(v) > max_vertices:
         v = v[np.linspace(0, len(v) - 1, max_vertices).astype(np.int64)]
-    R = np.asarray(R_m2c).reshape(-1, 3, 3)
-    t = np.asarray(t_m2c).reshape(-1, 3)
-    outside = np.zeros(len(R))
-    overflow = np.zeros(len(R))
-    behind = np.zeros(len(R), bool)
-    origin_off = np.zeros(len(R), bool)
-    for i in range(len(R)):
-        X = transform(R[i], t[i], v)
-        behind[i] = bool((X[:, 2] <= 1e-6).any())
-        uv = project(K, X[X[:, 2] > 1e-6])
-        lo = np.maximum(-0.5 - uv, 0.0)
-        hi = np.maximum(uv - [width - 0.5, height - 0.5], 0.0)
-        over = np.maximum(lo, hi).max(axis=1) if len(uv) else np.zeros(0)
-        outside[i] = float((over > 0).mean()) if len(uv) else 1.0
-        overflow[i] = float(over.max(initial=0.0))
-        if len(uv) and t[i, 2] > 0:
-            o = project(K, t[i][None])[0]
-            origin_off[i] = bool((o < uv.min(axis=0) - 2).any() or (o > uv.max(axis=0) + 2).any())
-    return FitReport(outside, overflow, behind, origin_off)
+    R = np.asarray(R_m2c, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t_m2c, dtype=np.float64).reshape(-1, 3)
+    K = np.asarray(K, dtype=np.float64)
+    parts = [_fit_chunk(v, R[s:s + chunk_views], t[s:s + chunk_views], K, width, height)
+             for s in range(0, len(R), chunk_views)]
+    if not parts:
+        return FitReport(np.zeros(0), np.zeros(0), np.zeros(0, bool), np.zeros(0, bool))
+    return FitReport(*(np.concatenate(p) for p in zip(*parts, strict=True)))
+
+
+def _fit_chunk(v, R, t, K, width, height) -> tuple[np.ndarray, ...]:
+    """(outside_fraction, overflow_px, behind, origin_off) of the views R (n, 3, 3), t (n, 3)."""
+    P, q = K @ R, t @ K.T  # K's last row is (0, 0, 1): the third coordinate stays z (mm)
+    uvw = v @ P.transpose(0, 2, 1) + q[:, None, :]  # (n, V, 3): (u z, v z, z)
+    z = uvw[..., 2]
+    front = z > 1e-6
+    inv = 1.0 / np.where(front, z, 1.0)
+    u, w = uvw[..., 0] * inv, uvw[..., 1] * inv  # (n, V) px
+    over = np.maximum(np.maximum(-0.5 - u, u - (width - 0.5)),
+                      np.maximum(-0.5 - w, w - (height - 0.5)))
+    over = np.where(front, np.maximum(over, 0.0), 0.0)  # px beyond the border (0: inside)
+    n_front = front.sum(axis=1)
+    outside = np.where(n_front > 0, (over > 0).sum(axis=1) / np.maximum(n_front, 1), 1.0)
+    box = [np.where(front, c, fill).min(axis=1) if fill > 0 else
+           np.where(front, c, fill).max(axis=1)
+           for c in (u, w) for fill in (np.inf, -np.inf)]  # u min, u max, v min, v max
+    o = q[:, :2] / np.where(q[:, 2] > 0, q[:, 2], 1.0)[:, None]  # the origin, px
+    off = ((o[:, 0] < box[0] - 2) | (o[:, 0] > box[1] + 2) | (o[:, 1] < box[2] - 2)
+           | (o[:, 1] > box[3] + 2)) & (n_front > 0) & (t[:, 2] > 0)
+    return outside, over.max(axis=1), ~front.all(axis=1), off
 
 
 def geometry_digest(vertices: np.ndarray, faces: np.ndarray) -> str:

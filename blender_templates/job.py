@@ -1,8 +1,11 @@
 """A render job: objects x viewpoints -> one validated template bank (or one shard of it).
 
-One Blender session per job: the scene is built once, each object is imported once, the camera
-moves between templates, and rows are streamed to :class:`template_bank.BankWriter` in batches
-of ``batch_rows`` (memory stays flat). ``resume=True`` continues ``OUT.partial`` (or appends
+One Blender session per job: the scene is built once; before the bank is opened, every object
+is imported and checked in every view (:func:`check_objects`, :mod:`fit`: refusals of real
+mistakes, the clipping record of objects larger than the virtual box), the first one to render
+staying in the scene; then the camera moves between templates and rows are streamed to
+:class:`template_bank.BankWriter` in batches of ``batch_rows`` (memory stays flat), each object
+imported once more (but the first). ``resume=True`` continues ``OUT.partial`` (or appends
 nothing to a finished ``OUT``), skipping the templates already committed.
 """
 
@@ -22,9 +25,9 @@ from template_bank.pose_error import view_dir_from_pose
 from template_bank.poses import apply_inplane
 from template_bank.sphere import TemplateViews, ViewpointSpec
 
-from . import __version__, inplane, interrupt
+from . import __version__, fit, inplane, interrupt
 from .errors import InputError
-from .geometry import check_fit
+from .fit import Camera
 from .mesh_source import MeshSource
 from .outputs import finalize
 from .plan import Group, existing_keys, remaining, shard_groups
@@ -73,19 +76,22 @@ class JobResult:
                 f"{self.size_bytes / 2**20:.1f} MiB")
 
 
-def image_camera(cfg: dict, distance_mm: float) -> tuple[np.ndarray, int, int]:
-    """(K, width, height) of the stored templates: the crop camera, or the full frame."""
+def image_camera(cfg: dict, distance_mm: float) -> Camera:
+    """The camera of the stored templates: the crop camera, or the full frame."""
     if cfg["full_frame"]:
         width, height = (int(v) for v in cfg["full_frame_size"])
-        return np.asarray(cfg["full_frame_K"], dtype=np.float64), width, height
+        return Camera(np.asarray(cfg["full_frame_K"], dtype=np.float64), width, height,
+                      distance_mm, full_frame=True)
     size = int(cfg["size_px"])
-    return template_K(size, distance_mm, cfg["box_side_mm"]), size, size
+    return Camera(template_K(size, distance_mm, cfg["box_side_mm"]), size, size, distance_mm)
 
 
-def bank_config(job: Job, cfg: dict, engine: dict) -> dict:
-    """What is stored in /meta/config (and must match on --resume)."""
+def bank_config(job: Job, cfg: dict, engine: dict, clipped: dict | None = None) -> dict:
+    """What is stored in /meta/config (and must match on --resume). ``clipped``: obj_id (str)
+    -> :func:`fit.clip_record` of the objects that overflow the image; it depends on the meshes,
+    viewpoints and camera only, so a resume or another shard of the same job computes the same."""
     vp = job.viewpoints
-    return {"render": cfg, "engine": engine, "models": job.models,
+    return {"render": cfg, "engine": engine, "models": job.models, "clipped": clipped or {},
             "obj_ids": [s.obj_id for s in job.sources], "units": job.sources[0].units,
             "recenter": job.recenter,
             "viewpoints": {"preset": job.preset, "level": vp.level, "hemisphere": vp.hemisphere,
@@ -93,34 +99,21 @@ def bank_config(job: Job, cfg: dict, engine: dict) -> dict:
             "shard": {"num_shards": job.num_shards, "shard_index": job.shard_index}}
 
 
-def _check_object_fits(loaded, views: TemplateViews, rows: np.ndarray, K, width, height,
-                       cfg: dict) -> list[str]:
-    """Refuse objects that leave the image; returns warnings for slightly clipped ones."""
-    label = loaded.source.label
-    fit = check_fit(loaded.vertices_mm, views.R_m2c[rows], views.t_m2c[rows], K, width, height)
-    if fit.behind.any():
-        i = int(np.argmax(fit.behind))
-        raise InputError(f"{label}: the camera at {views.t_m2c[rows[i]][2]:.0f} mm is inside "
-                         f"or behind the object (view_id {views.view_id[rows[i]]}); wrong "
-                         f"--units, or use a larger --distance-mm")
-    if fit.origin_off.any():
-        i = int(np.argmax(fit.origin_off))
-        raise InputError(f"{label}: the object origin is not on the object (it projects outside "
-                         f"the object in view_id {views.view_id[rows[i]]}); templates look at the "
-                         f"origin, so pass --recenter to move it to the bounding-box centre")
-    worst = int(np.argmax(fit.outside_fraction))
-    if fit.outside_fraction[worst] > cfg["max_outside_fraction"]:
-        raise InputError(f"{label}: the object falls outside the {width}x{height} image: "
-                         f"{fit.outside_fraction[worst]:.0%} of its vertices project outside "
-                         f"in view_id {views.view_id[rows[worst]]} (limit "
-                         f"{cfg['max_outside_fraction']:.0%}); check --units, or use a larger "
-                         f"box_side_mm / --distance-mm, or --recenter")
-    clipped = fit.overflow_px > 0
-    if clipped.any():
-        return [f"{label}: reaches beyond the image border in {int(clipped.sum())} of "
-                f"{len(rows)} templates (by up to {fit.overflow_px.max():.1f} px); those "
-                f"templates are clipped, as in the reference protocol"]
-    return []
+def check_objects(job: Job, renderer, views: TemplateViews, camera: Camera,
+                  cfg: dict, first: int = 0) -> tuple[dict, list[str]]:
+    """Load every object of the job once and check it in every view (:mod:`fit`) before the
+    bank is opened, so a refusal writes nothing; returns (clipping records by obj_id as str,
+    warnings). All objects, not only this shard's: every shard stores the same config. Object
+    ``first`` is loaded last, so the render starts with it in the scene (no second import)."""
+    records = {}
+    for index in [i for i in range(len(job.sources)) if i != first] + [first]:
+        interrupt.check()
+        loaded = renderer.set_object(job.sources[index], job.recenter)
+        records[index] = fit.check_object(loaded.source.label, loaded.vertices_mm,
+                                          loaded.info.diameter_mm, views, camera, cfg)
+    clipped = {i: r for i, r in sorted(records.items()) if r is not None}
+    return ({str(job.sources[i].obj_id): r for i, r in clipped.items()},
+            [fit.clip_warning(job.sources[i].label, r, camera) for i, r in clipped.items()])
 
 
 def _row(out: dict, views: TemplateViews, row: int, obj_id: int, K: np.ndarray) -> dict:
@@ -156,8 +149,11 @@ def _render_group(renderer, group: Group, views: TemplateViews, K, width, height
 
 
 class _Batch:
+    """Rows of one object (``info``, declared to the writer with its first committed batch, so
+    that a refused object leaves no declaration behind) written ``size`` at a time."""
+
     def __init__(self, writer: BankWriter, size: int):
-        self.writer, self.size, self.rows = writer, size, []
+        self.writer, self.size, self.rows, self.info = writer, size, [], None
 
     def add(self, row: dict) -> None:
         self.rows.append(row)
@@ -166,13 +162,14 @@ class _Batch:
 
     def flush(self) -> None:
         if self.rows:
+            self.writer.add_object(self.info)
             self.writer.append({k: np.stack([r[k] for r in self.rows]) for k in self.rows[0]})
             self.rows = []
 
 
-def _open_writer(job: Job, config: dict, height: int, width: int, blender: str) -> BankWriter:
+def _open_writer(job: Job, config: dict, camera: Camera, blender: str) -> BankWriter:
     try:
-        return BankWriter(job.out, "templates", (height, width), config=config,
+        return BankWriter(job.out, "templates", (camera.height, camera.width), config=config,
                           producer=PRODUCER, versions={"blender": blender},
                           mode="resume" if job.resume else "create", overwrite=job.overwrite)
     except BankError as err:
@@ -185,52 +182,75 @@ def run_job(job: Job, cfg: dict) -> JobResult:
 
     start = time.perf_counter()
     views = job.viewpoints.views()
-    K, width, height = image_camera(cfg, job.viewpoints.distance_mm)
-    use_canvas = cfg["inplane"] == "rotate" and job.viewpoints.inplane_steps > 1
-    canvas = inplane.canvas_for(K, width, height) if use_canvas else None
-    renderer = Renderer(cfg, width, height)
-    writer = _open_writer(job, bank_config(job, cfg, renderer.engine_info), height, width,
-                          renderer.engine_info["blender"])
-    had_rows = writer.num_rows > 0
-    warnings: list[str] = []
+    camera = image_camera(cfg, job.viewpoints.distance_mm)
     try:
         groups = shard_groups(len(job.sources), views, job.num_shards, job.shard_index)
-        obj_ids = [s.obj_id for s in job.sources]
-        done = existing_keys(writer.existing("obj_id", "level", "view_id", "inplane_deg"))
-        todo, skipped = remaining(groups, obj_ids, views, done)
-        total = sum(len(g.rows) for g in groups)
-        rendered = _render_all(job, cfg, renderer, writer, views, todo, (K, width, height),
-                               canvas, Progress(total, skipped, enabled=job.progress), warnings)
-        interrupt.check()
-        out = writer.close()
-    except InputError:
-        writer.abort()
-        if not had_rows:
-            writer.partial.unlink(missing_ok=True)
-        raise
-    except ValueError as err:  # resume plan mismatch
-        writer.abort()
-        raise InputError(f"{job.out}: {err}") from err
-    except BaseException:
-        writer.abort()  # OUT.partial stays for --resume
-        raise
+    except ValueError as err:
+        raise InputError(str(err)) from err
+    renderer = Renderer(cfg, camera.width, camera.height)
+    try:
+        first = groups[0].obj_index if groups else 0
+        clipped, warnings = check_objects(job, renderer, views, camera, cfg, first)
+        writer = _open_writer(job, bank_config(job, cfg, renderer.engine_info, clipped), camera,
+                              renderer.engine_info["blender"])
+        out, total, rendered = _write(job, cfg, renderer, writer, views, groups, camera,
+                                      warnings)
     finally:
         renderer.close()
     return JobResult(out, total, rendered, time.perf_counter() - start, os.path.getsize(out),
                      renderer.engine_info, warnings)
 
 
-def _render_all(job, cfg, renderer, writer, views, todo, camera, canvas, progress,
+def _write(job, cfg, renderer, writer, views, groups, camera, warnings) -> tuple[Path, int, int]:
+    """Render the rows the bank lacks and close it: (OUT, rows of the shard, rows rendered).
+
+    An input refusal met here (e.g. an empty template) removes OUT.partial when it holds no
+    committed row (nothing written), and keeps it for --resume, saying so, when it does."""
+    try:
+        obj_ids = [s.obj_id for s in job.sources]
+        done = existing_keys(writer.existing("obj_id", "level", "view_id", "inplane_deg"))
+        todo, skipped = remaining(groups, obj_ids, views, done)
+        total = sum(len(g.rows) for g in groups)
+        rendered = _render_all(job, cfg, renderer, writer, views, todo, camera,
+                               Progress(total, skipped, enabled=job.progress), warnings)
+        interrupt.check()
+        return writer.close(), total, rendered
+    except InputError as err:
+        rows = writer.num_rows
+        writer.abort()
+        if rows == 0:
+            writer.partial.unlink(missing_ok=True)
+            raise
+        raise InputError(f"{err} ({writer.partial} is kept with the {rows} templates committed "
+                         f"before this: fix the cause and rerun with --resume to continue)"
+                         ) from err
+    except ValueError as err:  # resume plan mismatch
+        writer.abort()
+        raise InputError(f"{job.out}: {err}") from err
+    except BaseException:
+        writer.abort()  # OUT.partial stays for --resume
+        raise
+
+
+def _object(renderer, source, recenter: bool):
+    """``source`` in the scene: the object :func:`check_objects` left loaded, or a fresh import."""
+    loaded = renderer.loaded
+    if loaded is None or loaded.source is not source:
+        loaded = renderer.set_object(source, recenter)
+    return loaded
+
+
+def _render_all(job, cfg, renderer, writer, views, todo, camera: Camera, progress,
                 warnings) -> int:
-    K, width, height = camera
+    K, width, height = camera.K, camera.width, camera.height
+    use_canvas = cfg["inplane"] == "rotate" and job.viewpoints.inplane_steps > 1
+    canvas = inplane.canvas_for(K, width, height) if use_canvas else None
     batch = _Batch(writer, int(cfg["batch_rows"]))
     rendered = 0
     for obj_index in sorted({g.obj_index for g in todo}):
         groups = [g for g in todo if g.obj_index == obj_index]
-        loaded = renderer.set_object(job.sources[obj_index], job.recenter)
-        writer.add_object(loaded.info)
-        rows = np.concatenate([g.rows for g in groups])
-        warnings += _check_object_fits(loaded, views, rows, K, width, height, cfg)
+        loaded = _object(renderer, job.sources[obj_index], job.recenter)
+        batch.info = loaded.info
         if canvas is not None:
             renderer.set_intrinsics(canvas.K, canvas.width, canvas.height)
         else:
@@ -243,7 +263,8 @@ def _render_all(job, cfg, renderer, writer, views, todo, camera, canvas, progres
                     raise InputError(
                         f"{loaded.source.label}: empty template (view_id "
                         f"{views.view_id[row]}, in-plane {views.inplane_deg[row]:g} deg): the "
-                        f"object is not visible in the image (outside the crop?)")
+                        f"object covers no pixel of the image (outside it, or thinner than a "
+                        f"pixel)")
                 batch.add(_row(out, views, row, loaded.info.obj_id, K))
             rendered += len(outs)
             progress.update(len(outs))
