@@ -71,10 +71,11 @@ def reference_search(bank: torch.Tensor, masks: torch.Tensor, q: torch.Tensor, d
     return kept.flatten(1).sum(1) / masks.flatten(1).sum(1).clamp(min=1)
 
 
-def read_floor_ms(bits: np.ndarray, repeats: int) -> float:
-    """One pass over the stored 16-bit words (a max-reduction: vectorised, all threads)."""
-    words = torch.from_numpy(bits.view(np.int16))
-    return median_ms(lambda: words.max(), repeats)
+def read_floor_ms(store: kernels.CellStore, repeats: int) -> float:
+    """One pass over the bytes a search reads (cell values, and the int8 store's per-cell
+    scales) as 16-bit words (a max-reduction: vectorised, all threads)."""
+    parts = [torch.from_numpy(x.view(np.int16)) for x in (store.vals, store.scale)]
+    return median_ms(lambda: [p.max() for p in parts], repeats)
 
 
 def feature_rate(name: str, n_img: int = 32, batch: int = 16) -> float:
@@ -111,7 +112,7 @@ def bench_size(n: int, repeats: int, n_single: int, rng) -> dict:
     res["ms_reference"] = median_ms(lambda: reference_search(bank, tm, qt[0]), max(1, repeats // 2))
     res["reference_MB"] = 2 * bank.numel() * 4 / 1e6  # the bank + the per-query copy, fp32
     if index.backend == "numba":
-        res["ms_read_floor"] = read_floor_ms(index._store.bits, repeats)
+        res["ms_read_floor"] = read_floor_ms(index._store, repeats)
     return res
 
 

@@ -12,7 +12,8 @@ float dtype, unnormalised. Scores follow ``matcher.search.similarity`` exactly (
 ablation switches ``use_mask``, ``use_occlusion``, ``delta``); template ids are row numbers of the
 index.
 
-Backends: ``"numba"`` (CPU: one fused pass, bf16 cell store; ``matcher/search/kernels.py``) and
+Backends: ``"numba"`` (CPU: one fused pass over a bf16 or int8 cell store, ``store=``;
+``matcher/search/kernels.py`` states both quantisation rules) and
 ``"torch"`` (any device, float16 on CUDA / float32 on CPU; ``matcher.search.similarity``, blocked
 over templates). ``"auto"`` picks numba on CPU when installed. The numba store keeps each template's
 mask span only; ``unmasked=True`` also keeps every cell, which the "without M" ablation needs.
@@ -56,8 +57,11 @@ def _unit_cells(maps: np.ndarray) -> np.ndarray:
 class SearchIndex:
     def __init__(self, maps, masks=None, obj_ids=None, *, backend: str = "auto",
                  device: str | torch.device = "cpu", batch: int = 64, unmasked: bool = False,
-                 dtype: torch.dtype | None = None):
+                 dtype: torch.dtype | None = None, store: str = "bf16"):
         maps = _np(maps)
+        if store not in kernels.KINDS:
+            raise ValueError(f"store must be one of {kernels.KINDS}, not {store!r}")
+        self.store = store  # numba backend's cell store: "bf16" (default) or "int8"
         self._dtype = dtype  # torch backend: None = float16 on CUDA, float32 on CPU
         self.is_global = maps.ndim == 2
         if maps.ndim not in (2, 4):
@@ -99,9 +103,10 @@ class SearchIndex:
         if self.backend == "numba":
             # normalised block by block inside build: no float32 copy of the whole bank
             raw = maps.reshape(n, self.channels, -1)
-            self._store = kernels.CellStore.build(raw, flat, masked=True, normalize=_unit_cells)
+            build = kernels.CellStore.build
+            self._store = build(raw, flat, masked=True, normalize=_unit_cells, kind=self.store)
             # every cell, for the "without M" ablation only (twice the memory otherwise unused)
-            self._full = (kernels.CellStore.build(raw, flat, masked=False, normalize=_unit_cells)
+            self._full = (build(raw, flat, masked=False, normalize=_unit_cells, kind=self.store)
                           if self.unmasked else None)
         else:
             cells = _unit_cells(maps)

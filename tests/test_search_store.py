@@ -1,0 +1,132 @@
+"""matcher.search.kernels cell stores: the int8 and bf16 stores against the fp32 reference.
+
+Exact where the store is exact (the kernel scores equal a float64 computation on the decoded
+cells; masks round-trip), agreement rates where quantisation may swap near-ties.
+"""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from matcher.search import kernels  # noqa: E402
+from matcher.search.search_index import SearchIndex  # noqa: E402
+from matcher.search.similarity import sim_star  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="the CPU kernels need numba")
+
+
+def unit(x):
+    x = x.reshape(len(x), x.shape[1], -1)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
+
+
+def near_tie_bank(rng, views=60, variants=8, c=16, h=12, w=12, q=48, spread=0.35):
+    """Groups of templates that are small perturbations of one map (like neighbouring views
+    and in-plane steps): their scores differ by little, so quantisation can swap them."""
+    base = rng.standard_normal((views, 1, c, h, w)).astype(np.float32)
+    t = (base + spread * rng.standard_normal((views, variants, c, h, w))).reshape(-1, c, h, w)
+    yy, xx = np.mgrid[:h, :w]
+    cy, cx, r = rng.uniform(4, 8, (3, len(t), 1, 1))
+    m = (((yy - cy) ** 2 + (xx - cx) ** 2) <= (r * 0.8) ** 2).astype(np.uint8)
+    src = rng.integers(0, len(t), q)
+    qs = t[src] + 0.6 * rng.standard_normal((q, c, h, w)).astype(np.float32)
+    occluded = rng.random((q, 1, h, w)) < 0.3
+    qs = np.where(occluded, rng.standard_normal(qs.shape).astype(np.float32), qs)
+    return t, m, qs
+
+
+def fp32_scores(t, m, qs, delta=0.2):
+    return sim_star(torch.from_numpy(qs), torch.from_numpy(t), torch.from_numpy(m).float(),
+                    delta).numpy()
+
+
+def decoded_scores(store, qs, c, hw, delta=0.2):
+    """float64 Sim* of the decoded cells: what the kernel must compute from this store."""
+    cells = np.stack([store.cells(n, c, hw) for n in range(len(store.span))]).astype(np.float64)
+    masks = np.stack([store.mask_of(n, hw) for n in range(len(store.span))]).astype(np.float64)
+    cos = np.einsum("qci,nci->qni", unit(qs).astype(np.float32).astype(np.float64), cells)
+    kept = np.where(cos > delta, cos, 0.0) * masks[None]
+    count = masks.sum(1)
+    return np.where(count > 0, kept.sum(2) / np.maximum(count, 1), 0.0)
+
+
+def test_int8_quantisation_rule():
+    rng = np.random.default_rng(0)
+    cells = unit(rng.standard_normal((50, 16, 9)).astype(np.float32))
+    cells[3, :, 2] = 0.0  # a zero cell
+    v, scale = kernels.quantize_int8(cells)
+    assert v.dtype == np.int8 and scale.dtype == np.float32
+    peak = np.abs(v.astype(int)).max(1)
+    assert (peak[cells.any(1)] == 127).all()  # each nonzero cell uses the full int8 range
+    assert v[3, :, 2].tolist() == [0] * 16 and scale[3, 2] == 1.0
+    decoded = v * scale[:, None]
+    norms = np.linalg.norm(decoded, axis=1)[cells.any(1)]
+    np.testing.assert_allclose(norms, 1.0, atol=1e-6)  # unit norm again
+    cos = (decoded * cells).sum(1)[cells.any(1)]
+    assert cos.min() > 1 - 2e-4  # only the direction moves, by < 1.2 degrees
+
+
+@pytest.mark.parametrize("kind", kernels.KINDS)
+def test_store_round_trip_and_exact_scores(kind):
+    rng = np.random.default_rng(1)
+    t, m, qs = near_tie_bank(rng, views=10, variants=4, q=6)
+    m[5] = 0  # empty mask: score 0
+    m[6, :3] = 0
+    index = SearchIndex(t, m, backend="numba", store=kind)
+    hw = m[0].size
+    for n in range(len(t)):
+        assert index._store.mask_of(n, hw).tolist() == m[n].ravel().tolist()
+    got = index.scores(qs)
+    ref = decoded_scores(index._store, qs, t.shape[1], hw)
+    np.testing.assert_allclose(got, ref, atol=2e-6)  # the kernel is exact on its store
+    assert got[:, 5].tolist() == [0.0] * len(qs)
+    np.testing.assert_allclose(got, fp32_scores(t, m, qs), atol=5e-3)  # quantisation error
+
+
+@pytest.mark.parametrize("kind", kernels.KINDS)
+def test_top1_agreement_with_fp32(kind):
+    rng = np.random.default_rng(2)
+    agree = total = 0
+    for _ in range(3):
+        t, m, qs = near_tie_bank(rng, spread=0.15)  # median top-2 gap 0.011, min 3e-5
+        ref = fp32_scores(t, m, qs).argmax(1)
+        got = SearchIndex(t, m, backend="numba", store=kind).topk(qs).rows[:, 0]
+        agree += int((got == ref).sum())
+        total += len(qs)
+    assert agree / total >= 0.99, f"{kind}: top-1 = fp32 on {agree}/{total}"
+
+
+def test_int8_halves_the_values():
+    rng = np.random.default_rng(3)
+    t, m, _ = near_tie_bank(rng, views=10, variants=4, q=1)
+    a = SearchIndex(t, m, backend="numba", store="bf16")._store
+    b = SearchIndex(t, m, backend="numba", store="int8")._store
+    assert b.vals.nbytes * 2 == a.vals.nbytes
+    cells = int(a.span.sum())
+    assert a.nbytes - a.vals.nbytes < cells * 1 + 64 * len(t)  # + one mask byte per cell
+    assert b.nbytes - b.vals.nbytes < cells * 4 + 64 * len(t)  # + one float32 scale per cell
+
+
+@pytest.mark.parametrize("kind", kernels.KINDS)
+def test_unmasked_and_sim_on_int8(kind):
+    rng = np.random.default_rng(4)
+    t, m, qs = near_tie_bank(rng, views=6, variants=4, q=5)
+    index = SearchIndex(t, m, backend="numba", store=kind, unmasked=True)
+    torch_index = SearchIndex(t, m, backend="torch", unmasked=True)
+    for flags in (dict(use_mask=False), dict(use_occlusion=False), dict(delta=0.5)):
+        err = np.abs(index.scores(qs, **flags) - torch_index.scores(qs, **flags))
+        if flags.get("delta"):  # a cosine within ~4e-3 of delta may cross it: delta / |M|
+            assert (err < 5e-3).mean() >= 0.97 and err.max() < 0.52 / m.sum((1, 2)).min()
+        else:
+            assert err.max() < 5e-3
+
+
+def test_bad_store_and_query_shape():
+    rng = np.random.default_rng(5)
+    t, m, qs = near_tie_bank(rng, views=2, variants=2, q=2)
+    with pytest.raises(ValueError, match="store must be one of"):
+        SearchIndex(t, m, store="int4")
+    index = SearchIndex(t, m, store="int8")
+    with pytest.raises(ValueError, match=r"\(Q, 16, 12, 12\)"):
+        index.scores(qs[:, :, :6])
