@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from matcher.search import kernels
+from matcher.search.coarse_fine import CoarseToFine
 from matcher.search.similarity import DEFAULT_DELTA, similarity
 
 
@@ -52,6 +53,15 @@ def _unit_cells(maps: np.ndarray) -> np.ndarray:
     """(N, C, h, w) -> (N, C, h*w) float32, unit norm along C (zero cells stay zero)."""
     x = np.ascontiguousarray(maps, np.float32).reshape(len(maps), maps.shape[1], -1)
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
+
+
+def _select(s: np.ndarray, rows: np.ndarray, k: int) -> Hits:
+    """Top-k of scores ``s (Q, R)`` over ``rows (R,)``, highest first (ties: lower position)."""
+    k = min(int(k), s.shape[1])
+    part = np.argpartition(-s, k - 1, axis=1)[:, :k]
+    order = np.argsort(-np.take_along_axis(s, part, 1), axis=1, kind="stable")
+    best = np.take_along_axis(part, order, 1)
+    return Hits(rows[best], np.take_along_axis(s, best, 1))
 
 
 class SearchIndex:
@@ -175,15 +185,39 @@ class SearchIndex:
             store = self._full
         return kernels.sim_star_cpu(store, rows, _unit_cells(q), d)
 
-    def topk(self, queries, k: int = 1, rows=None, **kw) -> Hits:
-        """Best ``k`` templates per query (highest score first) among ``rows`` (default all)."""
+    def topk(self, queries, k: int = 1, rows=None, *, plan: CoarseToFine | None = None,
+             **kw) -> Hits:
+        """Best ``k`` templates per query (highest score first) among ``rows`` (default all).
+
+        ``plan``: search coarse-to-fine (``matcher.search.coarse_fine``) instead of scoring
+        every row: the best ``k`` of the coarse rows and of the refined neighbourhoods."""
         rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
-        s = self.scores(queries, rows, **kw)
-        k = min(int(k), s.shape[1])
-        part = np.argpartition(-s, k - 1, axis=1)[:, :k]
-        order = np.argsort(-np.take_along_axis(s, part, 1), axis=1, kind="stable")
-        best = np.take_along_axis(part, order, 1)
-        return Hits(rows[best], np.take_along_axis(s, best, 1))
+        if plan is not None:
+            return self._topk_coarse_fine(queries, k, rows, plan, kw)
+        return _select(self.scores(queries, rows, **kw), rows, k)
+
+    def _topk_coarse_fine(self, queries, k: int, rows: np.ndarray, plan: CoarseToFine,
+                          kw: dict) -> Hits:
+        if len(rows) != len(self) or (rows != np.arange(len(self))).any():
+            plan = plan.restricted(rows, len(self))
+        if not len(plan.coarse):
+            raise ValueError("the coarse-to-fine plan has no coarse row among the searched rows")
+        q = self._check_queries(_np(queries))
+        coarse = self.scores(q, plan.coarse, **kw)
+        keep = min(plan.keep, len(plan.coarse))
+        best = np.argpartition(-coarse, keep - 1, axis=1)[:, :keep]
+        is_coarse = np.zeros(len(self), bool)
+        is_coarse[plan.coarse] = True
+        out_rows, out_scores = [], []
+        for j in range(len(q)):  # each query refines its own neighbourhoods
+            fine = plan.refine_rows(best[j])
+            fine = fine[~is_coarse[fine]]  # scored already
+            cand = np.concatenate([plan.coarse, fine])
+            s = np.concatenate([coarse[j], self.scores(q[j:j + 1], fine, **kw)[0]])
+            hits = _select(s[None], cand, k)
+            out_rows.append(hits.rows[0])
+            out_scores.append(hits.scores[0])
+        return Hits(np.stack(out_rows), np.stack(out_scores))
 
     def cell_similarity(self, query, row: int) -> np.ndarray:
         """Per-cell cosine ``(h, w)`` of one query ``(C, h, w)`` against template ``row``, NaN
