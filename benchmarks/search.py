@@ -1,56 +1,47 @@
-"""Search speed and memory on synthetic feature banks (28 x 28 x 16 cells, as ResNet50 at 224).
+"""Search speed, memory and agreement on synthetic feature banks (28 x 28 x 16 cells, C=16).
 
-For banks of 1,204 (LINEMOD: 4 objects x 301) and 21,672 (T-LESS: 602 x 36) templates:
-* ``ms/query single``: one query at a time (``SearchIndex.scores`` with a batch of 1);
-* ``ms/query batched``: 64 queries per call;
-* ``reference``: a straightforward per-query search like the reference code: the query repeated
-  over the bank (an N x C x H x W copy), float32 cosine per cell, threshold, masked mean;
-* ``read floor``: the time to read the stored cells once from memory (a vectorised, threaded
-  max over every stored 16-bit word): no single-query search can be faster on this machine;
-* memory of the template store; top-1 agreement of the bf16 store with float32 (torch backend);
-* feature creation: templates/s of the networks on this machine and the time it implies.
+Banks (``matcher.search.synthetic``: maps smooth in the view direction, in-plane variants are
+rotations of the view's map, elliptical masks): 1,204 = 1,204 views (LINEMOD: 4 objects x 301,
+no in-plane), 21,672 = 602 views x 36 in-plane (T-LESS), 92,232 = 2,562 views x 36
+(``tless-dense``); any other size n is n views. For each size and cell store (bf16, int8):
 
-Masks are ellipses covering 20-60 % of the grid (object silhouettes are compact blobs); queries
-are noisy copies of random templates with a random 30 % of cells occluded (noise). Medians of
-``--repeats`` runs.
+* ``single``: one query per call (``SearchIndex.scores``), ms per query;
+* ``batched``: 64 queries per call, ms per query;
+* ``read floor``: one vectorised pass (an OR-reduction over 64-bit words, numba threads) over
+  the bytes a search reads (cell values, and the int8 per-cell scales): no single-query search
+  can be faster on this machine;
+* ``store``: bytes of the template store; ``peak RSS`` of the process so far;
+* ``top-1 = fp32``: top-1 of the store against the float32 torch reference (Eq. 6), 64 queries;
+* ``coarse-to-fine`` (``SearchIndex.topk(plan=...)``): ms per single query and recall of the
+  store's exhaustive top-1 over ``--recall-queries`` queries, for the plans of ``plans_for``;
+* ``reference``: the query repeated over the fp32 bank, like the reference code (sizes up to
+  ``--reference-max`` only: it needs two fp32 copies of the bank).
 
-    python benchmarks/search.py                 # both bank sizes
-    python benchmarks/search.py --sizes 1204 --json out.json
+Queries are at random poses between the templates, noise 0.5, 30 % of cells occluded. Medians of
+``--repeats`` runs. Writes ``--out``/search.json, table.md and cost_vs_bank.png (log-log).
+
+    python benchmarks/search.py --out out/search_bench
+    python benchmarks/search.py --sizes 1204,21672,92232 --out out/search_bench
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from numba import njit, prange
 
-from matcher.search import kernels
+from matcher.search import kernels, synthetic
+from matcher.search.coarse_fine import view_inplane_plan
 from matcher.search.search_index import SearchIndex
+from matcher.search.similarity import sim_star
 
-C, H, W = 16, 28, 28
-
-
-def synthetic_bank(n: int, rng: np.random.Generator):
-    yy, xx = np.mgrid[:H, :W]
-    cy, cx = rng.uniform(10, 18, (2, n, 1, 1))
-    area = rng.uniform(0.2, 0.6, (n, 1, 1)) * H * W
-    aspect = rng.uniform(0.6, 1.6, (n, 1, 1))
-    ry = np.sqrt(area / np.pi * aspect)
-    rx = area / np.pi / ry
-    masks = (((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1).astype(np.uint8)
-    maps = rng.standard_normal((n, C, H, W), dtype=np.float32)
-    return maps, masks
-
-
-def queries_from(maps, rng, q: int):
-    src = rng.integers(0, len(maps), q)
-    out = maps[src] + 0.5 * rng.standard_normal((q, C, H, W), dtype=np.float32)
-    occluded = rng.random((q, 1, H, W)) < 0.3
-    return np.where(occluded, rng.standard_normal(out.shape, dtype=np.float32), out), src
+LAYOUT = {1204: (1204, 1), 21672: (602, 36), 92232: (2562, 36)}  # templates -> views, in-plane
 
 
 def median_ms(f, repeats: int) -> float:
@@ -63,6 +54,10 @@ def median_ms(f, repeats: int) -> float:
     return float(np.median(times) * 1000)
 
 
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def reference_search(bank: torch.Tensor, masks: torch.Tensor, q: torch.Tensor, delta=0.2):
     """Per query, as the reference: repeat the query over the bank, fp32, no chunking."""
     rep = q[None].expand_as(bank).contiguous()  # N x C x H x W copy
@@ -71,11 +66,50 @@ def reference_search(bank: torch.Tensor, masks: torch.Tensor, q: torch.Tensor, d
     return kept.flatten(1).sum(1) / masks.flatten(1).sum(1).clamp(min=1)
 
 
+@njit(parallel=True, cache=True)
+def _or_reduce(words):
+    # one pass over 64-bit words, threads over blocks (numba's pool, as the search kernel's:
+    # torch's OpenMP pool took 8 ms for 22 MB on the busy 2-core machine, numpy 1.2 ms)
+    blocks = (words.shape[0] + 65535) // 65536
+    part = np.zeros(blocks, np.uint64)
+    for b in prange(blocks):
+        acc = np.uint64(0)
+        for i in range(b * 65536, min(words.shape[0], (b + 1) * 65536)):
+            acc |= words[i]
+        part[b] = acc
+    return part
+
+
 def read_floor_ms(store: kernels.CellStore, repeats: int) -> float:
-    """One pass over the bytes a search reads (cell values, and the int8 store's per-cell
-    scales) as 16-bit words (a max-reduction: vectorised, all threads)."""
-    parts = [torch.from_numpy(x.view(np.int16)) for x in (store.vals, store.scale)]
-    return median_ms(lambda: [p.max() for p in parts], repeats)
+    """One pass over the bytes a search reads (cell values, int8 scales), all threads."""
+    parts = [x.view(np.uint8)[:x.nbytes // 8 * 8].view(np.uint64)
+             for x in (store.vals, store.scale)]
+    return median_ms(lambda: [_or_reduce(p) for p in parts], repeats)
+
+
+def fp32_top1(maps: np.ndarray, masks: np.ndarray, qs: np.ndarray, block: int = 4096):
+    """Top-1 of the float32 torch reference (Eq. 6), block by block over the float16 maps."""
+    q = torch.from_numpy(qs)
+    best = torch.full((len(qs),), -1.0), torch.zeros(len(qs), dtype=torch.long)
+    for s in range(0, len(maps), block):
+        t = torch.from_numpy(maps[s:s + block].astype(np.float32))
+        m = torch.from_numpy(masks[s:s + block]).float()
+        v, i = sim_star(q, t, m).max(1)
+        better = v > best[0]
+        best = torch.where(better, v, best[0]), torch.where(better, i + s, best[1])
+    return best[1].numpy()
+
+
+def plans_for(bank: synthetic.ViewBank) -> dict:
+    """Coarse-to-fine plans: every 3rd in-plane step (1/3 of the rows first); and also every
+    other view (cover at 2 x the view spacing) with every 3rd step, or every 2nd view alone."""
+    spacing = 3.6 / np.sqrt(len(bank.dirs)) * 180 / np.pi  # Fibonacci sphere's mean spacing
+    k = bank.n_inplane
+    mk = lambda **kw: view_inplane_plan(bank.dirs, bank.view, bank.inplane, k, **kw)  # noqa
+    if k == 1:
+        return {"views/2": mk(inplane_step=1, view_spacing_deg=1.6 * spacing)}
+    return {"inplane/3": mk(inplane_step=3),
+            "views/4,inplane/3": mk(inplane_step=3, view_spacing_deg=2 * spacing)}
 
 
 def feature_rate(name: str, n_img: int = 32, batch: int = 16) -> float:
@@ -91,60 +125,157 @@ def feature_rate(name: str, n_img: int = 32, batch: int = 16) -> float:
     return max(1, n_img // batch) * batch / (time.perf_counter() - t0)
 
 
-def bench_size(n: int, repeats: int, n_single: int, rng) -> dict:
-    maps, masks = synthetic_bank(n, rng)
-    qs, src = queries_from(maps, rng, 64)
-    res = {"templates": n, "mask_fraction": float(masks.mean())}
-    index = SearchIndex(maps, masks, batch=64)
-    res["store_MB"] = index.nbytes / 1e6
-    single = index.scores  # one call per query below
-    res["ms_single"] = median_ms(lambda: [single(qs[i:i + 1]) for i in range(n_single)],
-                                 repeats) / n_single
-    res["ms_batched"] = median_ms(lambda: single(qs), repeats) / len(qs)
-    exact = SearchIndex(maps, masks, backend="torch")
-    top_bf16 = index.topk(qs).rows[:, 0]
-    top_fp32 = exact.topk(qs).rows[:, 0]
-    res["top1_agree_bf16_vs_fp32"] = float((top_bf16 == top_fp32).mean())
-    res["top1_is_source"] = float((top_bf16 == src).mean())
-    bank = torch.from_numpy(maps)
-    tm = torch.from_numpy(masks).float()
-    qt = torch.from_numpy(qs)
-    res["ms_reference"] = median_ms(lambda: reference_search(bank, tm, qt[0]), max(1, repeats // 2))
-    res["reference_MB"] = 2 * bank.numel() * 4 / 1e6  # the bank + the per-query copy, fp32
-    if index.backend == "numba":
-        res["ms_read_floor"] = read_floor_ms(index._store, repeats)
+def bench_store(index: SearchIndex, qs, rq, exact, plans, args) -> dict:
+    scores = index.scores
+    n_single = args.single
+    res = {"store_MB": index.nbytes / 1e6,
+           "ms_read_floor": read_floor_ms(index._store, args.repeats),
+           "ms_single": median_ms(lambda: [scores(qs[i:i + 1]) for i in range(n_single)],
+                                  args.repeats) / n_single,
+           "ms_batched": median_ms(lambda: scores(qs), args.repeats) / len(qs)}
+    res["single_over_floor"] = res["ms_single"] / res["ms_read_floor"]
+    res["top1_agree_fp32"] = float((index.topk(qs).rows[:, 0] == exact).mean())
+    full = index.topk(rq).rows[:, 0]
+    res["coarse_to_fine"] = {}
+    for name, plan in plans.items():
+        hits = index.topk(rq, plan=plan).rows[:, 0]
+        ms = median_ms(lambda p=plan: [index.topk(qs[i:i + 1], plan=p) for i in range(n_single)],
+                       args.repeats) / n_single
+        res["coarse_to_fine"][name] = {
+            "coarse_rows": len(plan.coarse), "keep": plan.keep, "ms_single": ms,
+            "recall_top1": float((hits == full).mean()), "speedup": res["ms_single"] / ms}
     return res
+
+
+def bench_size(n: int, args, rng) -> dict:
+    views, k = LAYOUT.get(n, (n, 1))
+    field = synthetic.ViewField(rng)
+    t0 = time.perf_counter()
+    bank = synthetic.view_bank(field, views, k)
+    qs = synthetic.queries(field, rng, 64)
+    rq = synthetic.queries(field, rng, args.recall_queries)
+    res = {"templates": n, "views": views, "inplane": k, "mask_fraction": float(bank.masks.mean()),
+           "s_generate": time.perf_counter() - t0, "stores": {}}
+    exact = fp32_top1(bank.maps, bank.masks, qs)
+    plans = plans_for(bank)
+    for kind in args.stores.split(","):
+        index = SearchIndex(bank.maps, bank.masks, store=kind)
+        res["stores"][kind] = bench_store(index, qs, rq, exact, plans, args)
+        res["mean_span_cells"] = float(index._store.span.mean())
+        del index
+        res["stores"][kind]["peak_rss_MB"] = peak_rss_mb()
+    if n <= args.reference_max:
+        bank_t = torch.from_numpy(bank.maps.astype(np.float32))
+        tm = torch.from_numpy(bank.masks).float()
+        q0 = torch.from_numpy(qs[0])
+        res["ms_reference"] = median_ms(lambda: reference_search(bank_t, tm, q0),
+                                        max(1, args.repeats // 2))
+        res["reference_MB"] = 2 * bank_t.numel() * 4 / 1e6  # the bank + the per-query copy
+    return res
+
+
+def table(results: list[dict]) -> str:
+    lines = ["| templates | store | single ms (x floor) | batched ms/query | read floor ms | "
+             "store MB | top-1 = fp32 | coarse-to-fine: ms single, recall, speed-up |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        for kind, s in r["stores"].items():
+            c2f = "; ".join(f"{name} ({c['coarse_rows']:,} coarse): {c['ms_single']:.1f} ms, "
+                            f"{c['recall_top1']:.1%}, {c['speedup']:.1f}x"
+                            for name, c in s["coarse_to_fine"].items())
+            lines.append(f"| {r['templates']:,} | {kind} | {s['ms_single']:.1f} "
+                         f"({s['single_over_floor']:.2f}x) | {s['ms_batched']:.2f} | "
+                         f"{s['ms_read_floor']:.1f} | {s['store_MB']:.0f} | "
+                         f"{s['top1_agree_fp32']:.1%} | {c2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(results: list[dict], path: Path) -> None:
+    """Log-log cost vs bank size (Pillow: matplotlib is not a dependency)."""
+    from PIL import Image, ImageDraw
+
+    series = {}
+    for r in results:
+        for kind, s in r["stores"].items():
+            for key, val in (("single", s["ms_single"]), ("batched", s["ms_batched"]),
+                             ("read floor", s["ms_read_floor"])):
+                series.setdefault(f"{kind} {key}", []).append((r["templates"], val))
+            for name, c in s["coarse_to_fine"].items():
+                series.setdefault(f"{kind} c2f {name}", []).append((r["templates"],
+                                                                     c["ms_single"]))
+    pts = [p for v in series.values() for p in v]
+    lx = np.log10([p[0] for p in pts])
+    ly = np.log10([max(p[1], 1e-3) for p in pts])
+    x0, x1, y0, y1 = np.floor(lx.min()), np.ceil(lx.max()), np.floor(ly.min()), np.ceil(ly.max())
+    w, h, m = 900, 600, 70
+    img = Image.new("RGB", (w + 260, h), "white")
+    d = ImageDraw.Draw(img)
+
+    def xy(n, ms):
+        return (m + (np.log10(n) - x0) / (x1 - x0) * (w - 2 * m),
+                h - m - (np.log10(max(ms, 1e-3)) - y0) / (y1 - y0) * (h - 2 * m))
+    d.rectangle([m, m, w - m, h - m], outline="black")
+    for e in range(int(x0), int(x1) + 1):
+        px = xy(10 ** e, 10 ** y0)[0]
+        d.line([px, h - m, px, h - m + 5], fill="black")
+        d.text((px - 12, h - m + 8), f"1e{e}", fill="black")
+    for e in range(int(y0), int(y1) + 1):
+        py = xy(10 ** x0, 10 ** e)[1]
+        d.line([m - 5, py, m, py], fill="black")
+        d.text((m - 45, py - 5), f"{10.0 ** e:g}", fill="black")
+    d.text((w / 2 - 40, h - 30), "templates", fill="black")
+    d.text((10, m - 30), "ms per query (log-log)", fill="black")
+    colors = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+              "#7f7f7f", "#bcbd22", "#17becf"]
+    for i, (name, v) in enumerate(series.items()):
+        c = colors[i % len(colors)]
+        p = [xy(*q) for q in sorted(v)]
+        if len(p) > 1:
+            d.line(p, fill=c, width=2)
+        for px, py in p:
+            d.ellipse([px - 3, py - 3, px + 3, py + 3], fill=c)
+        d.line([w + 10, m + 18 * i + 6, w + 30, m + 18 * i + 6], fill=c, width=3)
+        d.text((w + 35, m + 18 * i), name, fill="black")
+    img.save(path)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="1204,21672")
+    ap.add_argument("--stores", default="bf16,int8")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--single", type=int, default=8, help="queries timed one at a time")
-    ap.add_argument("--features", default="resnet18,resnet50,base",
-                    help="networks whose feature-creation rate is measured ('' to skip)")
-    ap.add_argument("--json", help="also write the figures here")
+    ap.add_argument("--recall-queries", type=int, default=200)
+    ap.add_argument("--reference-max", type=int, default=21672)
+    ap.add_argument("--features", default="", help="networks whose feature-creation rate is "
+                    "measured, e.g. resnet18,resnet50,base (default: none)")
+    ap.add_argument("--out", help="folder for search.json, table.md, cost_vs_bank.png")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, numba kernel: "
-          f"{kernels.HAVE_NUMBA}")
-    results = {"sizes": [], "features": {}}
+          f"{kernels.HAVE_NUMBA}, {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}")
+    results = []
     for n in (int(s) for s in args.sizes.split(",")):
-        r = bench_size(n, args.repeats, args.single, rng)
-        results["sizes"].append(r)
-        floor = r.get("ms_read_floor", float("nan"))
-        print(f"{n:6d} templates (mask {r['mask_fraction']:.0%}): single {r['ms_single']:.1f} ms"
-              f"/query, batched {r['ms_batched']:.2f} ms/query, read floor {floor:.1f} ms, "
-              f"store {r['store_MB']:.0f} MB | reference {r['ms_reference']:.0f} ms/query, "
-              f"{r['reference_MB']:.0f} MB | top-1 bf16 = fp32: "
-              f"{r['top1_agree_bf16_vs_fp32']:.0%}")
-    for name in filter(None, args.features.split(",")):
-        rate = feature_rate(name)
-        results["features"][name] = rate
-        print(f"feature creation {name}: {rate:.1f} templates/s -> 1,204 in "
-              f"{1204 / rate / 60:.1f} min, 21,672 in {21672 / rate / 60:.1f} min")
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+        r = bench_size(n, args, rng)
+        results.append(r)
+        print(table([r]).splitlines()[-1], flush=True)
+        if "ms_reference" in r:
+            print(f"  reference-style fp32: {r['ms_reference']:.0f} ms/query, "
+                  f"{r['reference_MB']:.0f} MB; mask {r['mask_fraction']:.0%}, "
+                  f"span {r['mean_span_cells']:.0f} cells")
+    print(table(results))
+    rates = {name: feature_rate(name) for name in filter(None, args.features.split(","))}
+    for name, rate in rates.items():
+        print(f"feature creation {name}: {rate:.1f} templates/s -> 21,672 in "
+              f"{21672 / rate / 60:.1f} min, 92,232 in {92232 / rate / 60:.1f} min")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "search.json").write_text(json.dumps({"sizes": results, "features": rates},
+                                                    indent=2))
+        (out / "table.md").write_text(table(results))
+        figure(results, out / "cost_vs_bank.png")
+        print(f"wrote {out}/search.json, table.md, cost_vs_bank.png")
     return 0
 
 

@@ -99,12 +99,15 @@ if HAVE_NUMBA:
             # from vectorising (5x slower, measured).
             n_rows, n_q = rows.shape[0], q.shape[0]
             for blk in prange((n_rows + BLOCK - 1) // BLOCK):  # pragma: no cover - compiled
-                for k in range(blk * BLOCK, min(n_rows, (blk + 1) * BLOCK)):
-                    n = rows[k]
-                    length, a = np.uint64(span[n]), np.uint64(lo[n])
-                    o, so = np.uint64(off[n]), np.uint64(soff[n])
-                    for j in range(n_q):
-                        qj = q[j]
+                # queries outside, templates inside: a query's cells (50 KB) stay in L1 over
+                # the block's templates (in L2); the other order streams all queries from L3
+                # for every template
+                for j in range(n_q):
+                    qj = q[j]
+                    for k in range(blk * BLOCK, min(n_rows, (blk + 1) * BLOCK)):
+                        n = rows[k]
+                        length, a = np.uint64(span[n]), np.uint64(lo[n])
+                        o, so = np.uint64(off[n]), np.uint64(soff[n])
                         acc = np.float32(0.0)
                         for i in range(length):
                             d = np.float32(0.0)
