@@ -182,3 +182,16 @@ def test_trunk_cache_without_a_frozen_trunk_is_refused(tmp_path, capsys):
                        f"trunk_cache_file={tmp_path / 'c.safetensors'}"]) == 2
     assert "needs trunk_cache_gb" in capsys.readouterr().err
     assert not (tmp_path / "a" / "model.safetensors").exists()
+
+
+def test_building_a_lite0_trunk_flushes_subnormals(lite0):
+    """The trunk makes subnormal activations that slow x86 float32 10-100x; building it sets
+    flush-to-zero (a 1e-39 input reads as 0), and numpy's finfo stays warning-free."""
+    import warnings
+
+    x = torch.full((4,), 1e-39, dtype=torch.float32)
+    assert (x * 1.0).abs().max().item() == 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tiny = np.finfo(np.float32).smallest_subnormal  # the table was built before the flag
+    assert tiny.tobytes() == b"\x01\x00\x00\x00"  # 2**-149 stored, though it reads as 0
