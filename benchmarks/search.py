@@ -11,7 +11,8 @@ no in-plane), 21,672 = 602 views x 36 in-plane (T-LESS), 92,232 = 2,562 views x 
   the bytes a search reads (cell values, and the int8 per-cell scales): no single-query search
   can be faster on this machine;
 * ``store``: bytes of the template store; ``peak RSS`` of the process so far;
-* ``top-1 = fp32``: top-1 of the store against the float32 torch reference (Eq. 6), 64 queries;
+* ``top-1 = fp32``: top-1 of the store against float32 Sim* (Eq. 6; the kernel on an fp32
+  store, checked against the torch reference at the smaller sizes), 64 queries;
 * ``coarse-to-fine`` (``SearchIndex.topk(plan=...)``): ms per single query and recall of the
   store's exhaustive top-1 over ``--recall-queries`` queries, for the plans of ``plans_for``;
 * ``reference``: the query repeated over the fp32 bank, like the reference code (sizes up to
@@ -87,29 +88,36 @@ def read_floor_ms(store: kernels.CellStore, repeats: int) -> float:
     return median_ms(lambda: [_or_reduce(p) for p in parts], repeats)
 
 
-def fp32_top1(maps: np.ndarray, masks: np.ndarray, qs: np.ndarray, block: int = 4096):
-    """Top-1 of the float32 torch reference (Eq. 6), block by block over the float16 maps."""
-    q = torch.from_numpy(qs)
-    best = torch.full((len(qs),), -1.0), torch.zeros(len(qs), dtype=torch.long)
+def fp32_top1(maps: np.ndarray, masks: np.ndarray, qs: np.ndarray, block: int = 16384):
+    """Top-1 of float32 Sim* (the kernel on an fp32 store, block by block over the float16
+    maps; it equals the torch reference to float32 rounding: tests/test_search_store.py)."""
+    best = np.full(len(qs), -np.inf, np.float32), np.zeros(len(qs), np.int64)
     for s in range(0, len(maps), block):
-        t = torch.from_numpy(maps[s:s + block].astype(np.float32))
-        m = torch.from_numpy(masks[s:s + block]).float()
-        v, i = sim_star(q, t, m).max(1)
+        hits = SearchIndex(maps[s:s + block], masks[s:s + block], store="fp32").topk(qs)
+        v, i = hits.scores[:, 0], hits.rows[:, 0] + s
         better = v > best[0]
-        best = torch.where(better, v, best[0]), torch.where(better, i + s, best[1])
-    return best[1].numpy()
+        best = np.where(better, v, best[0]), np.where(better, i, best[1])
+    return best[1]
+
+
+def torch_top1(maps: np.ndarray, masks: np.ndarray, qs: np.ndarray) -> np.ndarray:
+    """Top-1 of the float32 torch reference (matcher.search.similarity.sim_star)."""
+    s = sim_star(torch.from_numpy(qs), torch.from_numpy(maps.astype(np.float32)),
+                 torch.from_numpy(masks).float())
+    return s.argmax(1).numpy()
 
 
 def plans_for(bank: synthetic.ViewBank) -> dict:
-    """Coarse-to-fine plans: every 3rd in-plane step (1/3 of the rows first); and also every
-    other view (cover at 2 x the view spacing) with every 3rd step, or every 2nd view alone."""
+    """Coarse-to-fine plans (keep 64): every 3rd in-plane step (1/3 of the rows first); the
+    views covering the sphere at 2 x the view spacing (about 1/5 of them) with every 3rd step,
+    or alone without in-plane variants."""
     spacing = 3.6 / np.sqrt(len(bank.dirs)) * 180 / np.pi  # Fibonacci sphere's mean spacing
     k = bank.n_inplane
     mk = lambda **kw: view_inplane_plan(bank.dirs, bank.view, bank.inplane, k, **kw)  # noqa
     if k == 1:
-        return {"views/2": mk(inplane_step=1, view_spacing_deg=1.6 * spacing)}
+        return {"views@2x": mk(inplane_step=1, view_spacing_deg=2 * spacing)}
     return {"inplane/3": mk(inplane_step=3),
-            "views/4,inplane/3": mk(inplane_step=3, view_spacing_deg=2 * spacing)}
+            "views@2x,inplane/3": mk(inplane_step=3, view_spacing_deg=2 * spacing)}  # keep 64
 
 
 def feature_rate(name: str, n_img: int = 32, batch: int = 16) -> float:
@@ -157,6 +165,9 @@ def bench_size(n: int, args, rng) -> dict:
     res = {"templates": n, "views": views, "inplane": k, "mask_fraction": float(bank.masks.mean()),
            "s_generate": time.perf_counter() - t0, "stores": {}}
     exact = fp32_top1(bank.maps, bank.masks, qs)
+    if n <= args.reference_max // 8:  # the torch reference too, where it is fast enough
+        res["fp32_kernel_eq_torch"] = float((torch_top1(bank.maps, bank.masks, qs) == exact)
+                                            .mean())
     plans = plans_for(bank)
     for kind in args.stores.split(","):
         index = SearchIndex(bank.maps, bank.masks, store=kind)
@@ -172,6 +183,54 @@ def bench_size(n: int, args, rng) -> dict:
                                         max(1, args.repeats // 2))
         res["reference_MB"] = 2 * bank_t.numel() * 4 / 1e6  # the bank + the per-query copy
     return res
+
+
+def eval_sets(checkpoint: str, banks: list[str], query_files: list[str], args) -> dict:
+    """Real features: each store (and the int8 store coarse-to-fine) against the fp32 torch
+    search on evaluation query sets (all-objects protocol, Sim*): top-1 agreement and Acc15."""
+    from matcher.evaluation.evaluator import Evaluation, Variant, open_query_bank
+    from matcher.evaluation.metrics import query_errors
+    from matcher.search.coarse_fine import plan_from_poses
+    from template_bank import Bank, FeatureSet
+
+    ev = Evaluation(checkpoint, banks, progress=False)
+    feats = [FeatureSet.from_bank(Bank(b)) for b in banks]
+    maps = np.concatenate([f.maps() for f in feats])
+    masks = np.concatenate([f.masks() for f in feats])
+    t = ev.templates
+    indexes = {"fp32": SearchIndex(maps, masks, t.obj, backend="torch", dtype=torch.float32)}
+    for kind in args.stores.split(","):
+        indexes[kind] = SearchIndex(maps, masks, t.obj, store=kind)
+    plan = plan_from_poses(t.obj, t.view_dir, t.inplane_deg, inplane_step=3, view_factor=2)
+    out = {"templates": len(t.obj), "coarse_rows": len(plan.coarse), "sets": {}}
+    for path in query_files:
+        qb = open_query_bank(path)
+        rows, _ = ev.select_queries(qb)
+        q = ev.query_features(qb, rows)
+        res, top = {}, {}
+        for name, index in indexes.items():
+            ev.index = index
+            r = ev.run(qb, rows, q, Variant(), with_translation=False)
+            top[name] = r["pred_template"]
+            res[name] = {"acc15": float(np.mean(r["acc15"])), "hits": int(np.sum(r["acc15"]))}
+        group = ev.group_rows(qb.read("obj_id").astype(np.int64)[rows], "queries")
+        c2f = indexes["int8" if "int8" in indexes else "bf16"].topk(q, 1, rows=group, plan=plan)
+        for name in indexes:
+            res[name]["top1_eq_fp32"] = float((top[name] == top["fp32"]).mean())
+        res["c2f_recall_of_exhaustive"] = float((c2f.rows[:, 0] == top[
+            "int8" if "int8" in indexes else "bf16"]).mean())
+        b = c2f.rows[:, 0]
+        e = query_errors(t.obj[b], t.view_dir[b], qb.read("obj_id").astype(np.int64)[rows],
+                         qb.read("view_dir")[rows], t.symmetry)
+        res["c2f_acc15_hits"] = int(e["acc15"].sum())
+        out["sets"][Path(path).name] = {"queries": len(rows), **res}
+        print(f"{Path(path).name} ({len(rows)} queries, {len(t.obj)} templates): " + ", ".join(
+            f"{n} Acc15 {v['acc15']:.1%} ({v['hits']}), top-1 = fp32 {v['top1_eq_fp32']:.1%}"
+            for n, v in res.items() if isinstance(v, dict))
+            + f"; coarse-to-fine ({len(plan.coarse)} coarse) recall "
+              f"{res['c2f_recall_of_exhaustive']:.1%}, Acc15 hits {res['c2f_acc15_hits']}",
+            flush=True)
+    return out
 
 
 def table(results: list[dict]) -> str:
@@ -249,11 +308,20 @@ def main(argv=None) -> int:
     ap.add_argument("--reference-max", type=int, default=21672)
     ap.add_argument("--features", default="", help="networks whose feature-creation rate is "
                     "measured, e.g. resnet18,resnet50,base (default: none)")
+    ap.add_argument("--eval", nargs="+", metavar="FILE", help="real features instead: "
+                    "CHECKPOINT TEMPLATE_BANK... --queries QUERY_SET...")
+    ap.add_argument("--queries", nargs="+", default=[])
     ap.add_argument("--out", help="folder for search.json, table.md, cost_vs_bank.png")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, numba kernel: "
           f"{kernels.HAVE_NUMBA}, {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}")
+    if args.eval:
+        res = eval_sets(args.eval[0], args.eval[1:], args.queries, args)
+        if args.out:
+            Path(args.out).mkdir(parents=True, exist_ok=True)
+            (Path(args.out) / "eval_stores.json").write_text(json.dumps(res, indent=2))
+        return 0
     results = []
     for n in (int(s) for s in args.sizes.split(",")):
         r = bench_size(n, args, rng)

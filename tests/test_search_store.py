@@ -81,7 +81,8 @@ def test_store_round_trip_and_exact_scores(kind):
     ref = decoded_scores(index._store, qs, t.shape[1], hw)
     np.testing.assert_allclose(got, ref, atol=2e-6)  # the kernel is exact on its store
     assert got[:, 5].tolist() == [0.0] * len(qs)
-    np.testing.assert_allclose(got, fp32_scores(t, m, qs), atol=5e-3)  # quantisation error
+    tol = 1e-5 if kind == "fp32" else 5e-3  # quantisation error
+    np.testing.assert_allclose(got, fp32_scores(t, m, qs), atol=tol)
 
 
 @pytest.mark.parametrize("kind", kernels.KINDS)
@@ -95,6 +96,19 @@ def test_top1_agreement_with_fp32(kind):
         agree += int((got == ref).sum())
         total += len(qs)
     assert agree / total >= 0.99, f"{kind}: top-1 = fp32 on {agree}/{total}"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the device tool)")
+@pytest.mark.parametrize("kind", kernels.KINDS)
+def test_cuda_search_equals_cpu_store(kind):
+    """The torch search on CUDA (float16 and float32) against the exhaustive CPU search."""
+    rng = np.random.default_rng(6)
+    t, m, qs = near_tie_bank(rng, views=40, variants=8, q=64, spread=0.35)
+    cpu = SearchIndex(t, m, backend="numba", store=kind).topk(qs, 3)
+    for dtype in (torch.float16, torch.float32):
+        gpu = SearchIndex(t, m, device="cuda", backend="torch", dtype=dtype).topk(qs, 3)
+        np.testing.assert_allclose(gpu.scores, cpu.scores, atol=1e-2)
+        assert (gpu.rows[:, 0] == cpu.rows[:, 0]).mean() >= 0.98
 
 
 def test_int8_halves_the_values():

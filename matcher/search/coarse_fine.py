@@ -25,7 +25,7 @@ class CoarseToFine:
     coarse: np.ndarray  # (M,) int64 index rows scored first
     indptr: np.ndarray  # (M + 1,) int64: fine rows of coarse[m] are fine[indptr[m]:indptr[m+1]]
     fine: np.ndarray  # int64 index rows
-    keep: int = 8  # coarse candidates refined per query
+    keep: int = 64  # coarse candidates refined per query (8-32 lost 1-8 % on real features)
 
     def refine_rows(self, best: np.ndarray) -> np.ndarray:
         """Sorted unique fine rows of coarse candidates ``best`` (positions into ``coarse``)."""
@@ -67,7 +67,7 @@ def mean_spacing_deg(dirs: np.ndarray) -> float:
 
 def view_inplane_plan(dirs: np.ndarray, view: np.ndarray, inplane: np.ndarray, n_inplane: int,
                       *, inplane_step: int = 3, view_spacing_deg: float | None = None,
-                      radius_deg: float | None = None, keep: int = 8) -> CoarseToFine:
+                      radius_deg: float | None = None, keep: int = 64) -> CoarseToFine:
     """A plan for a bank of views ``dirs (V, 3)`` x ``n_inplane`` in-plane steps.
 
     Row r is view ``view[r]`` at in-plane step ``inplane[r]``. Coarse rows: every
@@ -95,3 +95,29 @@ def view_inplane_plan(dirs: np.ndarray, view: np.ndarray, inplane: np.ndarray, n
             parts.append(rows[rows >= 0])
     indptr = np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
     return CoarseToFine(np.asarray(coarse, np.int64), indptr, np.concatenate(parts), keep)
+
+
+def plan_from_poses(obj: np.ndarray, view_dir: np.ndarray, inplane_deg: np.ndarray, *,
+                    inplane_step: int = 3, view_factor: float | None = None,
+                    keep: int = 64) -> CoarseToFine:
+    """A plan for an index of template rows with poses (``matcher.data.template_table``
+    columns): one :func:`view_inplane_plan` per object (another object's templates are never
+    a view's neighbours), views = the distinct ``view_dir`` of the object, in-plane steps =
+    its distinct ``inplane_deg`` in order; ``view_factor``: coarse views cover at that many
+    times the object's mean view spacing (None: every view)."""
+    coarse, fine, lengths = [], [], []
+    for o in np.unique(obj):
+        rows = np.flatnonzero(obj == o)
+        dirs, view = np.unique(np.round(view_dir[rows], 6), axis=0, return_inverse=True)
+        dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        angles, inplane = np.unique(np.round(inplane_deg[rows] % 360, 3), return_inverse=True)
+        spacing = (None if view_factor is None or len(dirs) < 2
+                   else view_factor * mean_spacing_deg(dirs))
+        p = view_inplane_plan(dirs, view.ravel(), inplane.ravel(), len(angles),
+                              inplane_step=min(inplane_step, len(angles)),
+                              view_spacing_deg=spacing, keep=keep)
+        coarse.append(rows[p.coarse])
+        fine.append(rows[p.fine])
+        lengths.append(np.diff(p.indptr))
+    indptr = np.concatenate([[0], np.cumsum(np.concatenate(lengths))]).astype(np.int64)
+    return CoarseToFine(np.concatenate(coarse), indptr, np.concatenate(fine), keep)

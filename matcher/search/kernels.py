@@ -19,6 +19,8 @@ c of the span's cell i is ``vals[off[n] + c * span[n] + i]``. Two stores (``Cell
   ``scale * v`` has unit norm again (the quantisation moves its direction only); ``scale`` is 0
   outside the mask (that is the mask: ``mask_of`` is ``scale != 0``) and 1 for an all-zero mask
   cell. 1 B per value + 4 B per cell: 20 B per cell against bf16's 33 (16 channels).
+* ``"fp32"``: unit cells as float32 (as bf16 otherwise): exact, 65 B per cell; the reference
+  of the benchmarks at sizes where the torch search is too slow.
 
 The "without M" ablation needs every cell: a second, full store built on first use
 (``CellStore.build(masked=False)``).
@@ -40,7 +42,7 @@ except ImportError:  # pragma: no cover - the torch path is used instead
     HAVE_NUMBA = False
 
 SIM_NO_THRESHOLD = -2.0  # below any cosine: Sim (Eq. 4) as Sim* with this delta (no -inf: fastmath)
-KINDS = ("bf16", "int8")
+KINDS = ("bf16", "int8", "fp32")
 BLOCK = 32  # templates per thread task: one scratch allocation per block, fair load balance
 
 
@@ -83,7 +85,7 @@ if HAVE_NUMBA:
     def _int8(v):
         return np.float32(v)
 
-    _DECODE = {"bf16": _bf16, "int8": _int8}
+    _DECODE = {"bf16": _bf16, "int8": _int8, "fp32": _int8}  # float32(float32) is a no-op
 
     @functools.cache
     def _kernel(kind: str, channels: int):
@@ -142,11 +144,11 @@ class CellStore:
     the last mask cell, else all cells.
     """
 
-    kind: str  # "bf16" or "int8"
-    vals: np.ndarray  # (sum_n C * span[n],) uint16 bf16 bits or int8
+    kind: str  # "bf16", "int8" or "fp32"
+    vals: np.ndarray  # (sum_n C * span[n],) uint16 bf16 bits, int8 or float32
     off: np.ndarray  # (N,) int64 offsets into vals
-    mask: np.ndarray  # bf16: (sum_n span[n],) uint8 mask over the span; int8: (0,) (see scale)
-    scale: np.ndarray  # int8: (sum_n span[n],) float32 per-cell scale, 0 off the mask; bf16: (1,)
+    mask: np.ndarray  # (sum_n span[n],) uint8 mask over the span; int8: (0,) (see scale)
+    scale: np.ndarray  # int8: (sum_n span[n],) float32 per-cell scale, 0 off the mask; else (1,)
     moff: np.ndarray  # (N,) int64 offsets into mask / scale
     lo: np.ndarray  # (N,) int64
     span: np.ndarray  # (N,) int64
@@ -164,16 +166,17 @@ class CellStore:
         lo, span, inv = _span(store_mask.astype(bool), masked)
         moff = np.concatenate([[0], np.cumsum(span)[:-1]]).astype(np.int64)
         total = int(span.sum())
-        vals = np.empty(total * c, np.uint16 if kind == "bf16" else np.int8)
-        mflat = np.empty(total if kind == "bf16" else 0, np.uint8)
+        vals = np.empty(total * c, {"bf16": np.uint16, "int8": np.int8, "fp32": np.float32}[kind])
+        mflat = np.empty(total if kind != "int8" else 0, np.uint8)
         scale = np.zeros(total if kind == "int8" else 1, np.float32)
         block = 4096  # convert in blocks: bounded float32 temporaries
         for s in range(0, n, block):
             part = cells[s:s + block]
             part = normalize(part) if normalize is not None else part
             m = store_mask[s:s + block].astype(bool)
-            if kind == "bf16":
-                v, sc = to_bf16_bits(part * m[:, None]), None  # zeros off the mask add 0
+            if kind != "int8":  # zeros off the mask add 0
+                v, sc = np.asarray(part * m[:, None], np.float32), None
+                v = to_bf16_bits(v) if kind == "bf16" else v
             else:
                 v, sc = quantize_int8(np.asarray(part, np.float32))
                 sc = sc * m
@@ -181,7 +184,7 @@ class CellStore:
                 i = s + k
                 a, length, o = lo[i], span[i], moff[i]
                 vals[o * c:(o + length) * c] = v[k, :, a:a + length].ravel()
-                if kind == "bf16":
+                if kind != "int8":
                     mflat[o:o + length] = m[k, a:a + length]
                 else:
                     scale[o:o + length] = sc[k, a:a + length]
@@ -196,7 +199,7 @@ class CellStore:
         """Template n's mask ``(HW,)`` uint8 (zeros outside its span)."""
         out = np.zeros(hw, np.uint8)
         a, length, o = self.lo[n], self.span[n], self.moff[n]
-        src = self.mask[o:o + length] if self.kind == "bf16" else self.scale[o:o + length] != 0
+        src = self.mask[o:o + length] if self.kind != "int8" else self.scale[o:o + length] != 0
         out[a:a + length] = src
         return out
 
@@ -205,8 +208,8 @@ class CellStore:
         out = np.zeros((channels, hw), np.float32)
         a, length, o = self.lo[n], self.span[n], self.off[n]
         raw = self.vals[o:o + channels * length].reshape(channels, length)
-        if self.kind == "bf16":
-            out[:, a:a + length] = from_bf16_bits(raw)
+        if self.kind != "int8":
+            out[:, a:a + length] = from_bf16_bits(raw) if self.kind == "bf16" else raw
         else:
             m = self.moff[n]
             out[:, a:a + length] = raw * self.scale[m:m + length]
