@@ -141,6 +141,8 @@ def test_bad_store_and_query_shape():
     t, m, qs = near_tie_bank(rng, views=2, variants=2, q=2)
     with pytest.raises(ValueError, match="store must be one of"):
         SearchIndex(t, m, store="int4")
+    with pytest.raises(ValueError, match="numba backend"):
+        SearchIndex(t, m, store="int8", backend="torch")
     index = SearchIndex(t, m, store="int8")
     with pytest.raises(ValueError, match=r"\(Q, 16, 12, 12\)"):
         index.scores(qs[:, :, :6])

@@ -12,13 +12,15 @@ float dtype, unnormalised. Scores follow ``matcher.search.similarity`` exactly (
 ablation switches ``use_mask``, ``use_occlusion``, ``delta``); template ids are row numbers of the
 index.
 
-Backends: ``"numba"`` (CPU: one fused pass over a bf16 or int8 cell store, ``store=``;
-``matcher/search/kernels.py`` states both quantisation rules) and
+Backends: ``"numba"`` (CPU: one fused pass over a cell store, ``store="bf16"`` (default),
+``"int8"`` (about 60 % of bf16's bytes) or ``"fp32"`` (exact); ``matcher/search/kernels.py``
+states the quantisation rules and the layout) and
 ``"torch"`` (any device, float16 on CUDA / float32 on CPU; ``matcher.search.similarity``, blocked
 over templates). ``"auto"`` picks numba on CPU when installed. The numba store keeps each template's
 mask span only; ``unmasked=True`` also keeps every cell, which the "without M" ablation needs.
 Memory is bounded by the store plus ``Q x block`` scores: queries are processed in batches of
-``batch`` (default 64).
+``batch`` (default 64). ``topk(..., plan=...)`` searches coarse-to-fine
+(``matcher.search.coarse_fine``) instead of scoring every row.
 """
 
 from __future__ import annotations
@@ -92,6 +94,9 @@ class SearchIndex:
         if backend == "numba" and not kernels.HAVE_NUMBA:
             raise ValueError("backend 'numba' needs numba installed")
         self.backend = "torch" if self.is_global else backend
+        if self.backend == "torch" and store != "bf16" and not self.is_global:
+            raise ValueError(f"store={store!r} is a cell store of the numba backend; the torch "
+                             f"backend keeps {dtype or 'float16 on CUDA, float32 on CPU'}")
         self.batch = int(batch)
         self.unmasked = bool(unmasked)
         if self.is_global:
