@@ -67,14 +67,16 @@ def mean_spacing_deg(dirs: np.ndarray) -> float:
 
 def view_inplane_plan(dirs: np.ndarray, view: np.ndarray, inplane: np.ndarray, n_inplane: int,
                       *, inplane_step: int = 3, view_spacing_deg: float | None = None,
-                      radius_deg: float | None = None, keep: int = 64) -> CoarseToFine:
+                      radius_deg: float | None = None, inplane_radius: int | None = None,
+                      keep: int = 64) -> CoarseToFine:
     """A plan for a bank of views ``dirs (V, 3)`` x ``n_inplane`` in-plane steps.
 
     Row r is view ``view[r]`` at in-plane step ``inplane[r]``. Coarse rows: every
     ``inplane_step``-th in-plane step of the views kept by :func:`cover_views` at
     ``view_spacing_deg`` (None: every view). A coarse row (v, k) stands for the rows whose view
     is within ``radius_deg`` of v (default 1.5 x the coarse view spacing, or 1.5 x the mean
-    neighbour spacing) and whose step is within ``inplane_step`` of k (cyclically).
+    neighbour spacing) and whose step is within ``inplane_radius`` (default ``inplane_step``)
+    of k, cyclically.
     """
     view, inplane = np.asarray(view, np.int64), np.asarray(inplane, np.int64)
     table = np.full((len(dirs), n_inplane), -1, np.int64)
@@ -83,7 +85,8 @@ def view_inplane_plan(dirs: np.ndarray, view: np.ndarray, inplane: np.ndarray, n
                     else cover_views(dirs, view_spacing_deg))
     spacing = view_spacing_deg if view_spacing_deg is not None else mean_spacing_deg(dirs)
     radius = np.radians(radius_deg if radius_deg is not None else 1.5 * spacing)
-    steps = np.arange(-inplane_step, inplane_step + 1)
+    r_steps = inplane_step if inplane_radius is None else inplane_radius
+    steps = np.arange(-r_steps, r_steps + 1)
     coarse, parts = [], []
     for v in coarse_views:
         near = np.flatnonzero(dirs @ dirs[v] >= np.cos(radius))
@@ -99,23 +102,27 @@ def view_inplane_plan(dirs: np.ndarray, view: np.ndarray, inplane: np.ndarray, n
 
 def plan_from_poses(obj: np.ndarray, view_dir: np.ndarray, inplane_deg: np.ndarray, *,
                     inplane_step: int = 3, view_factor: float | None = None,
+                    radius_factor: float = 1.5, inplane_radius: int | None = None,
                     keep: int = 64) -> CoarseToFine:
     """A plan for an index of template rows with poses (``matcher.data.template_table``
     columns): one :func:`view_inplane_plan` per object (another object's templates are never
     a view's neighbours), views = the distinct ``view_dir`` of the object, in-plane steps =
     its distinct ``inplane_deg`` in order; ``view_factor``: coarse views cover at that many
-    times the object's mean view spacing (None: every view)."""
+    times the object's mean view spacing (None: every view); neighbours within
+    ``radius_factor`` x the coarse spacing and ``inplane_radius`` steps."""
     coarse, fine, lengths = [], [], []
     for o in np.unique(obj):
         rows = np.flatnonzero(obj == o)
         dirs, view = np.unique(np.round(view_dir[rows], 6), axis=0, return_inverse=True)
         dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         angles, inplane = np.unique(np.round(inplane_deg[rows] % 360, 3), return_inverse=True)
-        spacing = (None if view_factor is None or len(dirs) < 2
-                   else view_factor * mean_spacing_deg(dirs))
+        mean = mean_spacing_deg(dirs) if len(dirs) > 1 else 180.0
+        spacing = None if view_factor is None else view_factor * mean
         p = view_inplane_plan(dirs, view.ravel(), inplane.ravel(), len(angles),
                               inplane_step=min(inplane_step, len(angles)),
-                              view_spacing_deg=spacing, keep=keep)
+                              view_spacing_deg=spacing, keep=keep,
+                              radius_deg=radius_factor * (spacing or mean),
+                              inplane_radius=inplane_radius)
         coarse.append(rows[p.coarse])
         fine.append(rows[p.fine])
         lengths.append(np.diff(p.indptr))
