@@ -9,6 +9,7 @@ from matcher.search.coarse_fine import (
     CoarseToFine,
     cover_views,
     mean_spacing_deg,
+    plan_from_poses,
     view_inplane_plan,
 )
 from matcher.search.search_index import SearchIndex
@@ -73,3 +74,19 @@ def test_known_object_rows(bank):
     assert set(hits.rows.ravel()) <= set(rows.tolist())
     exact = index.topk(qs[:30], 1, rows=rows)
     assert (hits.rows[:, 0] == exact.rows[:, 0]).mean() >= 0.95
+
+
+def test_plan_from_poses_keeps_objects_apart(bank):
+    b = bank[0]
+    obj = np.repeat([3, 7], len(b.view))  # two objects with the same views and steps
+    view_dir = np.tile(b.dirs[b.view], (2, 1))
+    inplane_deg = np.tile(b.inplane * 30.0, 2)
+    plan = plan_from_poses(obj, view_dir, inplane_deg, inplane_step=3, view_factor=2.0)
+    per = len(plan.coarse) // 2
+    assert (obj[plan.coarse] == 3).sum() == per and (obj[plan.coarse] == 7).sum() == per
+    for m in range(len(plan.coarse)):
+        fine = plan.fine[plan.indptr[m]:plan.indptr[m + 1]]
+        assert (obj[fine] == obj[plan.coarse[m]]).all()
+    covered = np.zeros(len(obj), bool)
+    covered[plan.fine] = True
+    assert covered.all()
