@@ -20,7 +20,9 @@ rotation that turns the template's viewing ray onto the detection's
 evaluates with ground-truth crops and does not need this; without it the viewing direction is
 off by the ray's angle (a few degrees near the image border). Templates need the in-plane
 rotations the photos can show (render with ``--inplane-steps``): a box crop keeps the object's
-in-plane angle.
+in-plane angle. ``box_scale`` 1.0 (the square of the box's longer side) was chosen on the
+shipped model's validation objects: Acc15 89.1 % at 1.0, 87.3 % at 1.2, 80.9 % at 1.4 (110
+box-cropped synthetic scenes, README "Your own object").
 """
 
 from __future__ import annotations
@@ -90,6 +92,13 @@ class Predictor:
             raise ValueError(f"box_scale must be > 0, got {box_scale}")
         self.banks = [bbox_bank(b, self.size, self.box_scale, cache_dir, progress) for b in banks]
         self.est = PoseEstimator(checkpoint, self.banks, device=device, progress=progress)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One search on a blank crop: loads the compiled search kernel and the network's
+        kernels (about 2 s on 2 cores), so that the times of real images are steady-state."""
+        blank = np.zeros((self.size, self.size, 3), np.uint8)
+        self.est.search(self.est.features(blank), k=1)
 
     @property
     def obj_ids(self) -> list[int]:
