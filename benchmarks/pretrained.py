@@ -81,23 +81,38 @@ def rows(path: Path, network: str) -> list[str]:
 
 
 def feature_rate(ckpt: str) -> dict:
+    """Templates/s of the network at its input size, batches of 64 (random images, no bank
+    reads): eager float32, and the traced + frozen function matcher.index runs
+    (``matcher.nets.inference``) in float32 and bfloat16 autocast."""
     import torch
 
     from matcher.nets.checkpoint import load_model
+    from matcher.nets.inference import inference_forward
 
     model = load_model(ckpt).eval()
     x = torch.rand(64, 3, model.input_size, model.input_size)
+    fns = {"eager float32": model, "float32": inference_forward(model, "float32"),
+           "bf16": inference_forward(model, "bfloat16")}
     rates = {}
-    for mode in ("float32", "bf16"):
+    for mode, fn in fns.items():
         times = []
-        with torch.no_grad(), torch.autocast("cpu", torch.bfloat16, enabled=mode == "bf16"):
-            model(x[:8])
+        with torch.no_grad():
+            fn(x[:8])
             for _ in range(3):
                 t0 = time.perf_counter()
-                model(x)
+                fn(x)
                 times.append(time.perf_counter() - t0)
         rates[mode] = len(x) / statistics.median(times)
     return rates
+
+
+def speed_line(ckpt: str, pairs) -> str:
+    rate = feature_rate(ckpt)
+    return (f"Feature creation ({ckpt}, 224 px, batch 64, one process): "
+            f"{rate['eager float32']:.0f} templates/s eager float32; matcher.index (traced, "
+            f"frozen): {rate['float32']:.0f} float32, {rate['bf16']:.0f} bf16 autocast "
+            f"(--precision bfloat16). Training (chosen run, cached frozen trunk): "
+            f"{'-' if pairs is None else f'{pairs:.0f}'} pairs/s.\n")
 
 
 def pairs_rate(run_dir: Path) -> float | None:
@@ -114,7 +129,12 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", default="out/pretrained", help="scripts/train_pretrained.py --out")
     ap.add_argument("--out", default="out/pretrained_bench")
     ap.add_argument("--checkpoint", default="pretrained", help="the local model to measure")
+    ap.add_argument("--speed-only", action="store_true",
+                    help="only the feature-creation rates (no renders, no evaluation)")
     args = ap.parse_args(argv)
+    if args.speed_only:
+        print(speed_line(args.checkpoint, None))
+        return 0
     out, runs = Path(args.out), Path(args.runs)
     out.mkdir(parents=True, exist_ok=True)
     chosen = json.loads((runs / "selection.json").read_text())
@@ -138,12 +158,7 @@ def main(argv=None) -> int:
             lines += rows(real / "report" / "metrics.json", name)
             if name == "local":
                 lines += rows(real / "report_global" / "metrics.json", "global")
-    rate = feature_rate(args.checkpoint)
-    pairs = pairs_rate(Path(chosen["local"]["run"]))
-    speed = (f"Feature creation ({args.checkpoint}, 224 px, batch 64, one process): "
-             f"{rate['float32']:.0f} templates/s float32, {rate['bf16']:.0f} templates/s bf16 "
-             f"autocast. Training (chosen run, cached frozen trunk): "
-             f"{'-' if pairs is None else f'{pairs:.0f}'} pairs/s.\n")
+    speed = speed_line(args.checkpoint, pairs_rate(Path(chosen["local"]["run"])))
     text = "\n".join(lines) + "\n\n" + speed
     (out / "pretrained.md").write_text(text)
     print(text + f"\ntable: {out / 'pretrained.md'}")

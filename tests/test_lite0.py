@@ -184,14 +184,22 @@ def test_trunk_cache_without_a_frozen_trunk_is_refused(tmp_path, capsys):
     assert not (tmp_path / "a" / "model.safetensors").exists()
 
 
-def test_building_a_lite0_trunk_flushes_subnormals(lite0):
-    """The trunk makes subnormal activations that slow x86 float32 10-100x; building it sets
-    flush-to-zero (a 1e-39 input reads as 0), and numpy's finfo stays warning-free."""
-    import warnings
+def test_the_trunk_flushes_subnormals_only_while_it_runs(lite0):
+    """The trunk makes subnormal activations that slow x86 float32 10-100x: it runs with
+    flush-to-zero (a 1e-39 product reads as 0 inside) and gives the flag back afterwards, as
+    numpy and hypothesis expect IEEE subnormals (left on, it broke the pose property tests)."""
+    from matcher.nets.inference import _flushing, flushed_denormals
 
-    x = torch.full((4,), 1e-39, dtype=torch.float32)
-    assert (x * 1.0).abs().max().item() == 0.0
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        tiny = np.finfo(np.float32).smallest_subnormal  # the table was built before the flag
-    assert tiny.tobytes() == b"\x01\x00\x00\x00"  # 2**-149 stored, though it reads as 0
+    seen = []
+    hook = lite0.trunk.stem.register_forward_hook(lambda *a: seen.append(_flushing()))
+    try:
+        with torch.no_grad():
+            lite0(torch.rand(1, 3, 224, 224))
+    finally:
+        hook.remove()
+    assert seen == [True] and not _flushing()
+    with flushed_denormals():  # nested: the outer state is kept
+        with flushed_denormals():
+            pass
+        assert _flushing()
+    assert not _flushing()
