@@ -61,3 +61,23 @@ def test_real_cat_frames_from_boxes(predicted):
     # finer bank): two of three within Acc15's 15 deg, none beyond 30
     assert sorted(errors)[1] < 15 and max(errors) < 30, errors
     assert len(list((out / "overlays").glob("*.png"))) == 3
+
+
+def test_results_read_as_bop_toolkit_reads_them(predicted):
+    """An independent reader with bop_toolkit's rules (inout.load_bop_results and
+    check_consistent_timings): header line, 7 comma-separated fields, R 3x3 and t 3x1 from
+    space-separated numbers, one time per image."""
+    out, gt = predicted
+    lines = (out / "results.csv").read_text().splitlines()
+    assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time"
+    times = {}
+    for line in lines[1:]:
+        elems = line.split(",")
+        assert len(elems) == 7
+        R = np.array(list(map(float, elems[4].split())), np.float64).reshape((3, 3))
+        t = np.array(list(map(float, elems[5].split())), np.float64).reshape((3, 1))
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-6) and t[2, 0] > 0
+        key = (int(elems[0]), int(elems[1]))
+        times.setdefault(key, float(elems[6]))
+        assert abs(times[key] - float(elems[6])) <= 0.001 and times[key] > 0
+    assert sorted(times) == [(6, int(k)) for k in sorted(gt, key=int)]
