@@ -235,7 +235,11 @@ def test_bad_single_image_input_exits_2_and_writes_nothing(setup, tmp_path, caps
 def test_detections_of_an_unknown_object_or_format_exit_2(setup, tmp_path, capsys):
     for data, needle in (([{"scene_id": 1, "image_id": 0, "category_id": 7, "bbox": [1, 1, 5, 5],
                             "score": 1, "time": 0}], "category_id 7"),
-                         ({"results": []}, "expected a JSON list")):
+                         ({"results": []}, "expected a JSON list"),
+                         ([{"scene_id": 1, "image_id": 5, "category_id": 2, "bbox": [1, 1, 5, 5],
+                            "score": 1, "time": 0}], "no rgb image 5 in scene 1"),
+                         ([{"scene_id": 1, "image_id": 0, "category_id": 2, "bbox": [1, 1, 0, 5],
+                            "score": 1, "time": 0}], "zero size")):
         dets = tmp_path / "d.json"
         dets.write_text(json.dumps(data))
         _bad(setup, tmp_path, capsys, lambda out, dets=dets: [
