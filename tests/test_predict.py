@@ -245,3 +245,13 @@ def test_detections_of_an_unknown_object_or_format_exit_2(setup, tmp_path, capsy
         _bad(setup, tmp_path, capsys, lambda out, dets=dets: [
             "--checkpoint", setup["run"], "--bank", setup["bank"], "--bop", str(setup["split"]),
             "--detections", str(dets), "--out", str(out), "--quiet"], needle)
+
+
+def test_precision_of_a_first_indexing_is_recorded(setup, tmp_path):
+    out = tmp_path / "bf16"
+    assert main(_single(setup, out, "--cache-dir", str(tmp_path), "--precision",
+                        "bfloat16")) == 0
+    with Bank(tmp_path / "t.bbox32s1.h5") as b:
+        assert b.features.extractor == "base+bf16"
+    top = json.loads((out / "poses.json").read_text())[0]
+    assert top["template_row"] == setup["row"]  # bf16 templates still find the pasted one

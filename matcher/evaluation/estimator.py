@@ -41,10 +41,12 @@ class Hypothesis:
 
 class PoseEstimator:
     def __init__(self, checkpoint, banks, *, device: str = "cpu", objects=None,
-                 resize: bool = False, progress: bool = False):
-        """``progress``: a tqdm bar while a bank's missing features are computed."""
+                 resize: bool = False, progress: bool = False, precision: str = "float32"):
+        """``progress``: a tqdm bar while a bank's missing features are computed, in
+        ``precision`` (``matcher.nets.inference``; banks that have them are used as they are)."""
         self._ev = Evaluation(checkpoint, [str(b) for b in banks], device=device,
-                              progress=progress, objects=objects, resize=resize, how=RESIZE_HOW)
+                              progress=progress, objects=objects, resize=resize, how=RESIZE_HOW,
+                              precision=precision)
         self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
 

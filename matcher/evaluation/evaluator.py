@@ -62,7 +62,8 @@ def ablation_variants(deltas=(0.0, 0.1, 0.3, 0.4)) -> list[Variant]:
     return out
 
 
-def _features(model, sha: str, path: str, reindex: bool, progress: bool, resize: bool, how: str):
+def _features(model, sha: str, path: str, reindex: bool, progress: bool, resize: bool, how: str,
+              precision: str = "float32"):
     bank = Bank(path)
     if bank.kind != "templates":
         raise EvalError(f"{path}: holds {bank.kind}; --bank needs a template bank")
@@ -79,13 +80,15 @@ def _features(model, sha: str, path: str, reindex: bool, progress: bool, resize:
     if fs is not None and fs.checkpoint_sha256 != sha and not reindex:
         fs.require(sha)  # raises, naming the checkpoint that made them
     bank.close()  # none yet, an interrupted run of this checkpoint (resumed), or --reindex
-    return index_bank(model, sha, path, progress=progress, resize=resize, how=how)
+    return index_bank(model, sha, path, progress=progress, resize=resize, how=how,
+                      precision=precision)
 
 
 class Evaluation:
     def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
                  progress: bool = True, batch: int = 64, objects=None,
-                 unmasked: bool = False, resize: bool = False, how: str = RESIZE_HOW):
+                 unmasked: bool = False, resize: bool = False, how: str = RESIZE_HOW,
+                 precision: str = "float32"):
         """``resize``: accept banks (templates and queries) whose image size differs from the
         model's input and resize them (``matcher.nets.image_input.fit``); else they are refused
         (``check_size``; ``how`` names the way to ask for it in the caller's interface)."""
@@ -97,7 +100,8 @@ class Evaluation:
         self.progress = progress
         maps, masks, banks = [], [], []
         for path in bank_paths:
-            fs = _features(self.model, self.sha, str(path), reindex, progress, resize, how)
+            fs = _features(self.model, self.sha, str(path), reindex, progress, resize, how,
+                           precision)
             maps.append(fs.maps())
             masks.append(fs.masks())
             banks.append(Bank(path))

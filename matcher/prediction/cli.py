@@ -77,6 +77,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--no-overlays", action="store_true", help="skip the overlay images")
     ap.add_argument("--cache-dir", help="where box-cropped banks are cached (default: beside "
                                         "each bank)")
+    ap.add_argument("--precision", default="float32", choices=("float32", "bfloat16"),
+                    help="arithmetic of the templates' features when a bank is indexed the "
+                         "first time (bfloat16: 1.7x faster on CPU; matcher.nets.inference)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--overwrite", action="store_true", help="replace a previous prediction")
     ap.add_argument("--quiet", action="store_true")
@@ -208,7 +211,8 @@ def predict(args) -> Path:
     images = plan(args)
     guard.check_report_out(out, args.overwrite, TOOL)
     predictor = Predictor(args.checkpoint, args.bank, box_scale=args.box_scale,
-                          cache_dir=args.cache_dir, device=args.device, progress=not args.quiet)
+                          cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
+                          precision=args.precision)
     tmp = guard.start_report(out, TOOL)
     rows, records, timings, meshes = [], [], [], {}
     for image in tqdm(images, desc="predict", unit="image", disable=args.quiet):
