@@ -7,9 +7,9 @@ no in-plane), 21,672 = 602 views x 36 in-plane (T-LESS), 92,232 = 2,562 views x 
 
 * ``single``: one query per call (``SearchIndex.scores``), ms per query;
 * ``batched``: 64 queries per call, ms per query;
-* ``read floor``: one vectorised pass (an OR-reduction over 64-bit words, numba threads) over
-  the bytes a search reads (cell values, and the int8 per-cell scales): no single-query search
-  can be faster on this machine;
+* ``read floor``: one vectorised, threaded pass over the bytes a search reads (cell values, and
+  the int8 per-cell scales; the faster of a numba OR-reduction and torch's max): no
+  single-query search can be faster on this machine;
 * ``store``: bytes of the template store; ``peak RSS`` of the process so far;
 * ``top-1 = fp32``: top-1 of the store against float32 Sim* (Eq. 6; the kernel on an fp32
   store, checked against the torch reference at the smaller sizes), 64 queries;
@@ -69,8 +69,7 @@ def reference_search(bank: torch.Tensor, masks: torch.Tensor, q: torch.Tensor, d
 
 @njit(parallel=True, cache=True)
 def _or_reduce(words):
-    # one pass over 64-bit words, threads over blocks (numba's pool, as the search kernel's:
-    # torch's OpenMP pool took 8 ms for 22 MB on the busy 2-core machine, numpy 1.2 ms)
+    # one pass over 64-bit words, threads over blocks (numba's pool, as the search kernel's)
     blocks = (words.shape[0] + 65535) // 65536
     part = np.zeros(blocks, np.uint64)
     for b in prange(blocks):
@@ -82,10 +81,15 @@ def _or_reduce(words):
 
 
 def read_floor_ms(store: kernels.CellStore, repeats: int) -> float:
-    """One pass over the bytes a search reads (cell values, int8 scales), all threads."""
+    """One pass over the bytes a search reads (cell values, int8 scales), all threads: the
+    faster of a numba OR-reduction over 64-bit words and torch's max over 16-bit words (on
+    the idle machine torch read 395 MB in 16.5 ms, numba in 28.5 ms; on the busy one torch's
+    pool took 8 ms for 22 MB, numba 1.2 ms)."""
     parts = [x.view(np.uint8)[:x.nbytes // 8 * 8].view(np.uint64)
              for x in (store.vals, store.scale)]
-    return median_ms(lambda: [_or_reduce(p) for p in parts], repeats)
+    words = [torch.from_numpy(x.view(np.int16)) for x in (store.vals, store.scale)]
+    return min(median_ms(lambda: [_or_reduce(p) for p in parts], repeats),
+               median_ms(lambda: [w.max() for w in words], repeats))
 
 
 def fp32_top1(maps: np.ndarray, masks: np.ndarray, qs: np.ndarray, block: int = 16384):
