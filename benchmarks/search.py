@@ -289,7 +289,7 @@ def figure(results: list[dict], path: Path) -> None:
     d.text((w / 2 - 40, h - 30), "templates", fill="black")
     d.text((10, m - 30), "ms per query (log-log)", fill="black")
     colors = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
-              "#7f7f7f", "#bcbd22", "#17becf"]
+              "#7f7f7f", "#bcbd22", "#17becf", "#000000", "#aec7e8", "#98df8a", "#ff9896"]
     for i, (name, v) in enumerate(series.items()):
         c = colors[i % len(colors)]
         p = [xy(*q) for q in sorted(v)]
