@@ -66,8 +66,8 @@ def inference_forward(model: torch.nn.Module, precision: str = "float32",
                 warnings.simplefilter("ignore")  # trace warnings about the input checks
                 fn = torch.jit.freeze(torch.jit.trace(model, example))
         except Exception as err:  # noqa: BLE001 - any tracing failure: eager is correct too
-            warnings.warn(f"{type(model).__name__}: not traced ({err}); running eagerly",
-                          stacklevel=2)
+            warnings.warn(f"{type(model).__name__}: not traced ({type(err).__name__}: {err}); "
+                          f"running eagerly (same features, without the speed-up)", stacklevel=2)
             fn = model
 
     def forward(x: torch.Tensor) -> torch.Tensor:
