@@ -52,6 +52,20 @@ def run_cli(prog: str, work, bad_input: tuple, failed: tuple = (), on_interrupt=
     return EXIT_OK if rc is None else rc
 
 
+def run_report_cli(prog: str, out: Path, work, bad_input: tuple) -> int:
+    """``run_cli`` for a command that writes a report folder through ``OUT.partial``
+    (matcher.eval, matcher.predict; ``prog`` is also its marker's tool name): on any failure or
+    interrupt its own partial folder goes, so nothing half-written stays."""
+    def interrupted():
+        drop_partial(out, prog)
+        return f"nothing written to {out}"
+
+    rc = run_cli(prog, work, bad_input=bad_input, on_interrupt=interrupted)
+    if rc != EXIT_OK:
+        drop_partial(out, prog)
+    return rc
+
+
 # ------------------------------------------------------------------ matcher.eval reports
 def _files(folder: Path) -> list[str]:
     return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if not p.is_dir())

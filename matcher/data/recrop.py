@@ -27,7 +27,9 @@ from template_bank.crops import bbox_crop, mask_box
 COPY = ("R_m2c", "t_m2c", "obj_id", "view_dir", "inplane_deg", "view_id", "level")
 
 
-def recrop_rows(bank: Bank, rows: range, size: int, scale: float) -> dict:
+def recrop_rows(bank: Bank, rows: range, size: int, scale: float) -> tuple[dict, np.ndarray]:
+    """The bank arrays of ``rows`` cropped by their mask boxes, and per row whether the object
+    touches the render's border (clipped by the render box)."""
     rgb, mask, depth = bank.read("rgb", slice(rows.start, rows.stop)), bank.read(
         "mask", slice(rows.start, rows.stop)), bank.read("depth_mm", slice(rows.start, rows.stop))
     K = bank.read("K", slice(rows.start, rows.stop))
@@ -35,8 +37,8 @@ def recrop_rows(bank: Bank, rows: range, size: int, scale: float) -> dict:
     out.update(rgb=np.zeros((len(rows), size, size, 3), np.uint8),
                mask=np.zeros((len(rows), size, size), np.uint8),
                depth_mm=np.zeros((len(rows), size, size), np.float32), K=np.zeros_like(K))
-    out["clipped"] = (mask[:, 0].any(axis=1) | mask[:, -1].any(axis=1) | mask[:, :, 0].any(axis=1)
-                      | mask[:, :, -1].any(axis=1))  # the object touches the render's border
+    clipped = (mask[:, 0].any(axis=1) | mask[:, -1].any(axis=1) | mask[:, :, 0].any(axis=1)
+               | mask[:, :, -1].any(axis=1))
     for i, r in enumerate(rows):
         try:
             box = mask_box(mask[i])
@@ -48,7 +50,7 @@ def recrop_rows(bank: Bank, rows: range, size: int, scale: float) -> dict:
         out["mask"][i] = sampler.nearest(mask[i])
         out["depth_mm"][i] = sampler.nearest(depth[i]) * out["mask"][i]
         out["K"][i] = crop.K_crop
-    return out
+    return out, clipped
 
 
 def source_stamp(src) -> dict:
@@ -75,8 +77,8 @@ def recrop(src, dst, size: int, scale: float = 1.0, block: int = 256,
         clipped = np.zeros(0, bool)
         for s in tqdm(range(0, len(bank), block), desc="recrop", unit="block",
                       disable=not progress):
-            rows = recrop_rows(bank, range(s, min(len(bank), s + block)), size, scale)
-            clipped = np.concatenate([clipped, rows.pop("clipped")])
+            rows, flags = recrop_rows(bank, range(s, min(len(bank), s + block)), size, scale)
+            clipped = np.concatenate([clipped, flags])
             writer.append(rows)
     warn_clipped(src, bank.read("obj_id"), clipped)
     return writer.path

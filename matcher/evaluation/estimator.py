@@ -49,6 +49,7 @@ class PoseEstimator:
                               precision=precision)
         self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
+        self._obj_ids = sorted(int(o) for o in np.unique(self._ev.templates.obj))
 
     def features(self, crop_rgb: np.ndarray) -> np.ndarray:
         model = self._ev.model
@@ -75,7 +76,7 @@ class PoseEstimator:
     @property
     def obj_ids(self) -> list[int]:
         """The objects of the banks, sorted."""
-        return sorted(int(o) for o in np.unique(self._ev.templates.obj))
+        return list(self._obj_ids)
 
     @property
     def templates(self):
@@ -86,7 +87,7 @@ class PoseEstimator:
                k: int = 1, obj_id: int | None = None) -> list[Hypothesis]:
         """:meth:`estimate` from the crop's features (``features(crop_rgb)``, (1, ...))."""
         ev = self._ev
-        if obj_id is not None and obj_id not in self.obj_ids:
+        if obj_id is not None and obj_id not in self._obj_ids:
             raise ValueError(f"object {obj_id} is not in the banks (objects {self.obj_ids})")
         rows = ev.index.rows_of([obj_id]) if obj_id is not None else ev.search_rows
         hits = ev.index.topk(feats, k, rows=rows)

@@ -274,17 +274,11 @@ def main(argv=None) -> int:
     def work():
         done["out"] = evaluate(args)
 
-    def interrupted():
-        guard.drop_partial(Path(args.out))  # a half-written report never stays behind
-        return f"nothing written to {args.out}"
-
-    rc = guard.run_cli("matcher.eval", work, on_interrupt=interrupted, bad_input=(
+    rc = guard.run_report_cli("matcher.eval", Path(args.out), work, bad_input=(
         EvalError, BankError, CheckpointError, guard.OutputError, inputs.InputError, OSError,
         ValueError))
     if rc == 0:
         print(f"report: {done['out'] / 'report.md'}")
-    else:
-        guard.drop_partial(Path(args.out))
     return rc
 
 

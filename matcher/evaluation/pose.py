@@ -24,11 +24,17 @@ import numpy as np
 from template_bank.crops import mask_box
 
 
+def edge_box(bop_box) -> np.ndarray:
+    """A BOP box (x, y, w, h: pixels x .. x + w - 1, e.g. a detector's) in the pixel-edge
+    coordinates of this module, ``(x - 0.5, y - 0.5, w, h)`` float64, so that ``x + w / 2`` is
+    its centre in pixel-centre coordinates."""
+    return np.asarray(bop_box, np.float64).reshape(4) - np.array([0.5, 0.5, 0.0, 0.0])
+
+
 def bbox_of_mask(mask: np.ndarray) -> np.ndarray:
-    """``(x, y, w, h)`` float64 of the pixels of a 0/1 mask in pixel-edge coordinates: the BOP
-    box of :func:`template_bank.crops.mask_box` moved by half a pixel, ``(x - 0.5, y - 0.5, w,
-    h)``, so that ``x + w / 2`` is the box centre in pixel-centre coordinates."""
-    return mask_box(mask) - np.array([0.5, 0.5, 0.0, 0.0])
+    """``(x, y, w, h)`` float64 of the pixels of a 0/1 mask in pixel-edge coordinates: the
+    :func:`edge_box` of :func:`template_bank.crops.mask_box`."""
+    return edge_box(mask_box(mask))
 
 
 def _centre_h(bb: np.ndarray) -> np.ndarray:

@@ -37,6 +37,7 @@ from matcher.prediction.inputs import (
     Detection,
     PredictError,
     check_box,
+    image_hw,
     parse_box,
     parse_K,
     read_detections,
@@ -124,12 +125,12 @@ def plan(args) -> list[dict]:
     """Every image to process: path, K, scene / image ids and its detections (all checked)."""
     have = _bank_objects(args.bank)
     if args.image:
-        rgb = read_image(args.image)
-        check_box(parse_box(args.box), rgb.shape[:2], "--box")
+        box = parse_box(args.box)
+        check_box(box, image_hw(args.image), "--box")
         if args.obj_id is not None and args.obj_id not in have:
             raise PredictError(f"--obj-id {args.obj_id}: not in the banks (objects "
                                f"{sorted(have)})")
-        det = Detection(args.scene_id, args.im_id, args.obj_id, parse_box(args.box))
+        det = Detection(args.scene_id, args.im_id, args.obj_id, box)
         return [{"path": Path(args.image), "K": parse_K(args.K), "dets": [det]}]
     split = Path(args.bop)
     if not split.is_dir():
@@ -145,7 +146,7 @@ def plan(args) -> list[dict]:
     images = []
     for (scene_id, im_id), dets in sorted(by_image.items()):
         path, K = _frame(split, scene_id, im_id)
-        hw = read_image(path).shape[:2]
+        hw = image_hw(path)
         for d in dets:
             check_box(d.bbox, hw, f"{args.detections}: scene {scene_id} image {im_id}")
         images.append({"path": path, "K": K, "dets": dets})
@@ -201,7 +202,7 @@ def _one_image(image: dict, predictor, args, tmp: Path, meshes: dict):
     return rows, records, [p.timing for p in preds]
 
 
-def predict(args) -> Path:
+def predict(args) -> tuple[Path, int]:
     from tqdm import tqdm
 
     from matcher.prediction.predictor import Predictor
@@ -227,7 +228,7 @@ def predict(args) -> Path:
         {"detections": len(timings), "median_s": split, "total_median_s": sum(split.values()),
          "checkpoint": str(args.checkpoint), "banks": [str(b) for b in predictor.banks]},
         indent=1) + "\n")
-    return guard.finish_report(tmp, out, args.overwrite, TOOL)
+    return guard.finish_report(tmp, out, args.overwrite, TOOL), len(rows)
 
 
 def main(argv=None) -> int:
@@ -237,18 +238,11 @@ def main(argv=None) -> int:
     def work():
         done["out"] = predict(args)
 
-    def interrupted():
-        guard.drop_partial(Path(args.out), TOOL)
-        return f"nothing written to {args.out}"
-
-    rc = guard.run_cli(TOOL, work, on_interrupt=interrupted, bad_input=(
+    rc = guard.run_report_cli(TOOL, Path(args.out), work, bad_input=(
         PredictError, BankError, CheckpointError, guard.OutputError, OSError, ValueError))
     if rc == 0:
-        out = done["out"]
-        print(f"{out / 'results.csv'}: {len(open(out / 'results.csv').readlines()) - 1} "
-              f"estimates; overlays in {out / 'overlays'}")
-    else:
-        guard.drop_partial(Path(args.out), TOOL)
+        out, n = done["out"]
+        print(f"{out / 'results.csv'}: {n} estimates; overlays in {out / 'overlays'}")
     return rc
 
 

@@ -74,8 +74,7 @@ def check_box(box, image_hw: tuple[int, int], what: str) -> None:
                            f"(x + w <= {width}, y + h <= {height}, x, y >= 0)")
 
 
-def read_image(path) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB (grey and RGBA converted)."""
+def _open(path, decode: bool):
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
@@ -83,9 +82,21 @@ def read_image(path) -> np.ndarray:
         raise PredictError(f"--image {path}: no such file")
     try:
         with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"), dtype=np.uint8)
+            return np.asarray(im.convert("RGB"), dtype=np.uint8) if decode else im.size
     except (UnidentifiedImageError, OSError) as err:
         raise PredictError(f"{path}: not a readable image ({err})") from None
+
+
+def read_image(path) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB (grey and RGBA converted)."""
+    return _open(path, decode=True)
+
+
+def image_hw(path) -> tuple[int, int]:
+    """(height, width) of an image file from its header (the pixels are not decoded): the
+    boxes are checked before any work, the image is read once when it is processed."""
+    width, height = _open(path, decode=False)
+    return int(height), int(width)
 
 
 def _detection(entry, i: int, path: Path) -> Detection:

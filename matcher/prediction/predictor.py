@@ -34,7 +34,7 @@ import numpy as np
 
 from matcher.data.crop_warp import CropSampler
 from matcher.evaluation.estimator import PoseEstimator
-from matcher.evaluation.pose import projective_translation
+from matcher.evaluation.pose import edge_box, projective_translation
 from matcher.nets.checkpoint import read_config
 from matcher.prediction.templates import bbox_bank
 from template_bank.crops import bbox_crop, ray_rotation
@@ -63,13 +63,6 @@ class Prediction:
     timing: dict = field(default_factory=dict)  # crop_s, network_s, search_s, pose_s
 
 
-def _box_edges(box) -> np.ndarray:
-    """BOP box (pixels x .. x + w - 1) -> pixel-edge box (x - 0.5, y - 0.5, w, h) of
-    ``matcher.evaluation.pose`` (its centre is x + w / 2 there)."""
-    x, y, w, h = (float(v) for v in box)
-    return np.array([x - 0.5, y - 0.5, w, h])
-
-
 def pose_from_template(R_tpl: np.ndarray, t_tpl: np.ndarray, K_tpl: np.ndarray, box_tpl,
                        K: np.ndarray, box) -> tuple[np.ndarray, np.ndarray]:
     """``(R_m2c, t_m2c)`` in the photo's camera from a retrieved template (module docstring).
@@ -77,7 +70,7 @@ def pose_from_template(R_tpl: np.ndarray, t_tpl: np.ndarray, K_tpl: np.ndarray, 
     ``R_tpl`` (3, 3), ``t_tpl`` (3,) mm, ``K_tpl`` (3, 3) px: the template's pose and intrinsics;
     ``box_tpl`` its mask box in pixel-edge coordinates (``bbox_of_mask``); ``K`` the photo's
     intrinsics and ``box`` the detection (BOP convention, pixels x .. x + w - 1)."""
-    t_q = projective_translation(t_tpl, K_tpl, box_tpl, K, _box_edges(box))
+    t_q = projective_translation(t_tpl, K_tpl, box_tpl, K, edge_box(box))
     R = ray_rotation(t_q).T @ ray_rotation(t_tpl) @ np.asarray(R_tpl, np.float64)
     return R, t_q
 
@@ -106,10 +99,10 @@ class Predictor:
     def obj_ids(self) -> list[int]:
         return self.est.obj_ids
 
-    def crop(self, rgb: np.ndarray, K: np.ndarray, box) -> tuple[np.ndarray, np.ndarray]:
-        """The query crop (S, S, 3) uint8 and its intrinsics ``K_crop`` (3, 3) px."""
+    def crop(self, rgb: np.ndarray, K: np.ndarray, box) -> np.ndarray:
+        """The query crop (S, S, 3) uint8: the square around ``box``, resized to S."""
         c = bbox_crop(K, np.asarray(box, np.float64), self.size, self.box_scale)
-        return CropSampler(c.H, self.size, rgb.shape[:2]).bilinear(rgb), c.K_crop
+        return CropSampler(c.H, self.size, rgb.shape[:2]).bilinear(rgb)
 
     def _estimate(self, hyp, K: np.ndarray, box) -> Estimate:
         t = self.est.templates
@@ -126,7 +119,7 @@ class Predictor:
             raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
         K = np.asarray(K, np.float64)
         t0 = time.perf_counter()
-        crop, _ = self.crop(rgb, K, box)
+        crop = self.crop(rgb, K, box)
         t1 = time.perf_counter()
         feats = self.est.features(crop)
         t2 = time.perf_counter()
