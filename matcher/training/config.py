@@ -41,6 +41,11 @@ DEFAULTS: dict = {
     "max_val_queries": 2000,    # cap on validation queries (evaluated in order)
     # ---- optimisation (paper: Adam, 1e-2 Base / 1e-4 ResNet, wd 5e-4, 1000-iteration warm-up)
     "batch_size": 128,          # pairs per process (in-batch negatives come from the same batch)
+    "batch_objects": 0,         # > 0: each batch holds about this many objects, their pairs in
+    #                             groups (negatives are mostly other views of the query's
+    #                             object: training.sampler); 0: random batches (paper)
+    "negative_min_deg": None,   # a same-object template within this view angle of a query's
+    #                             positive is no negative for it; None: only the identical one
     "epochs": 20,
     "max_steps": None,          # stop after this many optimiser steps (None: epochs only)
     "lr": None,                 # None: the model's default
@@ -130,6 +135,8 @@ _RANGES = {
     "input_size": (int, 8, True, None, True),
     "trunk_cache_gb": (float, 0, True, None, False),
     "augment_versions": (int, 0, True, None, False),
+    "batch_objects": (int, 0, True, None, False),
+    "negative_min_deg": (float, 0, True, 180, True),
 }
 
 

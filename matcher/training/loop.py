@@ -54,6 +54,7 @@ from matcher.nets.models import MODEL_DEFAULTS, build_model
 from matcher.training.config import DEFAULTS, ConfigError, describe
 from matcher.training.losses import info_nce, triplet_pairwise
 from matcher.training.pairs import PairDataset
+from matcher.training.sampler import ObjectBatchSampler, ResumableSampler, negatives_to_ignore
 from matcher.training.setup import (
     Processes,
     TrainingData,
@@ -101,18 +102,6 @@ def parse_args(argv=None):
 
 
 # ------------------------------------------------------------------ helpers
-class ResumableSampler(torch.utils.data.DistributedSampler):
-    """DistributedSampler (deterministic order per epoch and seed) that can skip the samples
-    of the batches already done when a run resumes mid-epoch."""
-
-    skip = 0
-
-    def __iter__(self):
-        order = list(super().__iter__())
-        skip, self.skip = self.skip, 0
-        return iter(order[skip:])
-
-
 def log_line(path: Path, record: dict) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(record) + "\n")
@@ -143,15 +132,27 @@ def make_loader(data: TrainingData, cfg: dict, procs: Processes):
     dataset = PairDataset(data.qbanks, data.pairs, data.index, data.input_size, cfg["augment"],
                           cfg["seed"], cfg["augment_p"], cfg["noise_std"],
                           cfg["augment_versions"])
-    sampler = ResumableSampler(dataset, num_replicas=procs.world, rank=procs.rank, shuffle=True,
-                               seed=cfg["seed"])
     batch = min(cfg["batch_size"], len(dataset) // procs.world)
     if batch < 2:
         raise DataError(f"{len(dataset)} pairs over {procs.world} processes: fewer than 2 per "
                         f"batch")
+    common = {"num_workers": cfg["workers"], "persistent_workers": cfg["workers"] > 0}
+    if cfg["batch_objects"]:  # groups of pairs of one object per batch (training.sampler)
+        try:
+            sampler = ObjectBatchSampler(data.index.obj[data.pairs[:, 2]], batch,
+                                         cfg["batch_objects"], cfg["seed"], procs.world,
+                                         procs.rank)
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
+        if not len(sampler):
+            raise DataError(f"{len(dataset)} pairs over {procs.world} processes: no batch")
+        loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, **common)
+        return dataset, sampler, loader, batch
+    sampler = ResumableSampler(dataset, num_replicas=procs.world, rank=procs.rank, shuffle=True,
+                               seed=cfg["seed"])
+    sampler.batch = batch
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch, sampler=sampler,
-                                         num_workers=cfg["workers"], drop_last=True,
-                                         persistent_workers=cfg["workers"] > 0)
+                                         drop_last=True, **common)
     return dataset, sampler, loader, batch
 
 
@@ -296,8 +297,9 @@ class RunDir:
 
 
 # ------------------------------------------------------------------ the epoch loop
-def _train_step(learner: Learner, cfg: dict, device, q, t, tmask, epoch: int, out: Path):
-    """One optimiser step on a batch of pairs; the loss."""
+def _train_step(learner: Learner, cfg: dict, device, batch, index, epoch: int, out: Path):
+    """One optimiser step on a batch of (query, template, mask, template id); the loss."""
+    q, t, tmask, tids = batch
     q, t, tmask = q.to(device), t.to(device), tmask.to(device)
     # bf16 autocast (cfg "amp"): about 2x faster convolutions on CPUs with AVX512-BF16
     # and on CUDA; weights, optimiser and the similarity / loss stay float32.
@@ -308,8 +310,9 @@ def _train_step(learner: Learner, cfg: dict, device, q, t, tmask, epoch: int, ou
     if cfg["loss"] == "triplet":
         loss = triplet_pairwise(fq, ft, ft.roll(1, 0), cfg["triplet_margin"])
     else:
+        ignore = negatives_to_ignore(tids, index.obj, index.view_dir, cfg["negative_min_deg"])
         loss = info_nce(pair_scores(learner.model, fq, ft, tmask, cfg), cfg["tau"],
-                        cfg["exclude_positive"])
+                        cfg["exclude_positive"], None if ignore is None else ignore.to(device))
     if not torch.isfinite(loss):
         raise TrainingError(f"loss is {loss.item()} at step {learner.step} (epoch {epoch + 1}): "
                             f"stopped; {out} keeps the last good checkpoint (lower lr?)")
@@ -323,16 +326,16 @@ def _train_step(learner: Learner, cfg: dict, device, q, t, tmask, epoch: int, ou
     return loss.item()
 
 
-def _one_epoch(learner, cfg, procs, loader, run_dir, epoch, done_batches):
+def _one_epoch(learner, cfg, procs, loader, index, run_dir, epoch, done_batches):
     """Train over the epoch's batches; (batches done, pairs seen, losses, t0, stopped)."""
     from tqdm import tqdm
 
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg['epochs']}",
                disable=not (procs.master and cfg["progress"]), leave=False)
     t0, seen, losses = time.perf_counter(), 0, []
-    for q, t, tmask, _ in bar:
-        losses.append(_train_step(learner, cfg, procs.device, q, t, tmask, epoch, run_dir.out))
-        seen += len(q) * procs.world
+    for pairs in bar:
+        losses.append(_train_step(learner, cfg, procs.device, pairs, index, epoch, run_dir.out))
+        seen += len(pairs[0]) * procs.world
         done_batches += 1
         step = learner.step
         rate = seen / max(time.perf_counter() - t0, 1e-9)
@@ -359,9 +362,9 @@ def train_epochs(learner, cfg, procs, data, sampler, loader, batch, run_dir) -> 
     while epoch < cfg["epochs"] and not done:
         sampler.set_epoch(epoch)
         dataset.set_epoch(epoch)
-        sampler.skip = batch0 * batch  # resumed mid-epoch: the same order, minus what was done
-        done_batches, seen, losses, t0, done = _one_epoch(learner, cfg, procs, loader, run_dir,
-                                                          epoch, batch0)
+        sampler.skip_batches = batch0  # resumed mid-epoch: the same order, minus what was done
+        done_batches, seen, losses, t0, done = _one_epoch(learner, cfg, procs, loader,
+                                                          data.index, run_dir, epoch, batch0)
         batch0 = 0
         if done_batches < len(loader):  # stopped mid-epoch (max_steps): resumable from here
             run_dir.save_checkpoint(learner, epoch, done_batches)

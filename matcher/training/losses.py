@@ -20,8 +20,12 @@ DEFAULT_TAU = 0.1
 
 
 def info_nce(scores: torch.Tensor, tau: float = DEFAULT_TAU,
-             exclude_positive: bool = True) -> torch.Tensor:
-    """Mean InfoNCE loss of a ``(B, B)`` score matrix whose diagonal holds the positives."""
+             exclude_positive: bool = True, ignore: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean InfoNCE loss of a ``(B, B)`` score matrix whose diagonal holds the positives.
+
+    ``ignore``: optional ``(B, B)`` bool, True where template j is no negative of query i
+    (the same template as i's positive, or a view close to it: ``training.sampler``); those
+    entries leave the denominator. The diagonal must be False."""
     if scores.ndim != 2 or scores.shape[0] != scores.shape[1]:
         raise ValueError(f"info_nce expects a square (B, B) score matrix, got "
                          f"{tuple(scores.shape)}")
@@ -30,6 +34,10 @@ def info_nce(scores: torch.Tensor, tau: float = DEFAULT_TAU,
                          "other pairs)")
     logits = scores / tau
     positive = logits.diagonal()
+    if ignore is not None:
+        if ignore.shape != scores.shape or bool(ignore.diagonal().any()):
+            raise ValueError("info_nce: ignore must be (B, B) like scores with a False diagonal")
+        logits = logits.masked_fill(ignore, float("-inf"))
     if exclude_positive:
         eye = torch.eye(len(scores), dtype=torch.bool, device=scores.device)
         denominator = torch.logsumexp(logits.masked_fill(eye, float("-inf")), dim=1)
