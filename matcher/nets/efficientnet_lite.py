@@ -16,6 +16,8 @@ occlusion mask). Registered variants (``matcher.nets.models.MODELS``):
   features (112 ch, 14x14) upsampled bilinearly to 28x28, then the paper's 1x1 head
   (ReLU-free input: the blocks end in a linear projection; 1x1 152->256, ReLU, 1x1 256->C).
 * ``lite0-s8``: stage 3 only (40 ch) + the 1x1 head.
+* ``lite0-ft16``: ``lite0`` whose stride-16 blocks (5-10) are fine-tuned too (below); the
+  same weights layout, so its checkpoints load and run as any ``lite0``.
 * ``lite0-raw``: stage-3 features as they are (C = 40, no head, nothing trained): the floor any
   training must beat (the issue's "frozen ImageNet Lite0" column).
 * ``lite0-global`` (224 -> D): the same trunk features, global average pool, BatchNorm1d
@@ -26,7 +28,8 @@ Training (``matcher.train``, config ``freeze_backbone``, default true for these 
 ImageNet trunk is frozen (no gradients, BatchNorm in eval mode), only the head learns. Deviation
 from the paper, which fine-tunes the whole ResNet50: chosen for 2 CPU cores (with the trunk's
 outputs cached, training runs the head only: 88 pairs/s against 17 for the first, uncached
-epoch); fine-tuning the later blocks was not compared on the validation objects (open work).
+epoch). ``lite0-ft16`` also trains the stride-16 blocks 5-10 (the stride-8 part frozen and
+cached; BatchNorm statistics fixed), at ``backbone_lr_scale`` times the head's learning rate.
 """
 
 from __future__ import annotations
@@ -96,15 +99,25 @@ class LiteTrunk(nn.Module):
         self.blocks = nn.ModuleList(net._blocks[:last + 1])
         self.channels = (40, 112) if s16 else (40,)
 
-    def forward(self, x):
+    def prefix(self, x):
+        """Stem + blocks 0..LAST_S8_BLOCK: the stride-8 map (40 channels)."""
         with flushed_denormals():  # 10-100x on x86, see flushed_denormals
             x = self.stem(x)
-            out = []
-            for i, block in enumerate(self.blocks):
+            for block in self.blocks[:LAST_S8_BLOCK + 1]:
                 x = block(x)
-                if i in (LAST_S8_BLOCK, LAST_S16_BLOCK):
-                    out.append(x)
-        return out
+        return x
+
+    def suffix(self, s8):
+        """Blocks LAST_S8_BLOCK+1..LAST_S16_BLOCK on the stride-8 map: the stride-16 map."""
+        with flushed_denormals():
+            x = s8
+            for block in self.blocks[LAST_S8_BLOCK + 1:]:
+                x = block(x)
+        return x
+
+    def forward(self, x):
+        s8 = self.prefix(x)
+        return [s8, self.suffix(s8)] if len(self.blocks) > LAST_S8_BLOCK + 1 else [s8]
 
 
 def _frozen_eval(module: nn.Module) -> None:
@@ -185,22 +198,36 @@ class TrunkCache:
 
 
 class LiteMixin:
-    """Freezing rules shared by the local and global Lite0 networks."""
+    """Freezing rules shared by the local and global Lite0 networks.
+
+    ``tune_s16`` (the ``lite0-ft16`` variant): ``freeze_backbone`` freezes the stem and blocks
+    0..LAST_S8_BLOCK only; the stride-16 blocks learn (their BatchNorm statistics stay the
+    ImageNet ones: eval mode), and a trunk cache holds the frozen stride-8 map."""
 
     frozen = False
+    tune_s16 = False
     trunk_cache: TrunkCache | None = None
 
+    def _frozen_modules(self) -> list[nn.Module]:
+        if self.tune_s16:
+            return [self.trunk.stem, *self.trunk.blocks[:LAST_S8_BLOCK + 1]]
+        return [self.trunk]
+
     def freeze_backbone(self) -> None:
-        """No gradients and fixed BatchNorm statistics in the ImageNet trunk."""
+        """No gradients and fixed BatchNorm statistics in the ImageNet trunk (its stride-8 part
+        only when ``tune_s16``)."""
         self.frozen = True
-        _frozen_eval(self.trunk)
+        for module in self._frozen_modules():
+            _frozen_eval(module)
 
     def trunk_digest(self) -> str:
-        """sha256 of the trunk's weights and buffers (names the trunk a cache file belongs to)."""
+        """sha256 of the frozen trunk's weights and buffers (names the trunk a cache file
+        belongs to; for ``tune_s16`` the stride-8 part, the one the cache holds)."""
         h = hashlib.sha256()
-        for name, t in self.trunk.state_dict().items():
-            h.update(name.encode())
-            h.update(t.detach().float().contiguous().cpu().numpy().tobytes())
+        for module in self._frozen_modules():
+            for name, t in module.state_dict().items():
+                h.update(name.encode())
+                h.update(t.detach().float().contiguous().cpu().numpy().tobytes())
         return h.hexdigest()
 
     def train(self, mode: bool = True):
@@ -210,9 +237,14 @@ class LiteMixin:
         return self
 
     def trunk_features(self, x):
-        if self.frozen:
+        if not self.frozen:
+            return self.trunk(x)
+        if self.tune_s16:
             with torch.no_grad():
-                if self.trunk_cache is not None:
-                    return self.trunk_cache(self.trunk, x)
-                return self.trunk(x)
-        return self.trunk(x)
+                s8 = (self.trunk_cache(lambda y: [self.trunk.prefix(y)], x)[0]
+                      if self.trunk_cache is not None else self.trunk.prefix(x))
+            return [s8, self.trunk.suffix(s8)]
+        with torch.no_grad():
+            if self.trunk_cache is not None:
+                return self.trunk_cache(self.trunk, x)
+            return self.trunk(x)

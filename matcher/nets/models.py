@@ -258,6 +258,7 @@ MODELS: dict[str, type] = {
     "lite0": Lite0Local,
     "lite0-s8": _subclass(Lite0Local, "lite0-s8", "lite0", s16=False),
     "lite0-raw": _subclass(Lite0Local, "lite0-raw", "lite0", s16=False, raw=True),
+    "lite0-ft16": _subclass(Lite0Local, "lite0-ft16", "lite0", tune_s16=True),
     "lite0-global": Lite0Global,
 }
 
@@ -272,6 +273,7 @@ MODEL_DEFAULTS: dict[str, dict] = {
     "lite0": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-s8": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-raw": {"input_size": 224, "feature_dim": 40, "lr": 1e-3},
+    "lite0-ft16": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
 }
 

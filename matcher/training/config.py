@@ -17,8 +17,11 @@ from template_bank.config_merge import merge_config
 DEFAULTS: dict = {
     # ---- model (matcher.nets.models registry)
     "model": "base",            # base | base-global | resnet50[-global] | resnet18[-global] |
-    #                             lite0 | lite0-s8 | lite0-global (ImageNet EfficientNet-Lite0)
+    #                             lite0 | lite0-s8 | lite0-ft16 | lite0-global (ImageNet
+    #                             EfficientNet-Lite0)
     "freeze_backbone": True,    # lite0*: the ImageNet trunk stays fixed, only the head learns
+    #                             (lite0-ft16: the stride-8 part stays fixed)
+    "backbone_lr_scale": 0.1,   # trunk weights that learn (lite0-ft16) use lr x this
     "trunk_cache_gb": 0.0,      # frozen trunk: memoise its outputs by image content, up to this
     #                             many GiB (exact; pair with augment_versions); 0: off
     "trunk_cache_file": None,   # also keep that cache in this safetensors file (shared by the
@@ -136,6 +139,7 @@ _RANGES = {
     "trunk_cache_gb": (float, 0, True, None, False),
     "augment_versions": (int, 0, True, None, False),
     "batch_objects": (int, 0, True, None, False),
+    "backbone_lr_scale": (float, 0, False, None, False),
     "negative_min_deg": (float, 0, True, 180, True),
 }
 

@@ -59,6 +59,7 @@ from matcher.training.setup import (
     Processes,
     TrainingData,
     build_data,
+    param_groups,
     resolve_config,
     start_processes,
 )
@@ -183,10 +184,11 @@ def _resume(learner: Learner, cfg: dict, out: Path, lr: float) -> None:
     learner.step, learner.epoch0 = int(state["step"]), int(state["epoch"])
     learner.batch0 = int(state.get("batch", 0))
     # The resolved config's lr / schedule apply (a key=value override may change them).
-    sched.base_lrs = [lr for _ in opt.param_groups]
-    for g in opt.param_groups:
-        g["initial_lr"] = lr
-        g["lr"] = lr * lr_lambda(cfg)(sched.last_epoch)
+    scale = [1.0, cfg["backbone_lr_scale"]]
+    sched.base_lrs = [lr * scale[i] for i in range(len(opt.param_groups))]
+    for g, base in zip(opt.param_groups, sched.base_lrs, strict=True):
+        g["initial_lr"] = base
+        g["lr"] = base * lr_lambda(cfg)(sched.last_epoch)
     torch.set_rng_state(state["torch_rng"])
 
 
@@ -211,8 +213,9 @@ def build_learner(args, cfg: dict, procs: Processes, out: Path) -> Learner:
         raise ConfigError(f"model={cfg['model']}: nothing to train (no parameter learns); "
                           f"evaluate it with epochs=0")
     lr = cfg["lr"] or MODEL_DEFAULTS[cfg["model"]]["lr"]
-    opt = torch.optim.Adam(trained or list(model.parameters()), lr=lr,  # epochs=0: unused
-                           weight_decay=cfg["weight_decay"])
+    groups = (param_groups(model, lr, cfg["backbone_lr_scale"]) if trained
+              else [{"params": list(model.parameters()), "lr": lr}])  # epochs=0: unused
+    opt = torch.optim.Adam(groups, lr=lr, weight_decay=cfg["weight_decay"])
     learner = Learner(model, model, opt, torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg)))
     if args.resume:
         _resume(learner, cfg, out, lr)

@@ -211,3 +211,18 @@ def build_data(args, cfg: dict) -> TrainingData:
     do_val = bool(val_rows) and len(val["templates"]) > 0 and cfg["val_every_epochs"] > 0
     return TrainingData(index, qbanks, pairs, counts, input_size, train_objs, pair_objs, val,
                         val_t_objs, do_val)
+
+
+# ------------------------------------------------------------------ optimiser groups
+def param_groups(model: torch.nn.Module, lr: float, backbone_scale: float) -> list[dict]:
+    """Adam parameter groups: the head (and every non-trunk weight) at ``lr``; trunk weights
+    that learn (``lite0-ft16``'s stride-16 blocks) at ``lr * backbone_scale``: pretrained
+    weights move less than a new head (the paper's ResNet50 is fine-tuned at 1e-4)."""
+    trunk = {id(p) for p in getattr(model, "trunk", torch.nn.Module()).parameters()}
+    learn = [p for p in model.parameters() if p.requires_grad]
+    head = [p for p in learn if id(p) not in trunk]
+    tuned = [p for p in learn if id(p) in trunk]
+    groups = [{"params": head, "lr": lr}]
+    if tuned:
+        groups.append({"params": tuned, "lr": lr * backbone_scale})
+    return groups
