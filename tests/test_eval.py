@@ -106,6 +106,21 @@ def test_eval_known_object_restricts_search(setup, tmp_path):
     assert m["recognition"]["overall"] == 1.0
 
 
+def test_eval_store_option_agrees_and_is_recorded(setup, tmp_path):
+    d, bank, q, other, run = setup
+    local = _copy(bank, tmp_path)
+    acc = {}
+    for store in ("fp32", "int8"):
+        out = tmp_path / store
+        assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
+                          str(out), "--store", store, "--no-progress", "--figures", "0"]) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["search_store"] == store
+        acc[store] = [x.split(",")[7] for x in (out / "predictions.csv").read_text().splitlines()]
+    same = np.mean([a == b for a, b in zip(acc["fp32"], acc["int8"], strict=True)])
+    assert same >= 0.9  # int8 cells: the same verdict on (nearly) every query
+
+
 def test_eval_bad_input(setup, tmp_path, capsys):
     d, bank, q, other, run = setup
     local = _copy(bank, tmp_path)

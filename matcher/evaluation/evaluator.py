@@ -88,8 +88,9 @@ class Evaluation:
     def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
                  progress: bool = True, batch: int = 64, objects=None,
                  unmasked: bool = False, resize: bool = False, how: str = RESIZE_HOW,
-                 precision: str = "float32"):
-        """``resize``: accept banks (templates and queries) whose image size differs from the
+                 precision: str = "float32", store: str = "bf16"):
+        """``store``: the search's template cells (``SearchIndex``: bf16, int8 or fp32).
+        ``resize``: accept banks (templates and queries) whose image size differs from the
         model's input and resize them (``matcher.nets.image_input.fit``); else they are refused
         (``check_size``; ``how`` names the way to ask for it in the caller's interface)."""
         self.device = device
@@ -108,10 +109,11 @@ class Evaluation:
         self.templates = TemplateTable.build(banks)
         cat = np.concatenate(maps)
         if self.model.is_global:
-            self.index = SearchIndex(cat[:, :, 0, 0], None, self.templates.obj, device=device)
+            self.index = SearchIndex(cat[:, :, 0, 0], None, self.templates.obj, device=device,
+                                     store=store)
         else:
             self.index = SearchIndex(cat, np.concatenate(masks), self.templates.obj,
-                                     device=device, unmasked=unmasked)
+                                     device=device, unmasked=unmasked, store=store)
         # --objects: the test group; queries and searched templates are those objects only.
         self.search_rows = None if objects is None else self.index.rows_of(objects)
 
