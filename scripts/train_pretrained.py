@@ -1,24 +1,36 @@
-"""Train the shipped model (issue 14): ImageNet EfficientNet-Lite0 features + a trained 1x1 head.
+"""Train the shipped model (issue 14): ImageNet EfficientNet-Lite0 features + a trained head.
 
     python scripts/train_pretrained.py --out out/pretrained            # render, train, choose
     python scripts/train_pretrained.py --out out/pretrained --export   # + matcher/pretrained/
+    # the second round (more data, grouped batches, fine-tuned stride-16 blocks):
+    python scripts/train_pretrained.py --out out/round2 --data all \
+        --local lite0-grouped,lite0-ft16-grouped --lrs 1e-3
 
 Three disjoint object sets (``datasets/training_objects.json`` ``pretrained_split``):
 
-* training: the demo's 20 training objects + 100 pybullet random_urdfs shapes with randomized
+* training: the demo's 20 training objects + pybullet random_urdfs shapes with randomized
   appearance (``datasets/random_urdfs.py``); templates on the level-2 upper hemisphere (71
-  views, so positives are accepted within ``max_positive_deg=10``), 15 occluded scenes each;
+  views, so positives are accepted within ``max_positive_deg=10``). ``--data first`` (the
+  shipped model's): the first 120 objects (ids below 2102), 15 occluded scenes each (scene
+  seed 10); ``--data all`` adds 99 shapes (2102-2201, 20 scenes each) and 15 more scenes per
+  first object (seed 11): 219 objects, 4,932 pairs instead of 1,586;
 * validation: the demo's 3 validation objects + 8 random_urdfs shapes, 301 templates (the
-  LINEMOD set) and 20 scenes each: the learning rate and the checkpoint are chosen on them;
+  LINEMOD set) and 20 scenes each: the network variant, learning rate and checkpoint are
+  chosen on them;
 * test: the demo's test objects; scored once by ``benchmarks/pretrained.py``, never here.
+
+Network variants (``LOCAL``; ``--local`` picks some): ``lite0`` with random batches (the
+paper's; the shipped model), ``lite0-grouped`` with object-grouped batches (``batch_objects``,
+a deviation: ``matcher.training.sampler``) and ``lite0-ft16-grouped`` (the stride-16 blocks
+fine-tuned too).
 
 Every stage is a command a user can run alone, printed as it starts and skipped when its output
 exists, so an interrupted run resumes. Training is cheap on 2 CPU cores because the ImageNet
-trunk is frozen and its outputs are cached (``trunk_cache_gb``; two augmented versions of each
-query, ``augment_versions=2``): the trunk runs once per distinct image, then only the head
-learns. ``--export`` copies the chosen ``DIR/best`` to ``matcher/pretrained/<name>/``
-(``model.safetensors`` + ``config.json``; ``MODEL_CARD.md`` is written by hand from the
-measured tables).
+trunk (or its stride-8 part) is frozen and its outputs are cached (``trunk_cache_gb``; two
+augmented versions of each query, ``augment_versions=2``): the trunk runs once per distinct
+image, then only what learns costs time. ``--export`` copies the chosen ``DIR/best`` to
+``matcher/pretrained/<name>/`` (``model.safetensors`` + ``config.json``; ``MODEL_CARD.md`` is
+written by hand from the measured tables).
 """
 
 from __future__ import annotations
@@ -37,51 +49,78 @@ SPLIT = json.loads((ROOT / "datasets" / "training_objects.json").read_text())["p
 SIZE = "224"
 
 
+ADDED_FROM = 2102  # training objects with ids from here on were added for the second round
+# --data: the training banks. "first": the shipped model's (120 objects, 15 scenes each);
+# "all": + 99 added objects (20 scenes each) + 15 more scenes per first object (seed 11)
+DATA = {"first": ("templates_train", "queries_train"),
+        "all": ("templates_train", "templates_train_added", "queries_train",
+                "queries_train_added", "queries_train_more")}
+# name -> (model, extra training keys): the local variants, all chosen among on validation
+LOCAL = {"lite0": ("lite0", []),
+         "lite0-grouped": ("lite0", ["batch_objects=8"]),
+         # 8x slower per pair (the stride-16 blocks learn): fewer epochs, the validation
+         # Acc15 of the frozen-trunk runs peaks by epoch 5
+         "lite0-ft16-grouped": ("lite0-ft16", ["batch_objects=8", "epochs=6"])}
+
+
 def render_stages(args, out: Path, log: list) -> dict:
     py, render = sys.executable, ROOT / "scripts" / "render.py"
     common = ["--models", "training:all", "--size", SIZE, "--quiet"]
-    f = {k: out / f"{k}.h5" for k in ("templates_val", "queries_val", "templates_train",
-                                      "queries_train")}
-    val, train = ids(SPLIT["val"]), ids(SPLIT["train"])
+    names = ("templates_val", "queries_val", "templates_train", "queries_train",
+             "templates_train_added", "queries_train_added", "queries_train_more")
+    f = {k: out / f"{k}.h5" for k in names}
+    val = ids(SPLIT["val"])
+    first = ids(o for o in SPLIT["train"] if o < ADDED_FROM)
+    added = ids(o for o in SPLIT["train"] if o >= ADDED_FROM)
+    level2 = ["--preset", "custom", "--level", "2", "--hemisphere", "upper"]
+    scenes = ["--mode", "queries", "--num-queries"]
     stage("templates of the validation objects (301 views)",
           [py, render, *common, "--obj-ids", val, "--preset", "lm", "--resume", "--out",
            f["templates_val"]], f["templates_val"], log)
     stage("validation scenes (occluded)",
-          [py, render, *common, "--obj-ids", val, "--mode", "queries", "--num-queries",
-           args.val_queries, "--scene-seed", "2", "--set-query", "photo_pool=val", "--resume",
-           "--out", f["queries_val"]], f["queries_val"], log)
-    stage("templates of the training objects (level 2, 71 views)",
-          [py, render, *common, "--obj-ids", train, "--preset", "custom", "--level", "2",
-           "--hemisphere", "upper", "--resume", "--out", f["templates_train"]],
-          f["templates_train"], log)
-    stage("training scenes (occluded)",
-          [py, render, *common, "--obj-ids", train, "--mode", "queries", "--num-queries",
-           args.train_queries, "--scene-seed", "10", "--resume", "--out", f["queries_train"]],
-          f["queries_train"], log)
+          [py, render, *common, "--obj-ids", val, *scenes, args.val_queries, "--scene-seed",
+           "2", "--set-query", "photo_pool=val", "--resume", "--out", f["queries_val"]],
+          f["queries_val"], log)
+    for key, objs, title in (("templates_train", first, "the first training objects"),
+                             ("templates_train_added", added, "the added training objects")):
+        if key in DATA[args.data]:
+            stage(f"templates of {title} (level 2, 71 views)",
+                  [py, render, *common, "--obj-ids", objs, *level2, "--resume", "--out",
+                   f[key]], f[key], log)
+    for key, objs, n, seed in (("queries_train", first, args.train_queries, "10"),
+                               ("queries_train_added", added, args.added_queries, "10"),
+                               ("queries_train_more", first, args.train_queries, "11")):
+        if key in DATA[args.data]:
+            stage(f"training scenes ({key}, occluded)",
+                  [py, render, *common, "--obj-ids", objs, *scenes, n, "--scene-seed", seed,
+                   "--resume", "--out", f[key]], f[key], log)
     return f
 
 
 def train_stages(args, out: Path, f: dict, log: list) -> dict:
-    """Local (lite0) and global (lite0-global) runs for every lr; the frozen features
-    (lite0-raw) and the untrained head as the floors. Returns name -> run folders."""
-    train = [sys.executable, "-m", "matcher.train", "--templates", f["templates_train"],
-             "--val-templates", f["templates_val"], "--queries", f["queries_train"],
+    """The local variants and the global network (lite0-global) for every lr; the frozen
+    features (lite0-raw) and the untrained head as the floors. Returns name -> run folders."""
+    used = DATA[args.data]
+    train = [sys.executable, "-m", "matcher.train", "--templates",
+             *(f[k] for k in used if k.startswith("templates")), "--val-templates",
+             f["templates_val"], "--queries", *(f[k] for k in used if k.startswith("queries")),
              "--val-queries", f["queries_val"]]
     fit = ["batch_size=64", "warmup_iters=20", "augment=true", "augment_versions=2",
-           "trunk_cache_gb=6", "amp=true", "max_positive_deg=10", "seed=0",
+           "trunk_cache_gb=12", "amp=true", "max_positive_deg=10", "seed=0",
            "tensorboard=false", "progress=false"]
-    # one cache file per trunk (lite0 and lite0-global share theirs; lite0-raw stops at /8)
-    cache = {m: f"trunk_cache_file={out}/trunk_cache{'_s8' if m == 'lite0-raw' else ''}"
-                f".safetensors" for m in ("lite0", "lite0-global", "lite0-raw")}
+    # one cache file per frozen trunk (lite0 and lite0-global share theirs)
+    suffix = {"lite0": "", "lite0-global": "", "lite0-raw": "_s8", "lite0-ft16": "_ft16"}
+    cache = {m: f"trunk_cache_file={out}/trunk_cache{x}.safetensors" for m, x in suffix.items()}
+    jobs = [("local", name, *LOCAL[name], lr) for name in args.local.split(",")
+            for lr in args.lrs.split(",")]
+    jobs += [("global", "global", "lite0-global", [], lr) for lr in args.global_lrs.split(",")]
     runs: dict = {}
-    for name, model, lrs in (("local", "lite0", args.lrs), ("global", "lite0-global",
-                                                             args.global_lrs)):
-        for lr in lrs.split(","):
-            run = out / f"run_{name}_lr{lr}"
-            stage(f"train {model}, lr {lr}", [*train, "--out", run, f"model={model}",
-                                              f"epochs={args.epochs}", f"lr={lr}", *fit,
-                                              cache[model]], run / "model.safetensors", log)
-            runs.setdefault(name, []).append(run)
+    for kind, name, model, extra, lr in jobs:
+        run = out / f"run_{name}_lr{lr}"
+        stage(f"train {name} ({model}), lr {lr}",
+              [*train, "--out", run, f"model={model}", f"epochs={args.epochs}", f"lr={lr}",
+               *fit, *extra, cache[model]], run / "model.safetensors", log)
+        runs.setdefault(kind, []).append(run)
     for name, model in (("raw", "lite0-raw"), ("untrained", "lite0")):
         run = out / f"run_{name}"
         stage(f"{model} untrained (validation floor)",
@@ -104,10 +143,16 @@ def export(chosen: dict, name: str) -> Path:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="out/pretrained")
-    ap.add_argument("--train-queries", default="15", help="scenes per training object")
+    ap.add_argument("--train-queries", default="15",
+                    help="scenes per first training object and scene seed (10 and 11)")
+    ap.add_argument("--added-queries", default="20", help="scenes per added training object")
     ap.add_argument("--val-queries", default="20", help="scenes per validation object")
     ap.add_argument("--epochs", default="15")
-    ap.add_argument("--lrs", default="1e-3,3e-3", help="learning rates of lite0 (val picks)")
+    ap.add_argument("--data", default="first", choices=sorted(DATA),
+                    help="training banks: first (the shipped model's) or all (second round)")
+    ap.add_argument("--local", default="lite0",
+                    help=f"local variants to train (val picks): {', '.join(LOCAL)}")
+    ap.add_argument("--lrs", default="1e-3,3e-3", help="learning rates of the local variants")
     ap.add_argument("--global-lrs", default="1e-3", help="learning rates of lite0-global")
     ap.add_argument("--export", metavar="NAME", nargs="?", const="lite0-occlusion",
                     help="copy the chosen local checkpoint to matcher/pretrained/NAME")
