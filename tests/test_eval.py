@@ -121,6 +121,24 @@ def test_eval_store_option_agrees_and_is_recorded(setup, tmp_path):
     assert same >= 0.9  # int8 cells: the same verdict on (nearly) every query
 
 
+def test_eval_coarse_to_fine_scores_fewer_templates_and_agrees(setup, tmp_path):
+    d, bank, q, other, run = setup
+    local = _copy(bank, tmp_path)
+    pred = {}
+    for name, extra in (("full", []), ("c2f", ["--coarse-to-fine"])):
+        out = tmp_path / name
+        assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
+                          str(out), "--no-progress", "--figures", "0", *extra]) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        pred[name] = [x.split(",")[4] for x in (out / "predictions.csv").read_text().splitlines()]
+        plan = m["search_plan"]
+    assert plan.startswith("coarse-to-fine (") and "keep 64" in plan
+    coarse = int(plan.split("(")[1].split()[0])
+    assert 0 < coarse < m["templates"]  # a real subset is scored first
+    # every coarse candidate is refined on this small bank: the exhaustive top-1, query by query
+    assert pred["c2f"] == pred["full"]
+
+
 def test_eval_bad_input(setup, tmp_path, capsys):
     d, bank, q, other, run = setup
     local = _copy(bank, tmp_path)

@@ -85,6 +85,10 @@ def parse_args(argv=None):
     ap.add_argument("--store", default="bf16", choices=["bf16", "int8", "fp32"],
                     help="template cells of the CPU search (matcher.search.SearchIndex): bf16 "
                          "(default), int8 (40 %% less memory, top-1 agrees 98-99 %%), fp32")
+    ap.add_argument("--coarse-to-fine", action="store_true",
+                    help="search coarse-to-fine (coarse views at twice the view spacing, every "
+                         "3rd in-plane step, the best 64 refined: matcher.search.coarse_fine) "
+                         "instead of scoring every template; for large banks")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--resize", action="store_true", help="resize bank and query images that are "
                     "not at the model's input size (bilinear RGB, nearest masks); else refused")
@@ -186,7 +190,8 @@ def evaluate(args) -> Path:
     t0 = time.perf_counter()
     ev = Evaluation(args.checkpoint, args.bank, device=args.device, reindex=args.reindex,
                     progress=not args.no_progress, batch=args.batch, objects=objects,
-                    unmasked=args.ablations, resize=args.resize, store=args.store)
+                    unmasked=args.ablations, resize=args.resize, store=args.store,
+                    coarse_to_fine=args.coarse_to_fine)
     tmp = guard.start_report(out)
     cfg = read_config(args.checkpoint)
     results = {"method": args.label or ev.model.config["name"], "model": ev.model.config,
@@ -197,7 +202,10 @@ def evaluate(args) -> Path:
                   f" ({'--objects' if objects else args.group})"),
                "template_objects": sorted(set(ev.templates.obj.tolist())),
                "object_names": {str(k): v for k, v in ev.templates.names.items()},
-               "search_backend": ev.index.backend, "search_store": ev.index.store, "sets": {},
+               "search_backend": ev.index.backend, "search_store": ev.index.store,
+               "search_plan": "exhaustive" if ev.plan is None else
+               f"coarse-to-fine ({len(ev.plan.coarse)} coarse rows, keep {ev.plan.keep})",
+               "sets": {},
                "trained_objects": trained_objects(cfg)}
     predictions, figures = {}, {}
     for qbank in qbanks:

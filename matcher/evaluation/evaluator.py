@@ -29,6 +29,7 @@ from matcher.evaluation.metrics import query_errors
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.nets.checkpoint import load_model
 from matcher.nets.image_input import check_size, fit, to_tensor
+from matcher.search.coarse_fine import plan_from_poses
 from matcher.search.feature_store import RESIZE_HOW, checkpoint_sha, index_bank
 from matcher.search.search_index import SearchIndex
 from matcher.search.similarity import DEFAULT_DELTA
@@ -88,8 +89,12 @@ class Evaluation:
     def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
                  progress: bool = True, batch: int = 64, objects=None,
                  unmasked: bool = False, resize: bool = False, how: str = RESIZE_HOW,
-                 precision: str = "float32", store: str = "bf16"):
+                 precision: str = "float32", store: str = "bf16",
+                 coarse_to_fine: bool = False):
         """``store``: the search's template cells (``SearchIndex``: bf16, int8 or fp32).
+        ``coarse_to_fine``: search every object's templates coarse-to-fine
+        (``matcher.search.coarse_fine.plan_from_poses``: coarse views at twice the bank's
+        view spacing, every 3rd in-plane step, the best 64 refined), else exhaustively.
         ``resize``: accept banks (templates and queries) whose image size differs from the
         model's input and resize them (``matcher.nets.image_input.fit``); else they are refused
         (``check_size``; ``how`` names the way to ask for it in the caller's interface)."""
@@ -114,6 +119,11 @@ class Evaluation:
         else:
             self.index = SearchIndex(cat, np.concatenate(masks), self.templates.obj,
                                      device=device, unmasked=unmasked, store=store)
+        self.plan = None
+        if coarse_to_fine and not self.model.is_global:
+            t = self.templates
+            self.plan = plan_from_poses(t.obj, t.view_dir, t.inplane_deg, inplane_step=3,
+                                        view_factor=2)
         # --objects: the test group; queries and searched templates are those objects only.
         self.search_rows = None if objects is None else self.index.rows_of(objects)
 
@@ -184,7 +194,7 @@ class Evaluation:
     def search(self, feats, q_obj, variant: Variant, known_object: bool, group: str = "queries"):
         if not known_object:
             hits = self.index.topk(feats, 1, rows=self.group_rows(q_obj, group),
-                                   **variant.kwargs())
+                                   plan=self.plan, **variant.kwargs())
             return hits.rows[:, 0], hits.scores[:, 0]
         # known object: within the query's own object; without a template of it, no prediction
         best = np.full(len(feats), -1, np.int64)
@@ -195,7 +205,7 @@ class Evaluation:
                 continue
             sel = np.flatnonzero(q_obj == obj)
             hits = self.index.topk(feats[sel], 1, rows=self.index.rows_of([obj]),
-                                   **variant.kwargs())
+                                   plan=self.plan, **variant.kwargs())
             best[sel], score[sel] = hits.rows[:, 0], hits.scores[:, 0]
         return best, score
 
