@@ -1,0 +1,98 @@
+"""What a training run writes (``matcher.training.loop``): metrics.jsonl, TensorBoard, the
+checkpoint after every epoch (and mid-epoch saves) and ``DIR/best``, the checkpoint of the best
+validation Acc15 (the one chosen on the validation objects)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+
+from matcher import guard
+from matcher.nets import checkpoint as ckpt
+
+if TYPE_CHECKING:
+    from matcher.training.loop import Learner
+    from matcher.training.setup import Processes, TrainingData
+
+
+def log_line(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def _best_so_far(out: Path) -> float:
+    """Validation Acc15 of DIR/best (a resumed run keeps choosing against it)."""
+    try:
+        return float(ckpt.read_config(out / "best").get("val_acc15", -1.0))
+    except (ckpt.CheckpointError, OSError, ValueError):
+        return -1.0
+
+
+class RunDir:
+    """What a run writes: metrics.jsonl, TensorBoard, the checkpoint and DIR/best."""
+
+    def __init__(self, args, cfg: dict, procs: Processes, out: Path):
+        self.out, self.cfg, self.master = out, cfg, procs.master
+        self.metrics = out / "metrics.jsonl"
+        self.writer = None
+        self.record: dict = {}
+        self.best = _best_so_far(out) if args.resume else -1.0
+
+    def start(self, args, data: TrainingData, procs: Processes, batch: int) -> None:
+        """Clear an overwritten run, log the data summary, record what every save carries."""
+        cfg, out = self.cfg, self.out
+        val_objects = data.val_t_objs if data.do_val else []
+        if self.master:
+            out.mkdir(parents=True, exist_ok=True)
+            if args.overwrite:  # checked at the start; the inputs are good, the old run goes
+                guard.clear_run(out)
+            if not args.resume and self.metrics.exists():
+                self.metrics.unlink()
+            self.log({"kind": "data", **data.counts, "train_objects": data.train_objs,
+                      "pair_objects": data.pair_objs, "val_objects": val_objects,
+                      "world": procs.world, "batch_per_process": batch})
+            if data.counts["no_positive"]:
+                print(f"warning: {data.counts['no_positive']} queries have no template within "
+                      f"{cfg['max_positive_deg']} deg: dropped", file=sys.stderr)
+            if cfg["tensorboard"]:
+                try:
+                    from torch.utils.tensorboard import SummaryWriter
+                    self.writer = SummaryWriter(str(out / "tb"))
+                except ImportError:
+                    self.writer = None
+        # the objects that formed training pairs: matcher.eval warns when it evaluates one
+        self.record = {"train": cfg, "world": procs.world, "pair_objects": data.pair_objs,
+                       "val_objects": val_objects}
+        if self.master:  # checksums of the training banks, recorded with every checkpoint
+            self.record["banks"] = {p: ckpt.sha256_file(p) for p in args.templates}
+            self.record["queries"] = {p: ckpt.sha256_file(p) for p in args.queries}
+            self.record["val_templates"] = {p: ckpt.sha256_file(p) for p in args.val_templates}
+            self.record["val_queries"] = {p: ckpt.sha256_file(p) for p in args.val_queries}
+
+    def log(self, rec: dict) -> None:
+        log_line(self.metrics, rec)
+
+    def save_best(self, rec: dict, learner: Learner) -> None:
+        """The checkpoint chosen on the validation objects: DIR/best."""
+        if self.master and self.cfg["keep_best"] and rec.get("acc15", -1.0) > self.best:
+            self.best = rec["acc15"]
+            ckpt.save(self.out / "best", learner.model,
+                      {**self.record, "step": learner.step, "epoch": rec["epoch"],
+                       "val_acc15": self.best})
+
+    def save_checkpoint(self, learner: Learner, epoch: int, batch_in_epoch: int = 0) -> None:
+        if self.master:
+            step = learner.step
+            ckpt.save(self.out, learner.model,
+                      {**self.record, "step": step, "epoch": epoch, "batch": batch_in_epoch},
+                      {"optimizer": learner.opt.state_dict(),
+                       "scheduler": learner.sched.state_dict(), "step": step, "epoch": epoch,
+                       "batch": batch_in_epoch, "torch_rng": torch.get_rng_state()})
+
+    def close(self) -> None:
+        if self.writer:
+            self.writer.close()
