@@ -58,7 +58,7 @@ DATA = {"first": ("templates_train", "queries_train"),
 # name -> (model, extra training keys): the local variants, all chosen among on validation
 LOCAL = {"lite0": ("lite0", []),
          "lite0-grouped": ("lite0", ["batch_objects=8"]),
-         # 8x slower per pair (the stride-16 blocks learn): fewer epochs, the validation
+         # 4x slower per pair (the stride-16 blocks learn): fewer epochs, the validation
          # Acc15 of the frozen-trunk runs peaks by epoch 5
          "lite0-ft16-grouped": ("lite0-ft16", ["batch_objects=8", "epochs=6"])}
 
