@@ -96,8 +96,4 @@ def test_training_changes_the_stride16_blocks_and_resumes(tmp_path):
     state = torch.load(part / "state.pt", weights_only=True)
     assert [g["lr"] for g in state["optimizer"]["param_groups"]] == pytest.approx([1e-2, 5e-3])
     assert train_main(common + ["--out", str(part), "--resume", "max_steps=null"]) == 0
-    x = torch.rand(2, 3, 64, 64)
-    with torch.no_grad():
-        a = trained.eval()(torch.nn.functional.interpolate(x, 224))
-        b = ckpt.load_model(part).eval()(torch.nn.functional.interpolate(x, 224))
-    assert torch.allclose(a, b, atol=1e-4)
+    assert trainbanks.same_outputs(out, part, 224, atol=1e-4)

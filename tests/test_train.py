@@ -293,11 +293,7 @@ def test_resume_mid_epoch_equals_uninterrupted(tmp_path, tiny):
     state = torch.load(tmp_path / "b" / "state.pt", weights_only=True)
     assert (state["epoch"], state["batch"], state["step"]) == (0, 3, 3)
     assert main(common + ["--out", str(tmp_path / "b"), "--resume", "max_steps=null"]) == 0
-    x = torch.rand(2, 3, 32, 32)
-    with torch.no_grad():
-        fa = ckpt.load_model(tmp_path / "a")(x)
-        fb = ckpt.load_model(tmp_path / "b")(x)
-    assert torch.allclose(fa, fb, atol=1e-5)
+    assert trainbanks.same_outputs(tmp_path / "a", tmp_path / "b", 32)
     assert torch.load(tmp_path / "b" / "state.pt", weights_only=True)["step"] == 8
 
 

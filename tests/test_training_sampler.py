@@ -133,11 +133,7 @@ def test_grouped_training_resumes_mid_epoch_like_uninterrupted(tmp_path, tiny):
     assert main(common + ["--out", str(tmp_path / "a")]) == 0
     assert main(common + ["--out", str(tmp_path / "b"), "max_steps=2"]) == 0
     assert main(common + ["--out", str(tmp_path / "b"), "--resume", "max_steps=null"]) == 0
-    x = torch.rand(2, 3, 32, 32)
-    with torch.no_grad():
-        fa = ckpt.load_model(tmp_path / "a")(x)
-        fb = ckpt.load_model(tmp_path / "b")(x)
-    assert torch.allclose(fa, fb, atol=1e-5)
+    assert trainbanks.same_outputs(tmp_path / "a", tmp_path / "b", 32)
     sa = torch.load(tmp_path / "a" / "state.pt", weights_only=True)
     sb = torch.load(tmp_path / "b" / "state.pt", weights_only=True)
     assert sa["step"] == sb["step"] > 2

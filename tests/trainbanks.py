@@ -67,3 +67,16 @@ def write(path, obj_ids=(1, 2), size: int = 32, level: int = 2, queries: bool = 
     kind = "queries" if queries else "templates"
     return save_bank(path, kind, bankgen.objects(obj_ids), rows, config={"test": kind},
                      producer="trainbanks 1.0", overwrite=True)
+
+
+def same_outputs(run_a, run_b, size: int, atol: float = 1e-5) -> bool:
+    """Whether the checkpoints of two run folders give the same features (within ``atol``) on
+    two random ``size`` x ``size`` images: a resumed run against one that went through."""
+    import torch
+
+    from matcher.nets import checkpoint as ckpt
+
+    x = torch.rand(2, 3, size, size, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        return torch.allclose(ckpt.load_model(run_a).eval()(x), ckpt.load_model(run_b).eval()(x),
+                              atol=atol)

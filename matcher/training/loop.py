@@ -165,15 +165,16 @@ def _resume(learner: Learner, cfg: dict, out: Path, lr: float) -> None:
         raise ckpt.CheckpointError(f"--resume: {out} holds a {record['model']['name']!r} "
                                    f"network, the config asks for {cfg['model']!r}")
     opt, sched = learner.opt, learner.sched
+    # the resolved config's base lr of each group (param_groups), before the saved ones
+    base_lrs = [g["initial_lr"] for g in opt.param_groups]
     learner.model.load_state_dict(ckpt.load_model(out).state_dict())
     opt.load_state_dict(state["optimizer"])
     sched.load_state_dict(state["scheduler"])
     learner.step, learner.epoch0 = int(state["step"]), int(state["epoch"])
     learner.batch0 = int(state.get("batch", 0))
     # The resolved config's lr / schedule apply (a key=value override may change them).
-    scale = [1.0, cfg["backbone_lr_scale"]]
-    sched.base_lrs = [lr * scale[i] for i in range(len(opt.param_groups))]
-    for g, base in zip(opt.param_groups, sched.base_lrs, strict=True):
+    sched.base_lrs = base_lrs
+    for g, base in zip(opt.param_groups, base_lrs, strict=True):
         g["initial_lr"] = base
         g["lr"] = base * lr_lambda(cfg)(sched.last_epoch)
     torch.set_rng_state(state["torch_rng"])

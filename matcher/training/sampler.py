@@ -35,10 +35,11 @@ class ResumableSampler(torch.utils.data.DistributedSampler):
 class ObjectBatchSampler:
     """Batches of pair indices in which pairs come in groups of one object.
 
-    Each epoch every object's pairs are shuffled and cut into groups of about
+    Each epoch every object's pairs are shuffled and cut into near-equal groups of at most
     ``batch_size // objects`` (``np.array_split``, so every pair is used once per epoch); the
     groups are shuffled and packed in order into batches of at most ``batch_size`` pairs. A
-    batch therefore holds about ``objects`` objects; batch sizes vary by less than one group.
+    batch therefore holds ``objects`` or a few more objects; batch sizes vary by less than one
+    group.
     Pass as ``DataLoader(batch_sampler=...)``.
     """
 
@@ -64,14 +65,15 @@ class ObjectBatchSampler:
         groups = []
         for pairs in self.groups_of:
             pairs = rng.permutation(pairs)
-            groups += np.array_split(pairs, max(1, round(len(pairs) / self.per)))
-        batches, current = [], []
+            groups += np.array_split(pairs, -(-len(pairs) // self.per))  # ceil: <= per each
+        batches, current, size = [], [], 0
         for g in (groups[i] for i in rng.permutation(len(groups))):
-            if current and sum(map(len, current)) + len(g) > self.batch_size:
+            if size + len(g) > self.batch_size:
                 batches.append(np.concatenate(current))
-                current = []
-            current.append(g[: self.batch_size])
-        if current and sum(map(len, current)) >= 2:
+                current, size = [], 0
+            current.append(g)
+            size += len(g)
+        if size >= 2:
             batches.append(np.concatenate(current))
         usable = len(batches) - len(batches) % self.world  # the same count on every process
         return batches[self.rank:usable:self.world]
