@@ -7,10 +7,10 @@ from pathlib import Path
 
 import h5py
 
-from template_bank.interrupt import check, exit_code, handling, install, requested
+from template_bank.interrupt import check, deferred, exit_code, handling, install, requested
 from template_bank.lock import live_writer
 
-__all__ = ["after_interrupt", "check", "exit_code", "handling", "install", "requested"]
+__all__ = ["after_interrupt", "check", "deferred", "exit_code", "handling", "install", "requested"]
 
 
 def after_interrupt(out: Path) -> str:

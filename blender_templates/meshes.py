@@ -21,7 +21,7 @@ import numpy as np
 from template_bank import ObjectInfo
 from template_bank.h5util import sha256_file
 
-from . import builtin, materials
+from . import builtin, interrupt, materials
 from .backgrounds import pool_photos
 from .camera import MM_TO_SCENE
 from .errors import InputError
@@ -84,7 +84,8 @@ def _import(source: MeshSource, scene):
     """Run the importer; returns the imported mesh objects (other imported objects removed)."""
     before = set(bpy.data.objects)
     try:
-        _run_importer(source.path)
+        with interrupt.deferred():  # importers call back into Python from C, as renders do
+            _run_importer(source.path)
     except (RuntimeError, ValueError, TypeError, KeyError) as err:
         raise InputError(f"{source.label}: the importer could not read the file "
                          f"({str(err).strip().splitlines()[-1] if str(err).strip() else err})"

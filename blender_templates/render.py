@@ -20,7 +20,7 @@ import numpy as np
 
 from template_bank.poses import project, transform
 
-from . import camera, meshes
+from . import camera, interrupt, meshes
 from . import scene as scn
 from .config import sampling_plan
 from .errors import InputError, RenderError
@@ -160,7 +160,8 @@ class Renderer:
         except FileNotFoundError:
             pass
         try:
-            with quiet_stdout():
+            # deferred: Ctrl-C raised inside Cycles' Python callbacks can crash Blender
+            with interrupt.deferred(), quiet_stdout():
                 bpy.ops.render.render(write_still=True)
         except RuntimeError as err:
             raise RenderError(f"Blender failed to render {what}: {err}") from err

@@ -7,6 +7,11 @@ also records the request; ``BankWriter.append``, the merge loop and the render l
 :func:`check`, so the interrupt takes effect there. SIGTERM is handled the same way, so that a
 cancelled job also aborts its writer (releasing ``OUT.lock``); the exit code is 128 + the signal.
 Without :func:`install` (library use) nothing changes.
+
+Inside :func:`deferred` (around Blender's render and import operators) the handler only records
+the signal: a ``KeyboardInterrupt`` raised in a Python callback that Blender's C code called (the
+Cycles engine's ``update``) can crash the process (CI saw exit -11 instead of 130), so the
+interrupt takes effect when the operator returns, at most one frame later.
 """
 
 from __future__ import annotations
@@ -15,12 +20,14 @@ import signal
 from contextlib import contextmanager
 
 _requested = 0  # the signal number, 0 when none arrived
+_deferring = 0  # depth of nested deferred() blocks: record only, raise when the block ends
 
 
 def _handler(signum, frame) -> None:
     global _requested
     _requested = signum
-    raise KeyboardInterrupt
+    if not _deferring:
+        raise KeyboardInterrupt
 
 
 def install() -> dict:
@@ -56,6 +63,19 @@ def handling():
         yield
     finally:
         restore(previous)
+
+
+@contextmanager
+def deferred():
+    """Record, do not raise, while the block runs (code that calls back into Python from C,
+    where an exception can crash it); an interrupt that arrived raises when the block ends."""
+    global _deferring
+    _deferring += 1
+    try:
+        yield
+    finally:
+        _deferring -= 1
+    check()
 
 
 def requested() -> bool:

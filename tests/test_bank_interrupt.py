@@ -133,3 +133,28 @@ def test_interrupt_at_every_line_of_a_commit_resumes_consistently(tmp_path):
         _check_bank(out)
         shutil.rmtree(out.parent)
     assert k > 20  # the sweep did reach the commit
+
+
+def test_deferred_records_the_signal_and_raises_when_the_block_ends():
+    """Inside ``deferred`` (Blender's render and import operators) SIGINT must not raise: a
+    KeyboardInterrupt inside a Cycles callback crashed Blender (exit -11 instead of 130)."""
+    import os
+    import signal
+
+    from template_bank import interrupt
+
+    reached_end_of_block = False
+    with interrupt.handling():
+        with pytest.raises(KeyboardInterrupt):
+            with interrupt.deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+                for _ in range(1000):  # bytecode runs: Python has run the handler by now
+                    pass
+                assert interrupt.requested() and interrupt.exit_code() == 130
+                reached_end_of_block = True
+        assert reached_end_of_block
+        with pytest.raises(KeyboardInterrupt):  # outside the block it raises at once
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):
+                pass
+    assert not interrupt.requested()  # restored: the next command starts clean
