@@ -40,6 +40,7 @@ from matcher.evaluation.seen_checks import set_warnings, trained_objects
 from matcher.nets.checkpoint import CheckpointError, read_config
 from matcher.nets.image_input import check_size
 from matcher.search.feature_store import RESIZE_HOW
+from matcher.search.query_rotation import parse_rotations
 from matcher.search.similarity import DEFAULT_DELTA
 from template_bank import BankError
 
@@ -89,6 +90,10 @@ def parse_args(argv=None):
                     help="search coarse-to-fine (coarse views at twice the view spacing, every "
                          "3rd in-plane step, the best 64 refined: matcher.search.coarse_fine) "
                          "instead of scoring every template; for large banks")
+    ap.add_argument("--query-rotations", metavar="DEG,...",
+                    help="also search each query rotated by these in-plane angles and keep the "
+                         "best-scoring one (matcher.search.query_rotation), e.g. -5,0,5 for "
+                         "banks without in-plane templates; default: the query as it is")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--resize", action="store_true", help="resize bank and query images that are "
                     "not at the model's input size (bilinear RGB, nearest masks); else refused")
@@ -154,8 +159,9 @@ def _figures(ev: Evaluation, qbank, feats, pred, out: Path, label: str, n: int) 
                 continue
             gt = ev.gt_template(qbank.read("view_dir", r), int(pred["obj_id"][i]),
                                 qbank.read("R_m2c", r))
+            f = feats[i] if feats.ndim == 4 else feats[i, pred["rotation_index"][i]]
             heat = (np.full((1, 1), np.nan) if ev.model.is_global
-                    else ev.index.cell_similarity(feats[i], b))
+                    else ev.index.cell_similarity(f, b))
             rows.append({"query": qbank.read("rgb", r), "gt_template": t.image(gt),
                          "pred_template": t.image(b), "heat": heat,
                          "caption": f"obj {pred['obj_id'][i]} -> {pred['pred_obj'][i]}  err "
@@ -186,12 +192,16 @@ def evaluate(args) -> Path:
     if args.vsd and not args.models:
         raise EvalError("--vsd needs --models DIR (the object meshes)")
     out = Path(args.out)
+    try:
+        rotations = parse_rotations(args.query_rotations)
+    except ValueError as err:
+        raise EvalError(str(err)) from None
     objects, qbanks = _preflight(args, out)  # every argument and input file, before compute
     t0 = time.perf_counter()
     ev = Evaluation(args.checkpoint, args.bank, device=args.device, reindex=args.reindex,
                     progress=not args.no_progress, batch=args.batch, objects=objects,
                     unmasked=args.ablations, resize=args.resize, store=args.store,
-                    coarse_to_fine=args.coarse_to_fine)
+                    coarse_to_fine=args.coarse_to_fine, query_rotations=rotations)
     tmp = guard.start_report(out)
     cfg = read_config(args.checkpoint)
     results = {"method": args.label or ev.model.config["name"], "model": ev.model.config,
@@ -205,6 +215,7 @@ def evaluate(args) -> Path:
                "search_backend": ev.index.backend, "search_store": ev.index.store,
                "search_plan": "exhaustive" if ev.plan is None else
                f"coarse-to-fine ({len(ev.plan.coarse)} coarse rows, keep {ev.plan.keep})",
+               "query_rotations_deg": list(rotations),
                "sets": {},
                "trained_objects": trained_objects(cfg)}
     predictions, figures = {}, {}

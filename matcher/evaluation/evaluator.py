@@ -12,7 +12,9 @@ protocol's test set holds every object of its group), or every object of the ban
 search to the query's own object (the T-LESS protocol of the paper). Rotation = the retrieved
 template's ``R_m2c``; translation by projective distance (``matcher.evaluation.pose``) from the
 query's ground-truth box (its full mask, as the paper's GT-box protocol) and the template's mask
-box.
+box. ``query_rotations``: the query is also searched rotated by these in-plane angles
+(``matcher.search.query_rotation``, a deviation from the paper); the best-scoring rotation wins
+and its template's pose is turned back into the query's crop.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from matcher.nets.checkpoint import load_model
 from matcher.nets.image_input import check_size, fit, to_tensor
 from matcher.search.coarse_fine import plan_from_poses
 from matcher.search.feature_store import RESIZE_HOW, checkpoint_sha, index_bank
+from matcher.search.query_rotation import best_rotation, rotate_images, unrotate
 from matcher.search.search_index import SearchIndex
 from matcher.search.similarity import DEFAULT_DELTA
 from template_bank import Bank, BankError
@@ -90,7 +93,7 @@ class Evaluation:
                  progress: bool = True, batch: int = 64, objects=None,
                  unmasked: bool = False, resize: bool = False, how: str = RESIZE_HOW,
                  precision: str = "float32", store: str = "bf16",
-                 coarse_to_fine: bool = False):
+                 coarse_to_fine: bool = False, query_rotations=(0.0,)):
         """``store``: the search's template cells (``SearchIndex``: bf16, int8 or fp32).
         ``coarse_to_fine``: search every object's templates coarse-to-fine
         (``matcher.search.coarse_fine.plan_from_poses``: coarse views at twice the bank's
@@ -99,6 +102,7 @@ class Evaluation:
         model's input and resize them (``matcher.nets.image_input.fit``); else they are refused
         (``check_size``; ``how`` names the way to ask for it in the caller's interface)."""
         self.device = device
+        self.rotations = tuple(float(a) for a in query_rotations) or (0.0,)
         self.resize, self.how = resize, how
         self.model = load_model(checkpoint, map_location=device).to(device)
         self.sha = checkpoint_sha(checkpoint)
@@ -130,6 +134,8 @@ class Evaluation:
     # ------------------------------------------------------------------ queries
     @torch.no_grad()
     def query_features(self, qbank: Bank, rows: np.ndarray) -> np.ndarray:
+        """Float32 features of the query crops: ``(N, C, H, W)``, or ``(N, V, C, H, W)`` with V
+        query rotations (``query_rotations`` of more than one angle)."""
         from tqdm import tqdm
 
         size, out = self.model.input_size, []
@@ -138,7 +144,10 @@ class Evaluation:
                       disable=not self.progress):
             imgs = torch.stack([fit(to_tensor(qbank.read("rgb", int(r))), size)
                                 for r in rows[s:s + self.batch]])
-            out.append(self.model(imgs.to(self.device)).float().cpu().numpy())
+            imgs = imgs.to(self.device)
+            per = [self.model(rotate_images(imgs, a)).float().cpu().numpy()
+                   for a in self.rotations]
+            out.append(per[0] if len(per) == 1 else np.stack(per, axis=1))
         return np.concatenate(out) if out else np.zeros((0,))
 
     def select_queries(self, qbank: Bank, objects=None) -> tuple[np.ndarray, dict]:
@@ -192,10 +201,21 @@ class Evaluation:
         return sorted(set(objs.tolist()))
 
     def search(self, feats, q_obj, variant: Variant, known_object: bool, group: str = "queries"):
+        """(best template row, its score, index of the query rotation) per query; row -1 and a
+        NaN score where there is nothing to retrieve."""
+        if feats.ndim == 5:  # (N, V, ...): search every rotation, keep the best-scoring one
+            n, v = feats.shape[:2]
+            best, score, _ = self.search(feats.reshape(n * v, *feats.shape[2:]),
+                                         np.repeat(q_obj, v), variant, known_object, group)
+            best, score = best.reshape(n, v), score.reshape(n, v)
+            pick = best_rotation(score)
+            at = np.arange(n)
+            return best[at, pick], score[at, pick], pick
+        zero = np.zeros(len(feats), np.int64)
         if not known_object:
             hits = self.index.topk(feats, 1, rows=self.group_rows(q_obj, group),
                                    plan=self.plan, **variant.kwargs())
-            return hits.rows[:, 0], hits.scores[:, 0]
+            return hits.rows[:, 0], hits.scores[:, 0], zero
         # known object: within the query's own object; without a template of it, no prediction
         best = np.full(len(feats), -1, np.int64)
         score = np.full(len(feats), np.nan, np.float32)
@@ -207,7 +227,7 @@ class Evaluation:
             hits = self.index.topk(feats[sel], 1, rows=self.index.rows_of([obj]),
                                    plan=self.plan, **variant.kwargs())
             best[sel], score[sel] = hits.rows[:, 0], hits.scores[:, 0]
-        return best, score
+        return best, score, zero
 
     def translations(self, qbank: Bank, rows: np.ndarray, best: np.ndarray) -> np.ndarray:
         t = self.templates
@@ -229,7 +249,8 @@ class Evaluation:
             group: str = "queries") -> dict:
         """Per-query predictions and errors of one variant (arrays, aligned with ``rows``)."""
         q_obj = qbank.read("obj_id").astype(np.int64)[rows]
-        best, score = self.search(feats, q_obj, variant, known_object, group)
+        best, score, rot = self.search(feats, q_obj, variant, known_object, group)
+        rot_deg = np.asarray(self.rotations, np.float64)[rot]
         t = self.templates
         has = best >= 0  # -1: nothing to retrieve (known object without templates)
         b = np.where(has, best, 0)
@@ -237,10 +258,13 @@ class Evaluation:
         pred_dir = np.where(has[:, None], t.view_dir[b], np.nan)
         e = query_errors(pred_obj, pred_dir, q_obj, qbank.read("view_dir")[rows], t.symmetry)
         out = {"row": rows, "obj_id": q_obj, "pred_template": best, "score": score,
-               "pred_obj": pred_obj, **e}
+               "pred_obj": pred_obj, "rotation_index": rot, "query_rotation_deg": rot_deg, **e}
         if with_translation:
+            # the translation comes from the unrotated query's box; the rotation is the
+            # template's, turned back by the query rotation it was matched under
             out["pred_t_m2c"] = self.translations(qbank, rows, best)
-            out["pred_R_m2c"] = np.where(has[:, None, None], t.R_m2c[b], np.nan)
+            R = unrotate(t.R_m2c[b], t.t_m2c[b], rot_deg)[0]
+            out["pred_R_m2c"] = np.where(has[:, None, None], R, np.nan)
         return out
 
     def gt_template(self, view_dir: np.ndarray, obj: int, R_m2c: np.ndarray | None = None) -> int:

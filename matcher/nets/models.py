@@ -207,13 +207,21 @@ class Lite0Local(LiteMixin, FeatureNet):
     name = "lite0"
     s16 = True   # concatenate the upsampled stride-16 features
     raw = False  # no head: the frozen stride-8 features themselves
+    context = False  # head with 3x3 convolutions (lite0-ctx) instead of the 1x1 head
 
     def __init__(self, config, imagenet: bool = True):
         super().__init__(config)
         self.trunk = LiteTrunk(s16=self.s16, imagenet=imagenet)
         # The blocks end in a linear projection (signed features): no ReLU before the head.
-        self.head = (nn.Identity() if self.raw else
-                     PointwiseMLP(sum(self.trunk.channels), 256, int(config["feature_dim"])))
+        ch, dim = sum(self.trunk.channels), int(config["feature_dim"])
+        if self.raw:
+            self.head = nn.Identity()
+        elif self.context:  # each cell sees its 5x5 neighbourhood (40 px at 224)
+            self.head = nn.Sequential(nn.Conv2d(ch, 128, 3, padding=1), nn.ReLU(),
+                                      nn.Conv2d(128, 128, 3, padding=1), nn.ReLU(),
+                                      nn.Conv2d(128, dim, 1))
+        else:
+            self.head = PointwiseMLP(ch, 256, dim)
         if self.raw:
             self.freeze_backbone()
 
@@ -259,6 +267,7 @@ MODELS: dict[str, type] = {
     "lite0-s8": _subclass(Lite0Local, "lite0-s8", "lite0", s16=False),
     "lite0-raw": _subclass(Lite0Local, "lite0-raw", "lite0", s16=False, raw=True),
     "lite0-ft16": _subclass(Lite0Local, "lite0-ft16", "lite0", tune_s16=True),
+    "lite0-ctx": _subclass(Lite0Local, "lite0-ctx", "lite0-ctx", context=True),
     "lite0-global": Lite0Global,
 }
 
@@ -274,6 +283,7 @@ MODEL_DEFAULTS: dict[str, dict] = {
     "lite0-s8": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-raw": {"input_size": 224, "feature_dim": 40, "lr": 1e-3},
     "lite0-ft16": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
+    "lite0-ctx": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
 }
 

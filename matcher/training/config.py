@@ -34,6 +34,9 @@ DEFAULTS: dict = {
     "dataset": None,            # datasets/<name>.json: train on seen objects, validate on unseen
     "split": None,              # split of that dataset, e.g. split1
     "max_positive_deg": 5.0,    # positive template accepted only within this view angle
+    "align_inplane": False,     # turn the positive template by the query's residual in-plane
+    #                             angle (query minus template, deg) so that their cells align
+    #                             (banks without in-plane templates; rolled query crops)
     "augment": False,           # Pillow-style query augmentations (blur, contrast, brightness,
     "augment_p": 0.5,           #   colour, sharpness; each with probability augment_p) + noise
     "noise_std": 0.02,          # std of the additive Gaussian noise (in [0, 1] units) when augment
@@ -67,6 +70,8 @@ DEFAULTS: dict = {
     "checkpoint_every": 0,      # also checkpoint every N steps (0: at the end of each epoch)
     "log_every": 10,            # steps between metrics.jsonl lines
     "val_every_epochs": 1,      # validation (Acc15) every N epochs (0: never)
+    "val_query_rotations": [0.0],  # validation searches each query under these in-plane
+    #                             rotations, best score wins (matcher.eval --query-rotations)
     "keep_best": True,          # DIR/best: the checkpoint of the best validation Acc15 so far
     #                             (epoch 0 = untrained included): the one chosen on validation
     "device": "auto",           # auto (CUDA when present) | cpu | cuda
@@ -158,7 +163,13 @@ def check(cfg: dict) -> None:
         if value < low or (value == low and not closed) or (high is not None and value > high):
             span = f"{'>=' if closed else '>'} {low}" + (f" and <= {high}" if high else "")
             raise ConfigError(f"{key}={value!r}: must be {span}")
+    rot = cfg["val_query_rotations"]
+    if (not isinstance(rot, list) or not rot or len(set(map(str, rot))) != len(rot)
+            or not all(isinstance(a, int | float) and not isinstance(a, bool) and abs(a) <= 45
+                       for a in rot)):
+        raise ConfigError(f"val_query_rotations={rot!r}: expected a list of distinct angles "
+                          f"in degrees within +-45, e.g. [-5,0,5]")
     for key in ("freeze_backbone", "resize", "augment", "exclude_positive", "amp", "progress",
-                "tensorboard"):
+                "tensorboard", "align_inplane"):
         if not isinstance(cfg[key], bool):
             raise ConfigError(f"{key}={cfg[key]!r}: expected true or false")

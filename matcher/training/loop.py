@@ -119,7 +119,7 @@ def make_loader(data: TrainingData, cfg: dict, procs: Processes):
     torch.manual_seed(cfg["seed"])
     dataset = PairDataset(data.qbanks, data.pairs, data.index, data.input_size, cfg["augment"],
                           cfg["seed"], cfg["augment_p"], cfg["noise_std"],
-                          cfg["augment_versions"])
+                          cfg["augment_versions"], cfg["align_inplane"])
     batch = min(cfg["batch_size"], len(dataset) // procs.world)
     if batch < 2:
         raise DataError(f"{len(dataset)} pairs over {procs.world} processes: fewer than 2 per "

@@ -7,6 +7,12 @@ up-aligned crops) is matched to templates with ``inplane_deg == 0``; a query wit
 in-plane angle is matched to the nearest (view, in-plane) template. Queries without a positive
 are counted and dropped.
 
+``align_inplane`` (a deviation; for banks without in-plane templates and rolled query crops):
+the positive template is turned by the residual in-plane angle (query minus template, deg,
+``matcher.search.query_rotation.rotate_images``, the bank's convention), so that query and
+template cells align as a template of the query's own roll would; at test time the query is
+searched under a few rotations instead (``matcher.eval --query-rotations``).
+
 Self-pairs: ``--queries`` may be a *template* bank; a query is then an (augmented) template and
 its positive the nearest OTHER template of the same object and in-plane angle within 5 deg, or
 the template itself when there is none (the only mode available without a query set).
@@ -19,6 +25,7 @@ import torch
 
 from matcher.data.template_table import TemplateTable
 from matcher.nets.image_input import DataError, fit, to_tensor
+from matcher.search.query_rotation import rotate_images
 from template_bank import Bank
 from template_bank.sphere import nearest_view
 
@@ -90,8 +97,10 @@ class PairDataset(torch.utils.data.Dataset):
 
     def __init__(self, qbanks: list[Bank], pairs: np.ndarray, index: TemplateTable, size: int,
                  augment: bool = False, seed: int = 0, augment_p: float = 0.5,
-                 noise_std: float = 0.02, augment_versions: int = 0):
+                 noise_std: float = 0.02, augment_versions: int = 0,
+                 align_inplane: bool = False):
         self.qbanks, self.pairs, self.index, self.size = qbanks, pairs, index, size
+        self.align_inplane = align_inplane
         self.versions = int(augment_versions)  # > 0: epoch e augments as epoch e % versions
         self.augment, self.seed = augment, seed
         self.augment_p, self.noise_std = augment_p, noise_std
@@ -118,7 +127,20 @@ class PairDataset(torch.utils.data.Dataset):
         timg = fit(to_tensor(tbank.read("rgb", trow)), self.size)
         tmask = fit(torch.from_numpy(tbank.read("mask", trow).astype(np.float32))[None],
                     self.size, "nearest")[0]
+        if self.align_inplane:
+            turn = self.residual_inplane(qb, qrow, t)
+            if turn:
+                timg = rotate_images(timg[None], turn)[0]
+                tmask = (rotate_images(tmask[None, None], turn)[0, 0] > 0.5).float()
         return q, timg, tmask, t
+
+    def residual_inplane(self, qb: int, qrow: int, t: int) -> float:
+        """Query minus template in-plane angle, deg in [-180, 180) (0 without the field)."""
+        qbank = self.qbanks[qb]
+        if "inplane_deg" not in qbank.fields:
+            return 0.0
+        d = float(qbank.read("inplane_deg", qrow)) - float(self.index.inplane_deg[t])
+        return (d + 180.0) % 360.0 - 180.0
 
 
 class TemplateDataset(torch.utils.data.Dataset):

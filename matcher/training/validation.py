@@ -15,6 +15,7 @@ import torch.nn.functional as F
 
 from matcher.evaluation.metrics import query_errors
 from matcher.nets.image_input import fit, to_tensor
+from matcher.search.query_rotation import best_rotation, rotate_images
 from matcher.search.search_index import SearchIndex
 from matcher.search.similarity import grid_mask, sim, sim_star
 from matcher.training.pairs import TemplateDataset
@@ -50,10 +51,11 @@ def _search_index(model, tf, tm, device) -> SearchIndex:
 
 
 @torch.no_grad()
-@torch.no_grad()
 def validate(model, index, val, cfg, device, batch=64) -> dict:
     """Acc15: top-1 template over all templates of the validation objects; correct when the
-    object is right and the (symmetry-aware) view angle is below 15 deg."""
+    object is right and the (symmetry-aware) view angle is below 15 deg. With
+    ``val_query_rotations`` every query is searched under each rotation and the best-scoring
+    one wins (the rule of ``matcher.eval --query-rotations``)."""
     model.eval()
     size = model.input_size
     tids = val["templates"]
@@ -67,8 +69,15 @@ def validate(model, index, val, cfg, device, batch=64) -> dict:
         for start in range(0, len(rows), batch):
             r = rows[start:start + batch]
             imgs = torch.stack([fit(to_tensor(qb.read("rgb", int(i))), size) for i in r])
-            fq = model(imgs.to(device))
-            top = search.topk(fq.float().cpu().numpy(), 1, use_occlusion=occlusion).rows[:, 0]
+            imgs = imgs.to(device)
+            rows_v, scores_v = [], []
+            for a in cfg.get("val_query_rotations", [0.0]):
+                fq = model(rotate_images(imgs, float(a)))
+                hits = search.topk(fq.float().cpu().numpy(), 1, use_occlusion=occlusion)
+                rows_v.append(hits.rows[:, 0])
+                scores_v.append(hits.scores[:, 0])
+            pick = best_rotation(np.stack(scores_v, axis=1))
+            top = np.stack(rows_v, axis=1)[np.arange(len(r)), pick]
             best.append(tids[top])
             gt_obj.append(obj[r])
             gt_dir.append(dirs[r])
