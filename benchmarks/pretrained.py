@@ -15,6 +15,10 @@ ever used for a choice:
 (c) LINEMOD-protocol synthetic scenes of the bop_mini cat and can (``--test-set``, 100 per
     object, occluded), search over both objects.
 
+The local model is also measured with ``--query-rotations`` (default -5,0,5, chosen on the
+validation objects: ``matcher.search.query_rotation``) on (a) and (c), whose templates carry no
+in-plane angle while the scenes' crops are rolled by up to 15 deg.
+
 Speed: feature creation (templates/s at 224 px, float32 and bf16 autocast, median of 3 batches
 of 64, one process) and training pairs/s of the chosen run (its ``metrics.jsonl``). Writes
 ``OUT/pretrained.md``; finished evaluations are kept (a rerun resumes).
@@ -58,12 +62,13 @@ def render_sets(out: Path) -> dict:
     return {k: p for k, (_, p) in sets.items()}
 
 
-def evaluate(name: str, ckpt: str, bank: Path, queries: Path, out: Path, ablate: bool) -> Path:
+def evaluate(name: str, ckpt: str, bank: Path, queries: Path, out: Path, ablate: bool,
+             extra: tuple = ()) -> Path:
     rep = out / name
     if not (rep / "metrics.json").exists():
         run([sys.executable, "-m", "matcher.eval", "--bank", bank, "--queries", queries,
              "--checkpoint", ckpt, "--reindex", "--label", name, "--overwrite",
-             *(["--ablations"] if ablate else []), "--out", rep])
+             *(["--ablations"] if ablate else []), *extra, "--out", rep])
     return rep / "metrics.json"
 
 
@@ -129,6 +134,8 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", default="out/pretrained", help="scripts/train_pretrained.py --out")
     ap.add_argument("--out", default="out/pretrained_bench")
     ap.add_argument("--checkpoint", default="pretrained", help="the local model to measure")
+    ap.add_argument("--query-rotations", default="-5,0,5",
+                    help="the local model's extra rows: matcher.eval --query-rotations")
     ap.add_argument("--speed-only", action="store_true",
                     help="only the feature-creation rates (no renders, no evaluation)")
     args = ap.parse_args(argv)
@@ -148,6 +155,10 @@ def main(argv=None) -> int:
         for name, ckpt in nets.items():
             rep = evaluate(f"{tag}_{name.split()[0]}", ckpt, bank, queries, out, name == "local")
             lines += rows(rep, name)
+        if args.query_rotations:
+            rep = evaluate(f"{tag}_local_rot", nets["local"], bank, queries, out, False,
+                           (f"--query-rotations={args.query_rotations}",))
+            lines += rows(rep, f"local, query rotations {args.query_rotations}")
     if (BOP / "lm" / "models").is_dir():
         for name in ("local", "frozen (no head)"):
             real = out / f"b_{name.split()[0]}"

@@ -161,3 +161,24 @@ def test_training_config_checks_the_rotation_keys():
                 "val_query_rotations=[90]", "align_inplane=1"):
         with pytest.raises(ConfigError, match=bad.split("=")[0]):
             check(resolve(None, [bad]))
+
+
+def test_training_validation_searches_under_the_rotations(tmp_path):
+    """validate(): with val_query_rotations the rolled queries find their own templates."""
+    from matcher.training.config import resolve
+    from matcher.training.pairs import template_table
+    from matcher.training.validation import validate
+    from template_bank import Bank
+
+    size, roll = 48, 20.0
+    rows = trainbanks.render_rows((1, 2), size, level=1)
+    index = template_table([Bank(trainbanks.write(tmp_path / "t.h5", (1, 2), size, level=1))])
+    qbank = Bank(_rolled_queries(tmp_path / "q.h5", rows, roll))
+    val = {"queries": [(qbank, np.arange(len(qbank)))], "templates": np.arange(len(index.obj))}
+    torch.manual_seed(0)
+    model = build_model("base", input_size=size, feature_dim=8)
+    acc = {}
+    for rot in ("[0]", f"[{-roll},0]"):
+        cfg = resolve(None, [f"val_query_rotations={rot}", "score=sim_star"])
+        acc[rot] = validate(model, index, val, cfg, "cpu")["acc15"]
+    assert acc[f"[{-roll},0]"] == 1.0 and acc["[0]"] < 1.0

@@ -92,7 +92,8 @@ def parse_args(argv=None):
                          "instead of scoring every template; for large banks")
     ap.add_argument("--query-rotations", metavar="DEG,...",
                     help="also search each query rotated by these in-plane angles and keep the "
-                         "best-scoring one (matcher.search.query_rotation), e.g. -5,0,5 for "
+                         "best-scoring one (matcher.search.query_rotation), e.g. "
+                         "--query-rotations=-5,0,5 (with '=': the value starts with '-') for "
                          "banks without in-plane templates; default: the query as it is")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--resize", action="store_true", help="resize bank and query images that are "

@@ -4,7 +4,7 @@ Local features are compared cell by cell (Sim*, Eq. 6), so a query whose crop is
 the templates' (a camera roll the crop did not remove, or one between two in-plane steps of the
 bank) compares misaligned cells. The paper's LINEMOD crops are up-aligned by the ground-truth
 pose, so its 301 templates carry no in-plane angle; a crop from a box, or a jittered one, is not.
-With ``--query-rotations -5,0,5`` the query is also searched rotated by each angle about the
+With ``--query-rotations=-5,0,5`` the query is also searched rotated by each angle about the
 crop centre, and the rotation whose best template scores highest wins. It costs one network
 pass and one search per angle; the bank is unchanged. Measured on the shipped model's 11
 validation objects (220 occluded scenes rolled by up to +-15 deg, 301 templates per object,
