@@ -52,7 +52,8 @@ def test_trunk_equals_the_packages_blocks_with_imagenet_weights(lite0):
 
 
 @pytest.mark.parametrize("name,shape", [("lite0", (2, 16, 28, 28)), ("lite0-s8", (2, 16, 28, 28)),
-                                        ("lite0-raw", (2, 40, 28, 28)), ("lite0-global", (2, 16))])
+                                        ("lite0-raw", (2, 40, 28, 28)), ("lite0-global", (2, 16)),
+                                        ("lite0-ctx", (2, 16, 28, 28))])
 def test_output_shapes_and_grid(name, shape):
     model = build_model(name, imagenet=False).eval()
     with torch.no_grad():
@@ -81,6 +82,22 @@ def test_frozen_trunk_gets_no_gradient_and_keeps_batchnorm_statistics():
     assert not bn.training and torch.equal(bn.running_mean, before)
     assert all(p.grad is None for p in model.trunk.parameters())
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.head.parameters())
+
+
+def test_context_head_sees_the_neighbouring_cells():
+    """lite0-ctx: a change of the trunk map at one cell moves the features of its 5x5
+    neighbourhood and nothing beyond (two 3x3 convolutions); lite0's 1x1 head moves that cell
+    only."""
+    for name, reach in (("lite0-ctx", 2), ("lite0", 0)):
+        torch.manual_seed(0)
+        model = build_model(name, imagenet=False).eval()
+        x = torch.randn(1, sum(model.trunk.channels), 28, 28)
+        y = x.clone()
+        y[0, :, 10, 10] += 1.0
+        with torch.no_grad():
+            moved = (model.head(y) - model.head(x)).abs().sum(1)[0] > 1e-6
+        rows, cols = torch.nonzero(moved, as_tuple=True)
+        assert rows.min() == cols.min() == 10 - reach and rows.max() == cols.max() == 10 + reach
 
 
 def test_trunk_cache_is_exact_and_counts_hits():

@@ -18,6 +18,9 @@ occlusion mask). Registered variants (``matcher.nets.models.MODELS``):
 * ``lite0-s8``: stage 3 only (40 ch) + the 1x1 head.
 * ``lite0-ft16``: ``lite0`` whose stride-16 blocks (5-10) are fine-tuned too (below); the
   same weights layout, so its checkpoints load and run as any ``lite0``.
+* ``lite0-ctx``: ``lite0`` with a head of two 3x3 convolutions (128 channels, ReLU) and a 1x1
+  to C, so that each cell sees its 5x5 neighbourhood (tried on the validation objects: worse
+  than the 1x1 head, see the shipped model's card).
 * ``lite0-raw``: stage-3 features as they are (C = 40, no head, nothing trained): the floor any
   training must beat (the issue's "frozen ImageNet Lite0" column).
 * ``lite0-global`` (224 -> D): the same trunk features, global average pool, BatchNorm1d

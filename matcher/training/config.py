@@ -17,7 +17,7 @@ from template_bank.config_merge import merge_config
 DEFAULTS: dict = {
     # ---- model (matcher.nets.models registry)
     "model": "base",            # base | base-global | resnet50[-global] | resnet18[-global] |
-    #                             lite0 | lite0-s8 | lite0-ft16 | lite0-global (ImageNet
+    #                             lite0 | lite0-s8 | lite0-ft16 | lite0-ctx | lite0-global (ImageNet
     #                             EfficientNet-Lite0)
     "freeze_backbone": True,    # lite0*: the ImageNet trunk stays fixed, only the head learns
     #                             (lite0-ft16: the stride-8 part stays fixed)
