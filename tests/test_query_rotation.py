@@ -182,3 +182,33 @@ def test_training_validation_searches_under_the_rotations(tmp_path):
         cfg = resolve(None, [f"val_query_rotations={rot}", "score=sim_star"])
         acc[rot] = validate(model, index, val, cfg, "cpu")["acc15"]
     assert acc[f"[{-roll},0]"] == 1.0 and acc["[0]"] < 1.0
+
+
+def test_pose_estimator_takes_the_same_rotations(tmp_path):
+    """PoseEstimator(query_rotations=...) agrees with the evaluation's choice, query by query,
+    and returns each template once with its rotation."""
+    from matcher.evaluation.estimator import PoseEstimator
+    from matcher.evaluation.evaluator import Evaluation, Variant, open_query_bank
+
+    size, roll = 48, 20.0
+    rows = trainbanks.render_rows((1, 2), size, level=1)
+    bank = trainbanks.write(tmp_path / "t.h5", (1, 2), size, level=1)
+    qpath = _rolled_queries(tmp_path / "q.h5", rows, roll)
+    torch.manual_seed(0)
+    ckpt.save(tmp_path / "run", build_model("base", input_size=size, feature_dim=8),
+              {"banks": {}, "step": 0, "epoch": 0})
+    rot = (-roll, 0.0, roll)
+    ev = Evaluation(str(tmp_path / "run"), [str(bank)], progress=False, query_rotations=rot)
+    est = PoseEstimator(str(tmp_path / "run"), [bank], query_rotations=rot)
+    qb = open_query_bank(qpath)
+    sel, _ = ev.select_queries(qb)
+    pred = ev.run(qb, sel, ev.query_features(qb, sel), Variant())
+    for i in (0, 3, 7):
+        hyps = est.estimate(qb.read("rgb", int(sel[i])), k=5)
+        assert len({h.template for h in hyps}) == 5
+        assert [h.score for h in hyps] == sorted((h.score for h in hyps), reverse=True)
+        assert hyps[0].template == pred["pred_template"][i]
+        assert hyps[0].query_rotation_deg == pred["query_rotation_deg"][i]
+        np.testing.assert_allclose(hyps[0].R_m2c, pred["pred_R_m2c"][i], atol=1e-9)
+    with pytest.raises(ValueError, match="one per query rotation"):
+        est.search(est.features(qb.read("rgb", 0))[:1])

@@ -12,7 +12,10 @@ e.g. from a detector's mask via ``matcher.evaluation.pose.bbox_of_mask``). Outpu
 list, ``R_m2c`` (3, 3) and ``t_m2c`` (3,) mm in the crop camera (OpenCV), object to camera;
 ``t_m2c`` by projective distance (supplementary Eqs. 8-10). Banks and crops whose image size
 differs from the model's input size are refused (``ValueError``) unless ``resize=True`` (the
-rule: ``matcher.nets.image_input.fit``).
+rule: ``matcher.nets.image_input.fit``). ``query_rotations=(-5, 0, 5)``: the crop is also searched
+turned in-plane by these angles (``matcher.search.query_rotation``; for banks without in-plane
+templates and rolled crops); each hypothesis records its ``query_rotation_deg`` and its
+``R_m2c`` is already turned back into the crop's frame.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import torch
 from matcher.evaluation.evaluator import Evaluation
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.nets.image_input import fit, size_message, to_tensor
+from matcher.search.query_rotation import rotate_images, unrotate
 
 RESIZE_HOW = "pass resize=True to resize"
 
@@ -37,21 +41,25 @@ class Hypothesis:
     R_m2c: np.ndarray  # (3, 3)
     t_m2c: np.ndarray | None  # (3,) mm, None without a box
     view_dir: np.ndarray  # (3,) unit, object frame
+    query_rotation_deg: float = 0.0  # the query rotation the template was matched under
 
 
 class PoseEstimator:
     def __init__(self, checkpoint, banks, *, device: str = "cpu", objects=None,
-                 resize: bool = False, progress: bool = False, precision: str = "float32"):
+                 resize: bool = False, progress: bool = False, precision: str = "float32",
+                 query_rotations=(0.0,)):
         """``progress``: a tqdm bar while a bank's missing features are computed, in
         ``precision`` (``matcher.nets.inference``; banks that have them are used as they are)."""
         self._ev = Evaluation(checkpoint, [str(b) for b in banks], device=device,
                               progress=progress, objects=objects, resize=resize, how=RESIZE_HOW,
-                              precision=precision)
+                              precision=precision, query_rotations=query_rotations)
         self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
         self._obj_ids = sorted(int(o) for o in np.unique(self._ev.templates.obj))
 
     def features(self, crop_rgb: np.ndarray) -> np.ndarray:
+        """Float32 features ``(V, C, h, w)`` of the crop, one per query rotation (V = 1
+        without ``query_rotations``)."""
         model = self._ev.model
         if crop_rgb.ndim != 3 or crop_rgb.shape[2] != 3:
             raise ValueError(f"crop_rgb must be (H, W, 3) RGB, got {crop_rgb.shape}")
@@ -60,6 +68,7 @@ class PoseEstimator:
             raise ValueError(size_message("crop_rgb", crop_rgb.shape[:2], size, RESIZE_HOW))
         with torch.no_grad():
             x = fit(to_tensor(crop_rgb), size)[None].to(self._ev.device)
+            x = torch.cat([rotate_images(x, a) for a in self._ev.rotations])
             return model(x).float().cpu().numpy()
 
     def template_box(self, row: int) -> np.ndarray:
@@ -89,15 +98,27 @@ class PoseEstimator:
         ev = self._ev
         if obj_id is not None and obj_id not in self._obj_ids:
             raise ValueError(f"object {obj_id} is not in the banks (objects {self.obj_ids})")
+        if len(feats) != len(ev.rotations):
+            raise ValueError(f"features of {len(feats)} crops given, expected one per query "
+                             f"rotation ({len(ev.rotations)}): pass features(crop_rgb)")
         rows = ev.index.rows_of([obj_id]) if obj_id is not None else ev.search_rows
         hits = ev.index.topk(feats, k, rows=rows)
+        # the best k (template, rotation) pairs over all rotations, a template once
+        order = np.argsort(-hits.scores, axis=None, kind="stable")
+        best: dict[int, tuple[float, float]] = {}
+        for flat in order:
+            v, j = np.unravel_index(flat, hits.scores.shape)
+            row = int(hits.rows[v, j])
+            if row not in best and len(best) < k:
+                best[row] = (float(hits.scores[v, j]), ev.rotations[v])
         t = ev.templates
         out = []
-        for row, score in zip(hits.rows[0], hits.scores[0], strict=True):
+        for row, (score, rot) in best.items():
             trans = None
             if box_xywh is not None and K_crop is not None:
                 trans = projective_translation(t.t_m2c[row], t.K[row], self.template_box(row),
                                                K_crop, box_xywh)
-            out.append(Hypothesis(int(t.obj[row]), int(row), float(score), t.R_m2c[row].copy(),
-                                  trans, t.view_dir[row].copy()))
+            R = unrotate(t.R_m2c[row], t.t_m2c[row], rot)[0]
+            out.append(Hypothesis(int(t.obj[row]), int(row), score, R, trans,
+                                  t.view_dir[row].copy(), rot))
         return out
