@@ -116,9 +116,9 @@ def test_eval_store_option_agrees_and_is_recorded(setup, tmp_path):
                           str(out), "--store", store, "--no-progress", "--figures", "0"]) == 0
         m = json.loads((out / "metrics.json").read_text())
         assert m["search_store"] == store
-        acc[store] = [x.split(",")[7] for x in (out / "predictions.csv").read_text().splitlines()]
-    same = np.mean([a == b for a, b in zip(acc["fp32"], acc["int8"], strict=True)])
-    assert same >= 0.9  # int8 cells: the same verdict on (nearly) every query
+        acc[store] = [x.split(",")[4] for x in (out / "predictions.csv").read_text().splitlines()]
+    # int8 cells with the best 2 re-scored from the bank's float16 features: fp32's templates
+    assert acc["fp32"] == acc["int8"]
 
 
 def test_eval_coarse_to_fine_scores_fewer_templates_and_agrees(setup, tmp_path):

@@ -98,6 +98,26 @@ def test_top1_agreement_with_fp32(kind):
     assert agree / total >= 0.99, f"{kind}: top-1 = fp32 on {agree}/{total}"
 
 
+def test_int8_with_exact_rerank_is_the_fp32_top_k():
+    """set_rerank: the int8 store's best candidates re-scored from float features give the
+    fp32 order and scores; without it the int8 top-1 swaps some near ties."""
+    rng = np.random.default_rng(6)
+    t, m, qs = near_tie_bank(rng, spread=0.02, q=96)  # near ties: int8 alone swaps 3 of 96
+    ref = fp32_scores(t, m, qs)
+    index = SearchIndex(t, m, backend="numba", store="int8")
+    alone = index.topk(qs, 3).rows
+    reads = []
+    index.set_rerank(lambda rows: (reads.append(rows), (t[rows], m[rows]))[1], 4)
+    hits = index.topk(qs, 3)
+    assert (alone[:, 0] != ref.argmax(1)).any()
+    assert (hits.rows[:, 0] == ref.argmax(1)).all()
+    np.testing.assert_allclose(hits.scores, np.take_along_axis(ref, hits.rows, 1), atol=1e-5)
+    assert all((np.diff(r) > 0).all() for r in reads)  # sorted unique rows, as h5py wants
+    assert sum(len(r) for r in reads) <= 4 * len(qs)  # only the candidates are read
+    with pytest.raises(ValueError, match=">= 1"):
+        index.set_rerank(lambda rows: None, 0)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the device tool)")
 @pytest.mark.parametrize("kind", kernels.KINDS)
 def test_cuda_search_equals_cpu_store(kind):

@@ -85,7 +85,8 @@ def parse_args(argv=None):
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--store", default="bf16", choices=["bf16", "int8", "fp32"],
                     help="template cells of the CPU search (matcher.search.SearchIndex): bf16 "
-                         "(default), int8 (40 %% less memory, top-1 agrees 98-99 %%), fp32")
+                         "(default), int8 (40 %% less memory; its best 2 re-scored exactly "
+                         "from the bank's float16 features), fp32")
     ap.add_argument("--coarse-to-fine", action="store_true",
                     help="search coarse-to-fine (coarse views at twice the view spacing, every "
                          "3rd in-plane step, the best 64 refined: matcher.search.coarse_fine) "

@@ -88,6 +88,22 @@ def _features(model, sha: str, path: str, reindex: bool, progress: bool, resize:
                       precision=precision)
 
 
+def _feature_reader(fsets):
+    """rows (sorted, unique, of the banks concatenated) -> (maps, masks) read from the files."""
+    ends = np.cumsum([fs.shape[0] for fs in fsets])
+    starts = ends - [fs.shape[0] for fs in fsets]
+
+    def read(rows: np.ndarray):
+        maps, masks = [], []
+        for fs, lo, hi in zip(fsets, starts, ends, strict=True):
+            sel = rows[(rows >= lo) & (rows < hi)] - lo
+            if len(sel):
+                maps.append(fs.maps(sel))
+                masks.append(fs.masks(sel))
+        return np.concatenate(maps), np.concatenate(masks)
+    return read
+
+
 class Evaluation:
     def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
                  progress: bool = True, batch: int = 64, objects=None,
@@ -108,12 +124,13 @@ class Evaluation:
         self.sha = checkpoint_sha(checkpoint)
         self.batch = batch
         self.progress = progress
-        maps, masks, banks = [], [], []
+        maps, masks, banks, fsets = [], [], [], []
         for path in bank_paths:
             fs = _features(self.model, self.sha, str(path), reindex, progress, resize, how,
                            precision)
             maps.append(fs.maps())
             masks.append(fs.masks())
+            fsets.append(fs)
             banks.append(Bank(path))
         self.templates = TemplateTable.build(banks)
         cat = np.concatenate(maps)
@@ -123,6 +140,8 @@ class Evaluation:
         else:
             self.index = SearchIndex(cat, np.concatenate(masks), self.templates.obj,
                                      device=device, unmasked=unmasked, store=store)
+            if store == "int8":  # the best 2 re-scored from the banks' float16 features
+                self.index.set_rerank(_feature_reader(fsets), 2)
         self.plan = None
         if coarse_to_fine and not self.model.is_global:
             t = self.templates

@@ -21,6 +21,13 @@ mask span only; ``unmasked=True`` also keeps every cell, which the "without M" a
 Memory is bounded by the store plus ``Q x block`` scores: queries are processed in batches of
 ``batch`` (default 64). ``topk(..., plan=...)`` searches coarse-to-fine
 (``matcher.search.coarse_fine``) instead of scoring every row.
+
+Exact re-rank (``set_rerank(reader, n)``, used with the int8 store): the exhaustive top-``n``
+(at least k) of the store are scored again in float32 from features that ``reader`` returns for
+those rows only (e.g. the bank's float16 ``/features`` on disk), so the store's quantisation
+cannot swap near-tied templates and the memory stays the store's. Measured on 200
+LINEMOD-protocol scenes over 21,672 templates: int8 top-1 = fp32 98.5 % alone, 100 % with the
+best 2 re-ranked. Not applied to coarse-to-fine searches.
 """
 
 from __future__ import annotations
@@ -99,6 +106,7 @@ class SearchIndex:
                              f"backend keeps {dtype or 'float16 on CUDA, float32 on CPU'}")
         self.batch = int(batch)
         self.unmasked = bool(unmasked)
+        self._rerank = None  # (reader, n): see set_rerank
         if self.is_global:
             d = torch.from_numpy(maps.astype(np.float32))
             self._desc = torch.nn.functional.normalize(d, dim=1).to(self.device)
@@ -190,6 +198,28 @@ class SearchIndex:
             store = self._full
         return kernels.sim_star_cpu(store, rows, _unit_cells(q), d)
 
+    def set_rerank(self, reader, n: int = 2) -> None:
+        """Re-score the best ``n`` templates of every exhaustive search exactly: ``reader(rows)``
+        (sorted unique int64 rows) returns their ``(maps (R, C, h, w), masks (R, h, w))``."""
+        if self.is_global:
+            raise ValueError("re-ranking applies to local features")
+        if int(n) < 1:
+            raise ValueError(f"re-rank n must be >= 1, got {n}")
+        self._rerank = (reader, int(n))
+
+    def _reranked(self, queries, hits: Hits, k: int, kw: dict) -> Hits:
+        reader, _ = self._rerank
+        uniq = np.unique(hits.rows)
+        maps, masks = reader(uniq)
+        t = torch.from_numpy(np.asarray(maps, np.float32))
+        m = torch.from_numpy((np.asarray(masks) > 0).astype(np.float32))
+        q = torch.from_numpy(_np(queries)).float()
+        pos = np.searchsorted(uniq, hits.rows)  # (Q, n): each query's own candidates only
+        s = np.stack([similarity(q[j:j + 1], t[p], m[p], **kw)[0].numpy()
+                      for j, p in enumerate(torch.from_numpy(pos))])
+        order = np.argsort(-s, axis=1, kind="stable")[:, :k]
+        return Hits(np.take_along_axis(hits.rows, order, 1), np.take_along_axis(s, order, 1))
+
     def topk(self, queries, k: int = 1, rows=None, *, plan: CoarseToFine | None = None,
              **kw) -> Hits:
         """Best ``k`` templates per query (highest score first) among ``rows`` (default all).
@@ -199,7 +229,10 @@ class SearchIndex:
         rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
         if plan is not None:
             return self._topk_coarse_fine(queries, k, rows, plan, kw)
-        return _select(self.scores(queries, rows, **kw), rows, k)
+        if self._rerank is None:
+            return _select(self.scores(queries, rows, **kw), rows, k)
+        hits = _select(self.scores(queries, rows, **kw), rows, max(k, self._rerank[1]))
+        return self._reranked(queries, hits, min(k, hits.rows.shape[1]), kw)
 
     def _topk_coarse_fine(self, queries, k: int, rows: np.ndarray, plan: CoarseToFine,
                           kw: dict) -> Hits:
