@@ -35,21 +35,29 @@ def run_cli(prog: str, work, bad_input: tuple, failed: tuple = (), on_interrupt=
     h5py callback swallowed ("Exception ignored") still ends the command with 130 (seen in the
     eval SIGINT test: the run went on and exited 0); ``finish_report`` checks it before the
     report is renamed into place."""
-    try:
-        with interrupt.handling():
+    with interrupt.handling():  # inside: requested() is reset when the block ends
+        try:
             rc = work()
             interrupt.check()
-    except KeyboardInterrupt:
-        note = on_interrupt() if on_interrupt else ""
-        print(f"{prog}: interrupted{': ' + note if note else ''}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except bad_input as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    except failed as err:
-        print(f"{prog}: failed: {err}", file=sys.stderr)
-        return EXIT_FAILED
+        except KeyboardInterrupt:
+            return _interrupted(prog, on_interrupt)
+        except Exception as err:
+            if interrupt.requested():  # the Ctrl-C surfaced as another error (h5py turns
+                return _interrupted(prog, on_interrupt)  # one in its callbacks into TypeError)
+            if isinstance(err, bad_input):
+                print(f"{prog}: error: {err}", file=sys.stderr)
+                return EXIT_USAGE
+            if isinstance(err, failed):
+                print(f"{prog}: failed: {err}", file=sys.stderr)
+                return EXIT_FAILED
+            raise
     return EXIT_OK if rc is None else rc
+
+
+def _interrupted(prog: str, on_interrupt) -> int:
+    note = on_interrupt() if on_interrupt else ""
+    print(f"{prog}: interrupted{': ' + note if note else ''}", file=sys.stderr)
+    return EXIT_INTERRUPTED
 
 
 def run_report_cli(prog: str, out: Path, work, bad_input: tuple) -> int:

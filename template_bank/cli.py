@@ -130,6 +130,11 @@ def _run(args) -> int:
     except BrokenPipeError:
         _silence_stdout()
         return 141
+    except Exception:
+        if interrupt.requested():  # h5py turns a Ctrl-C raised in its callbacks into TypeError
+            print("interrupted", file=sys.stderr)
+            return interrupt.exit_code()
+        raise
 
 
 def _silence_stdout() -> None:

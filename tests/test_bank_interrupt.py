@@ -158,3 +158,39 @@ def test_deferred_records_the_signal_and_raises_when_the_block_ends():
             for _ in range(1000):
                 pass
     assert not interrupt.requested()  # restored: the next command starts clean
+
+
+def _ctrl_c_turned_into(error):
+    """What h5py does to a Ctrl-C raised in its type-conversion callbacks (CI: the merge exited
+    1 with "TypeError: Operation not defined for data type class" instead of 130)."""
+    import os
+    import signal
+
+    def work(*_):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):
+                pass
+        except KeyboardInterrupt:
+            raise error from None
+        raise AssertionError("SIGINT did not arrive")
+    return work
+
+
+def test_an_interrupt_that_surfaces_as_another_error_still_exits_130(capsys):
+    import argparse
+
+    from matcher import guard
+    from template_bank import cli, interrupt
+
+    with interrupt.handling():
+        code = cli._run(argparse.Namespace(run=_ctrl_c_turned_into(TypeError("h5py"))))
+    assert code == 130 and "interrupted" in capsys.readouterr().err
+    dropped = []
+    code = guard.run_cli("matcher.x", _ctrl_c_turned_into(ValueError("bad")), (ValueError,),
+                         on_interrupt=lambda: dropped.append(1) or "nothing written")
+    assert code == 130 and dropped == [1]
+    assert "interrupted: nothing written" in capsys.readouterr().err
+    # without an interrupt the error is what it is
+    assert guard.run_cli("matcher.x", lambda: (_ for _ in ()).throw(ValueError("bad")),
+                         (ValueError,)) == 2
