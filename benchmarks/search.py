@@ -192,7 +192,12 @@ def bench_size(n: int, args, rng) -> dict:
 def eval_sets(checkpoint: str, banks: list[str], query_files: list[str], args) -> dict:
     """Real features: each store (and the int8 store coarse-to-fine) against the fp32 torch
     search on evaluation query sets (all-objects protocol, Sim*): top-1 agreement and Acc15."""
-    from matcher.evaluation.evaluator import Evaluation, Variant, open_query_bank
+    from matcher.evaluation.evaluator import (
+        Evaluation,
+        Variant,
+        feature_reader,
+        open_query_bank,
+    )
     from matcher.evaluation.metrics import query_errors
     from matcher.search.coarse_fine import plan_from_poses
     from template_bank import Bank, FeatureSet
@@ -205,6 +210,9 @@ def eval_sets(checkpoint: str, banks: list[str], query_files: list[str], args) -
     indexes = {"fp32": SearchIndex(maps, masks, t.obj, backend="torch", dtype=torch.float32)}
     for kind in args.stores.split(","):
         indexes[kind] = SearchIndex(maps, masks, t.obj, store=kind)
+    if "int8" in indexes:  # what matcher.eval --store int8 searches: + the exact re-rank
+        indexes["int8+rerank"] = SearchIndex(maps, masks, t.obj, store="int8")
+        indexes["int8+rerank"].set_rerank(feature_reader(feats), 2)
     plan = plan_from_poses(t.obj, t.view_dir, t.inplane_deg, inplane_step=3, view_factor=2)
     out = {"templates": len(t.obj), "coarse_rows": len(plan.coarse), "sets": {}}
     for path in query_files:

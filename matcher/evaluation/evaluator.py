@@ -88,7 +88,7 @@ def _features(model, sha: str, path: str, reindex: bool, progress: bool, resize:
                       precision=precision)
 
 
-def _feature_reader(fsets):
+def feature_reader(fsets):
     """rows (sorted, unique, of the banks concatenated) -> (maps, masks) read from the files."""
     ends = np.cumsum([fs.shape[0] for fs in fsets])
     starts = ends - [fs.shape[0] for fs in fsets]
@@ -141,7 +141,7 @@ class Evaluation:
             self.index = SearchIndex(cat, np.concatenate(masks), self.templates.obj,
                                      device=device, unmasked=unmasked, store=store)
             if store == "int8":  # the best 2 re-scored from the banks' float16 features
-                self.index.set_rerank(_feature_reader(fsets), 2)
+                self.index.set_rerank(feature_reader(fsets), 2)
         self.plan = None
         if coarse_to_fine and not self.model.is_global:
             t = self.templates
