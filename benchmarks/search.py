@@ -222,9 +222,14 @@ def eval_sets(checkpoint: str, banks: list[str], query_files: list[str], args) -
         res, top = {}, {}
         for name, index in indexes.items():
             ev.index = index
-            r = ev.run(qb, rows, q, Variant(), with_translation=False)
+            ms = []
+            for _ in range(args.repeats):  # all queries in one call; median of repeats
+                t0 = time.perf_counter()
+                r = ev.run(qb, rows, q, Variant(), with_translation=False)
+                ms.append(1000 * (time.perf_counter() - t0) / len(rows))
             top[name] = r["pred_template"]
-            res[name] = {"acc15": float(np.mean(r["acc15"])), "hits": int(np.sum(r["acc15"]))}
+            res[name] = {"acc15": float(np.mean(r["acc15"])), "hits": int(np.sum(r["acc15"])),
+                         "ms_per_query": float(np.median(ms))}
         group = ev.group_rows(qb.read("obj_id").astype(np.int64)[rows], "queries")
         c2f = indexes["int8" if "int8" in indexes else "bf16"].topk(q, 1, rows=group, plan=plan)
         for name in indexes:
@@ -237,7 +242,8 @@ def eval_sets(checkpoint: str, banks: list[str], query_files: list[str], args) -
         res["c2f_acc15_hits"] = int(e["acc15"].sum())
         out["sets"][Path(path).name] = {"queries": len(rows), **res}
         print(f"{Path(path).name} ({len(rows)} queries, {len(t.obj)} templates): " + ", ".join(
-            f"{n} Acc15 {v['acc15']:.1%} ({v['hits']}), top-1 = fp32 {v['top1_eq_fp32']:.1%}"
+            f"{n} Acc15 {v['acc15']:.1%} ({v['hits']}), top-1 = fp32 {v['top1_eq_fp32']:.1%}, "
+            f"{v['ms_per_query']:.1f} ms/query"
             for n, v in res.items() if isinstance(v, dict))
             + f"; coarse-to-fine ({len(plan.coarse)} coarse) recall "
               f"{res['c2f_recall_of_exhaustive']:.1%}, Acc15 hits {res['c2f_acc15_hits']}",

@@ -121,19 +121,18 @@ def _run(args) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return interrupt.exit_code()
-    except BankError as err:
-        if interrupt.requested():  # the interrupt surfaced as an HDF5 / bank error
-            print("interrupted", file=sys.stderr)
-            return interrupt.exit_code()
-        print(f"error: {err}", file=sys.stderr)
-        return 1
     except BrokenPipeError:
         _silence_stdout()
         return 141
-    except Exception:
-        if interrupt.requested():  # h5py turns a Ctrl-C raised in its callbacks into TypeError
+    except Exception as err:
+        # the interrupt surfaced as another error: a bank error, or the TypeError h5py makes
+        # of a Ctrl-C raised in its conversion callbacks
+        if interrupt.requested():
             print("interrupted", file=sys.stderr)
             return interrupt.exit_code()
+        if isinstance(err, BankError):
+            print(f"error: {err}", file=sys.stderr)
+            return 1
         raise
 
 

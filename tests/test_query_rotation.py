@@ -98,18 +98,30 @@ def _rolled_queries(path, bank_rows, roll_deg):
                      optional_fields=("inplane_deg",))
 
 
+SIZE, ROLL = 48, 20.0  # the rolled-query tests: 48 px, queries rolled by 20 deg
+
+
+def _rolled_setup(tmp_path, with_run: bool = False):
+    """Template bank, the same views as rolled queries, and (``with_run``) a seeded untrained
+    Base checkpoint: (bank path, query path, run dir or None)."""
+    rows = trainbanks.render_rows((1, 2), SIZE, level=1)
+    bank = trainbanks.write(tmp_path / "t.h5", (1, 2), SIZE, level=1)
+    qpath = _rolled_queries(tmp_path / "q.h5", rows, ROLL)
+    run = None
+    if with_run:
+        torch.manual_seed(0)
+        run = str(tmp_path / "run")
+        ckpt.save(run, build_model("base", input_size=SIZE, feature_dim=8),
+                  {"banks": {}, "step": 0, "epoch": 0})
+    return bank, qpath, run
+
+
 def test_rolled_queries_are_matched_under_the_opposite_rotation(tmp_path):
     from matcher.evaluation.evaluator import Evaluation, Variant, open_query_bank
 
-    size, roll = 48, 20.0
-    rows = trainbanks.render_rows((1, 2), size, level=1)
-    bank = trainbanks.write(tmp_path / "t.h5", (1, 2), size, level=1)
-    qpath = _rolled_queries(tmp_path / "q.h5", rows, roll)
-    torch.manual_seed(0)
-    ckpt.save(tmp_path / "run", build_model("base", input_size=size, feature_dim=8),
-              {"banks": {}, "step": 0, "epoch": 0})
-    ev = Evaluation(str(tmp_path / "run"), [str(bank)], progress=False,
-                    query_rotations=(-roll, 0.0, roll))
+    roll = ROLL
+    bank, qpath, run = _rolled_setup(tmp_path, with_run=True)
+    ev = Evaluation(run, [str(bank)], progress=False, query_rotations=(-roll, 0.0, roll))
     qb = open_query_bank(qpath)
     sel, _ = ev.select_queries(qb)
     feats = ev.query_features(qb, sel)
@@ -133,10 +145,9 @@ def test_training_aligns_the_positive_to_the_query_roll(tmp_path):
     from matcher.training.pairs import PairDataset, pair_queries, template_table
     from template_bank import Bank
 
-    size, roll = 48, 20.0
-    rows = trainbanks.render_rows((1, 2), size, level=1)
-    bank = trainbanks.write(tmp_path / "t.h5", (1, 2), size, level=1)
-    qbank = Bank(_rolled_queries(tmp_path / "q.h5", rows, roll))
+    size, roll = SIZE, ROLL
+    bank, qpath, _ = _rolled_setup(tmp_path)
+    qbank = Bank(qpath)
     index = template_table([Bank(bank)])
     qrows, pos, counts = pair_queries(qbank, index, np.arange(len(qbank)), 5.0)
     assert counts["pairs"] == len(qbank)
@@ -170,13 +181,13 @@ def test_training_validation_searches_under_the_rotations(tmp_path):
     from matcher.training.validation import validate
     from template_bank import Bank
 
-    size, roll = 48, 20.0
-    rows = trainbanks.render_rows((1, 2), size, level=1)
-    index = template_table([Bank(trainbanks.write(tmp_path / "t.h5", (1, 2), size, level=1))])
-    qbank = Bank(_rolled_queries(tmp_path / "q.h5", rows, roll))
+    roll = ROLL
+    bank, qpath, _ = _rolled_setup(tmp_path)
+    index = template_table([Bank(bank)])
+    qbank = Bank(qpath)
     val = {"queries": [(qbank, np.arange(len(qbank)))], "templates": np.arange(len(index.obj))}
     torch.manual_seed(0)
-    model = build_model("base", input_size=size, feature_dim=8)
+    model = build_model("base", input_size=SIZE, feature_dim=8)
     acc = {}
     for rot in ("[0]", f"[{-roll},0]"):
         cfg = resolve(None, [f"val_query_rotations={rot}", "score=sim_star"])
@@ -190,16 +201,10 @@ def test_pose_estimator_takes_the_same_rotations(tmp_path):
     from matcher.evaluation.estimator import PoseEstimator
     from matcher.evaluation.evaluator import Evaluation, Variant, open_query_bank
 
-    size, roll = 48, 20.0
-    rows = trainbanks.render_rows((1, 2), size, level=1)
-    bank = trainbanks.write(tmp_path / "t.h5", (1, 2), size, level=1)
-    qpath = _rolled_queries(tmp_path / "q.h5", rows, roll)
-    torch.manual_seed(0)
-    ckpt.save(tmp_path / "run", build_model("base", input_size=size, feature_dim=8),
-              {"banks": {}, "step": 0, "epoch": 0})
-    rot = (-roll, 0.0, roll)
-    ev = Evaluation(str(tmp_path / "run"), [str(bank)], progress=False, query_rotations=rot)
-    est = PoseEstimator(str(tmp_path / "run"), [bank], query_rotations=rot)
+    bank, qpath, run = _rolled_setup(tmp_path, with_run=True)
+    rot = (-ROLL, 0.0, ROLL)
+    ev = Evaluation(run, [str(bank)], progress=False, query_rotations=rot)
+    est = PoseEstimator(run, [bank], query_rotations=rot)
     qb = open_query_bank(qpath)
     sel, _ = ev.select_queries(qb)
     pred = ev.run(qb, sel, ev.query_features(qb, sel), Variant())

@@ -33,7 +33,12 @@ from matcher.nets.checkpoint import load_model
 from matcher.nets.image_input import check_size, fit, to_tensor
 from matcher.search.coarse_fine import plan_from_poses
 from matcher.search.feature_store import RESIZE_HOW, checkpoint_sha, index_bank
-from matcher.search.query_rotation import best_rotation, rotate_images, unrotate
+from matcher.search.query_rotation import (
+    best_rotation,
+    check_rotations,
+    rotate_images,
+    unrotate,
+)
 from matcher.search.search_index import SearchIndex
 from matcher.search.similarity import DEFAULT_DELTA
 from template_bank import Bank, BankError
@@ -118,7 +123,7 @@ class Evaluation:
         model's input and resize them (``matcher.nets.image_input.fit``); else they are refused
         (``check_size``; ``how`` names the way to ask for it in the caller's interface)."""
         self.device = device
-        self.rotations = tuple(float(a) for a in query_rotations) or (0.0,)
+        self.rotations = check_rotations(list(query_rotations), "query_rotations")
         self.resize, self.how = resize, how
         self.model = load_model(checkpoint, map_location=device).to(device)
         self.sha = checkpoint_sha(checkpoint)

@@ -21,38 +21,51 @@ pose as :func:`unrotate` of it. Pixels from outside the crop are black (0), as t
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from template_bank.poses import apply_inplane
+
+if TYPE_CHECKING:  # torch is imported where images are turned (the config check needs none)
+    import torch
 
 MAX_ABS_DEG = 45.0  # beyond this a rotation is an in-plane template, not a tolerance
 
 
+def check_rotations(angles, name: str = "--query-rotations") -> tuple[float, ...]:
+    """The angles as floats; ValueError naming ``name`` for an empty list, a non-number, a
+    repeat or an angle beyond +-MAX_ABS_DEG (bank in-plane steps cover larger ones)."""
+    if not isinstance(angles, list | tuple) or not angles or not all(
+            isinstance(a, int | float) and not isinstance(a, bool) for a in angles):
+        raise ValueError(f"{name} {angles!r}: a list of angles in degrees, e.g. -5,0,5")
+    out = tuple(float(a) for a in angles)
+    if not all(math.isfinite(a) and abs(a) <= MAX_ABS_DEG for a in out):
+        raise ValueError(f"{name} {angles!r}: angles must be finite and within "
+                         f"+-{MAX_ABS_DEG:g} deg (bank in-plane steps cover larger ones)")
+    if len(set(out)) != len(out):
+        raise ValueError(f"{name} {angles!r}: an angle is repeated")
+    return out
+
+
 def parse_rotations(text: str | None) -> tuple[float, ...]:
-    """``"-5,0,5"`` -> (-5.0, 0.0, 5.0); None or "" -> (0.0,). Raises ValueError naming the
-    option for anything else (non-numbers, repeats, angles beyond +-MAX_ABS_DEG)."""
+    """``"-5,0,5"`` -> (-5.0, 0.0, 5.0); None or "" -> (0.0,); else :func:`check_rotations`."""
     if text is None or not str(text).strip():
         return (0.0,)
     try:
-        out = tuple(float(x) for x in str(text).split(","))
+        angles = [float(x) for x in str(text).split(",")]
     except ValueError:
         raise ValueError(f"--query-rotations {text!r}: comma-separated degrees, e.g. -5,0,5"
                          ) from None
-    bad = [a for a in out if not math.isfinite(a) or abs(a) > MAX_ABS_DEG]
-    if bad:
-        raise ValueError(f"--query-rotations {text!r}: angles must be finite and within "
-                         f"+-{MAX_ABS_DEG:g} deg (bank in-plane steps cover larger ones)")
-    if len(set(out)) != len(out):
-        raise ValueError(f"--query-rotations {text!r}: an angle is repeated")
-    return out
+    return check_rotations(angles)
 
 
 def rotate_images(images: torch.Tensor, deg: float) -> torch.Tensor:
     """``(B, C, H, W)`` -> the same, content turned counter-clockwise by ``deg`` (as displayed)
     about the image centre; bilinear, zeros outside. ``deg == 0`` returns ``images`` itself."""
+    import torch
+    import torch.nn.functional as F
+
     if deg == 0:
         return images
     b, _, h, w = images.shape

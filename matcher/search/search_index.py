@@ -229,9 +229,10 @@ class SearchIndex:
         rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
         if plan is not None:
             return self._topk_coarse_fine(queries, k, rows, plan, kw)
+        n = k if self._rerank is None else max(k, self._rerank[1])
+        hits = _select(self.scores(queries, rows, **kw), rows, n)
         if self._rerank is None:
-            return _select(self.scores(queries, rows, **kw), rows, k)
-        hits = _select(self.scores(queries, rows, **kw), rows, max(k, self._rerank[1]))
+            return hits
         return self._reranked(queries, hits, min(k, hits.rows.shape[1]), kw)
 
     def _topk_coarse_fine(self, queries, k: int, rows: np.ndarray, plan: CoarseToFine,

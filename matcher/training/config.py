@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from matcher.search.query_rotation import check_rotations
 from template_bank.config_merge import merge_config
 
 DEFAULTS: dict = {
@@ -163,12 +164,10 @@ def check(cfg: dict) -> None:
         if value < low or (value == low and not closed) or (high is not None and value > high):
             span = f"{'>=' if closed else '>'} {low}" + (f" and <= {high}" if high else "")
             raise ConfigError(f"{key}={value!r}: must be {span}")
-    rot = cfg["val_query_rotations"]
-    if (not isinstance(rot, list) or not rot or len(set(map(str, rot))) != len(rot)
-            or not all(isinstance(a, int | float) and not isinstance(a, bool) and abs(a) <= 45
-                       for a in rot)):
-        raise ConfigError(f"val_query_rotations={rot!r}: expected a list of distinct angles "
-                          f"in degrees within +-45, e.g. [-5,0,5]")
+    try:
+        check_rotations(cfg["val_query_rotations"], "val_query_rotations")
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     for key in ("freeze_backbone", "resize", "augment", "exclude_positive", "amp", "progress",
                 "tensorboard", "align_inplane"):
         if not isinstance(cfg[key], bool):
