@@ -176,7 +176,7 @@ def bench_size(n: int, args, rng) -> dict:
     for kind in args.stores.split(","):
         index = SearchIndex(bank.maps, bank.masks, store=kind)
         res["stores"][kind] = bench_store(index, qs, rq, exact, plans, args)
-        res["mean_span_cells"] = float(index._store.span.mean())
+        res["mean_stored_cells"] = index._store.stored_cells / n
         del index
         res["stores"][kind]["peak_rss_MB"] = peak_rss_mb()
     if n <= args.reference_max:
@@ -348,7 +348,7 @@ def main(argv=None) -> int:
         if "ms_reference" in r:
             print(f"  reference-style fp32: {r['ms_reference']:.0f} ms/query, "
                   f"{r['reference_MB']:.0f} MB; mask {r['mask_fraction']:.0%}, "
-                  f"span {r['mean_span_cells']:.0f} cells")
+                  f"{r['mean_stored_cells']:.0f} stored cells")
     print(table(results))
     rates = {name: feature_rate(name) for name in filter(None, args.features.split(","))}
     for name, rate in rates.items():

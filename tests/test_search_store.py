@@ -43,8 +43,8 @@ def fp32_scores(t, m, qs, delta=0.2):
 
 def decoded_scores(store, qs, c, hw, delta=0.2):
     """float64 Sim* of the decoded cells: what the kernel must compute from this store."""
-    cells = np.stack([store.cells(n, c, hw) for n in range(len(store.span))]).astype(np.float64)
-    masks = np.stack([store.mask_of(n, hw) for n in range(len(store.span))]).astype(np.float64)
+    cells = np.stack([store.cells(n, c, hw) for n in range(len(store))]).astype(np.float64)
+    masks = np.stack([store.mask_of(n, hw) for n in range(len(store))]).astype(np.float64)
     cos = np.einsum("qci,nci->qni", unit(qs).astype(np.float32).astype(np.float64), cells)
     kept = np.where(cos > delta, cos, 0.0) * masks[None]
     count = masks.sum(1)
@@ -83,6 +83,55 @@ def test_store_round_trip_and_exact_scores(kind):
     assert got[:, 5].tolist() == [0.0] * len(qs)
     tol = 1e-5 if kind == "fp32" else 5e-3  # quantisation error
     np.testing.assert_allclose(got, fp32_scores(t, m, qs), atol=tol)
+
+
+def test_chunks_cover_each_mask_greedily_without_overlap():
+    """The layout's rule: a chunk starts at the first mask cell not yet covered, so chunks
+    never overlap, every mask cell is covered, and no other start rule needs fewer chunks."""
+    rng = np.random.default_rng(7)
+    flat = rng.random((40, 63)) < rng.uniform(0.05, 0.9, (40, 1))
+    flat[0] = False  # an empty mask owns no chunk
+    flat[1, -1] = True  # the grid's last cell: its chunk runs past the grid
+    start, coff = kernels._chunks(flat)
+    assert coff[0] == 0 and coff[1] == 0 and coff[-1] == len(start)
+    w = kernels.CHUNK
+    for n in range(len(flat)):
+        s = start[coff[n]:coff[n + 1]].astype(int)
+        covered = np.zeros(63 + w, bool)
+        for a in s:
+            assert flat[n, a] and not covered[a]  # starts on an uncovered mask cell
+            covered[a:a + w] = True
+        assert covered[:63][flat[n]].all()
+        assert (np.diff(s) >= w).all()
+        # lower bound: cells farther apart than a chunk can never share one
+        cells, need, end = np.flatnonzero(flat[n]), 0, -1
+        for x in cells:
+            need, end = (need + 1, x + w) if x >= end else (need, end)
+        assert len(s) == need
+
+
+@pytest.mark.parametrize("kind", kernels.KINDS)
+def test_odd_grid_and_edge_cells_score_exactly(kind):
+    """A 7 x 9 grid (63 cells, not a multiple of the chunk) with mask cells at both ends."""
+    rng = np.random.default_rng(8)
+    t = rng.standard_normal((30, 16, 7, 9)).astype(np.float32)
+    m = (rng.random((30, 7, 9)) < 0.5).astype(np.uint8)
+    m[:, 0, 0] = m[:, -1, -1] = 1
+    m[3] = 1  # a full mask
+    qs = rng.standard_normal((5, 16, 7, 9)).astype(np.float32)
+    index = SearchIndex(t, m, backend="numba", store=kind, unmasked=True)
+    for n in range(len(t)):
+        assert index._store.mask_of(n, 63).tolist() == m[n].ravel().tolist()
+    np.testing.assert_allclose(index.scores(qs), decoded_scores(index._store, qs, 16, 63),
+                               atol=2e-6)
+    tol = 1e-5 if kind == "fp32" else 5e-3  # quantisation error (no threshold to cross)
+    sim = SearchIndex(t, m, backend="torch").scores(qs, use_occlusion=False)
+    np.testing.assert_allclose(index.scores(qs, use_occlusion=False), sim, atol=tol)
+    if kind == "fp32":
+        np.testing.assert_allclose(index.scores(qs), fp32_scores(t, m, qs), atol=tol)
+    full = SearchIndex(t, np.ones_like(m), backend="torch").scores(qs, use_occlusion=False)
+    np.testing.assert_allclose(index.scores(qs, use_mask=False, use_occlusion=False), full,
+                               atol=tol)
 
 
 @pytest.mark.parametrize("kind", kernels.KINDS)
@@ -137,7 +186,8 @@ def test_int8_halves_the_values():
     a = SearchIndex(t, m, backend="numba", store="bf16")._store
     b = SearchIndex(t, m, backend="numba", store="int8")._store
     assert b.vals.nbytes * 2 == a.vals.nbytes
-    cells = int(a.span.sum())
+    cells = a.stored_cells
+    assert b.stored_cells == cells
     assert a.nbytes - a.vals.nbytes < cells * 1 + 64 * len(t)  # + one mask byte per cell
     assert b.nbytes - b.vals.nbytes < cells * 4 + 64 * len(t)  # + one float32 scale per cell
 

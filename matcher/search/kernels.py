@@ -3,27 +3,35 @@
 Why a kernel: Sim* (Eq. 6) thresholds every per-cell cosine before summing, so it is not one
 matrix product. Composed from torch ops, each (query, template, cell) score is written to memory
 and read back for the threshold and the sum. The kernels below visit each template once, decode
-its cells in registers, accumulate the C-wide dot products of 16 cells at a time (vectorised over
-cells, channels unrolled by 4: the partial sums of a template stay in L1), threshold and sum, and
-write one number per (query, template). Threads run over blocks of templates.
+its cells in registers, accumulate the C-wide dot products of one chunk of ``CHUNK`` cells at a
+time (vectorised over the chunk's cells, channels unrolled: C is a compile-time constant),
+threshold and sum, and write one number per (query, template). Threads run over blocks of
+templates; each template's bytes are prefetched ``PREFETCH_BYTES`` ahead of the arithmetic
+(without it a single query waits on memory: 1.5-2.7x the read floor, measured).
 
-Layout: each template is stored over its mask's cell span only (first to last mask cell in
-row-major order; cells outside the mask contribute nothing), channel-major: the value of channel
-c of the span's cell i is ``vals[off[n] + c * span[n] + i]``. Two stores (``CellStore.kind``):
+Layout (chunks): each template keeps only the chunks of ``CHUNK`` consecutive cells (row-major
+index into the h x w grid) that cover its mask, chosen greedily (a chunk starts at the first mask
+cell not yet covered; chunks never overlap). Chunk t of the store starts at cell ``start[t]``;
+template n owns chunks ``coff[n]`` to ``coff[n + 1]``; channel c of the chunk's cell i is
+``vals[(t * C + c) * CHUNK + i]``, so a template is one contiguous stream. Cells of a chunk
+outside the mask (and beyond the grid) are stored as zeros: they add exactly 0 to any sum.
+Measured on 28 x 28 grids: 349 stored cells per template against 263 mask cells on the LINEMOD
+templates (the earlier first-to-last-mask-cell span stored 606), 397 against 549 on the
+benchmark's synthetic banks. Queries are read at ``start[t] + i`` from a copy padded with
+``CHUNK`` zero cells. Three stores (``CellStore.kind``):
 
-* ``"bf16"``: unit cells as bfloat16 bit patterns (``uint16``, round to nearest even); cells
-  outside the mask are stored as zeros (they then add exactly 0 to any sum). 2 B per value plus
-  one mask byte per cell (kept for ``mask_of`` only). Per-cell cosine error <= ~4e-3.
+* ``"bf16"``: unit cells as bfloat16 bit patterns (``uint16``, round to nearest even), plus one
+  mask byte per stored cell (kept for ``mask_of`` only). Per-cell cosine error <= ~4e-3.
 * ``"int8"``: per-cell scale. Cell x (unit norm) is stored as ``v = round(127 * x / max|x|)``
-  (int8 in [-127, 127]) and ``scale = 1 / ||v||`` (float32, one per cell), so the decoded cell
-  ``scale * v`` has unit norm again (the quantisation moves its direction only); ``scale`` is 0
-  outside the mask (that is the mask: ``mask_of`` is ``scale != 0``) and 1 for an all-zero mask
+  (int8 in [-127, 127]) and ``scale = 1 / ||v||`` (float32, one per stored cell), so the decoded
+  cell ``scale * v`` has unit norm again (the quantisation moves its direction only); ``scale``
+  is 0 off the mask (that is the mask: ``mask_of`` is ``scale != 0``) and 1 for an all-zero mask
   cell. 1 B per value + 4 B per cell: 20 B per cell against bf16's 33 (16 channels).
 * ``"fp32"``: unit cells as float32 (as bf16 otherwise): exact, 65 B per cell; the reference
   of the benchmarks at sizes where the torch search is too slow.
 
 The "without M" ablation needs every cell: a second, full store built on first use
-(``CellStore.build(masked=False)``).
+(``CellStore.build(masked=False)``: chunks over the whole grid).
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ import numpy as np
 try:
     from llvmlite import ir
     from numba import njit, prange, types
+    from numba.core import cgutils
     from numba.extending import intrinsic
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - the torch path is used instead
@@ -44,6 +53,9 @@ except ImportError:  # pragma: no cover - the torch path is used instead
 SIM_NO_THRESHOLD = -2.0  # below any cosine: Sim (Eq. 4) as Sim* with this delta (no -inf: fastmath)
 KINDS = ("bf16", "int8", "fp32")
 BLOCK = 32  # templates per thread task: one scratch allocation per block, fair load balance
+CHUNK = 8  # cells per stored chunk: 8 float32 lanes (one AVX2 vector); 16 stores 13 % more
+PREFETCH_BYTES = 2048  # how far ahead of the arithmetic a template's bytes are fetched: 1 and
+# 4 KB measured alike, 8 KB slower (single query, 21,672 synthetic templates, 2 cores)
 
 
 def to_bf16_bits(x: np.ndarray) -> np.ndarray:
@@ -81,77 +93,112 @@ if HAVE_NUMBA:
             return builder.bitcast(wide, ir.FloatType())
         return types.float32(types.uint16), codegen
 
+    @intrinsic
+    def _prefetch(typingctx, arr, idx):
+        """Fetch the cache line of ``arr[idx]`` into every cache level (LLVM's prefetch: no
+        fault past the array's end, so the index need not be checked)."""
+        if not isinstance(arr, types.Array) or not isinstance(idx, types.Integer):
+            return None
+
+        def codegen(context, builder, signature, args):
+            data = context.make_array(signature.args[0])(context, builder, args[0]).data
+            ptr = builder.gep(data, [args[1]])
+            i32 = ir.IntType(32)
+            fn = cgutils.get_or_insert_function(
+                builder.module, ir.FunctionType(ir.VoidType(), [ptr.type, i32, i32, i32]),
+                "llvm.prefetch.p0")
+            builder.call(fn, [ptr, i32(0), i32(3), i32(1)])  # read, keep in all levels, data
+            return context.get_dummy_value()
+        return types.void(arr, idx), codegen
+
     @njit(inline="always")
     def _int8(v):
         return np.float32(v)
 
     _DECODE = {"bf16": _bf16, "int8": _int8, "fp32": _int8}  # float32(float32) is a no-op
+    _ITEM = {"bf16": 2, "int8": 1, "fp32": 4}  # bytes per stored value
 
     @functools.cache
     def _kernel(kind: str, channels: int):
         """The kernel of one store kind and channel count: C is a compile-time constant, so
-        that LLVM unrolls the channel loop and vectorises over cells (the dot products stay in
-        registers; with a run-time C it vectorises over channels and is 3x slower, measured)."""
-        decode, scaled, c_dim = _DECODE[kind], kind == "int8", channels
+        that LLVM unrolls the channel loop and vectorises over a chunk's cells (the dot
+        products stay in registers; with a run-time C it vectorises over channels and is 3x
+        slower, measured)."""
+        decode, scaled, c_dim, w = _DECODE[kind], kind == "int8", channels, CHUNK
+        item = _ITEM[kind]
+        ahead = PREFETCH_BYTES // item  # in values
+        lines = max(1, c_dim * w * item // 64)  # cache lines per chunk
 
         @njit(parallel=True, fastmath=True, cache=True)
-        def kernel(vals, off, scale, soff, lo, span, inv_count, rows, q, delta, out):
-            # q (Q, C, HW) float32 unit cells; out (Q, R) float32. Unsigned indices on
-            # purpose: a signed one gets numba's negative-index wraparound, which keeps LLVM
-            # from vectorising (5x slower, measured).
+        def kernel(vals, start, coff, scale, inv_count, rows, q, delta, out):
+            # q (Q, C, HW + CHUNK) float32 unit cells, zero-padded; out (Q, R) float32.
+            # Unsigned indices on purpose: a signed one gets numba's negative-index
+            # wraparound, which keeps LLVM from vectorising (5x slower, measured).
             n_rows, n_q = rows.shape[0], q.shape[0]
             for blk in prange((n_rows + BLOCK - 1) // BLOCK):  # pragma: no cover - compiled
-                # queries outside, templates inside: a query's cells (50 KB) stay in L1 over
-                # the block's templates (in L2); the other order streams all queries from L3
+                # queries outside, templates inside: a query's cells (50 KB) stay in L1/L2
+                # over the block's templates; the other order streams all queries from L3
                 # for every template
                 for j in range(n_q):
                     qj = q[j]
                     for k in range(blk * BLOCK, min(n_rows, (blk + 1) * BLOCK)):
                         n = rows[k]
-                        length, a = np.uint64(span[n]), np.uint64(lo[n])
-                        o, so = np.uint64(off[n]), np.uint64(soff[n])
                         acc = np.float32(0.0)
-                        for i in range(length):
-                            d = np.float32(0.0)
-                            for c in range(c_dim):
-                                d += decode(vals[o + np.uint64(c) * length + i]) * qj[
-                                    np.uint64(c), a + i]
-                            v = d * scale[so + i] if scaled else d
-                            acc += v if v > delta else np.float32(0.0)
+                        for t in range(np.uint64(coff[n]), np.uint64(coff[n + 1])):
+                            a, base = np.uint64(start[t]), t * np.uint64(c_dim * w)
+                            for line in range(lines):
+                                _prefetch(vals, base + np.uint64(ahead + 64 // item * line))
+                            for i in range(w):
+                                d = np.float32(0.0)
+                                for c in range(c_dim):
+                                    d += decode(vals[base + np.uint64(c * w + i)]) * qj[
+                                        np.uint64(c), a + np.uint64(i)]
+                                v = d * scale[t * np.uint64(w) + np.uint64(i)] if scaled else d
+                                acc += v if v > delta else np.float32(0.0)
                         out[j, k] = acc * inv_count[n]
         return kernel
 
+    @njit(cache=True)
+    def _greedy_chunks(flat, w):  # pragma: no cover - compiled
+        """First cells ``(T,)`` int32 of the chunks covering each row of ``flat (N, HW)`` bool
+        (a chunk starts at the first cell not yet covered), and chunks per row ``(N,)``."""
+        n, hw = flat.shape
+        starts = np.empty(n * ((hw + w - 1) // w), np.int32)
+        count = np.zeros(n, np.int64)
+        t = 0
+        for k in range(n):
+            end = -1
+            for x in range(hw):
+                if flat[k, x] and x >= end:
+                    starts[t] = x
+                    t += 1
+                    count[k] += 1
+                    end = x + w
+        return starts[:t], count
 
-def _span(flat: np.ndarray, masked: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """First stored cell, cell count and 1/|M| of every template."""
-    n, hw = flat.shape
-    if not masked:  # every cell counts (the "without M" ablation)
-        return np.zeros(n, np.int64), np.full(n, hw, np.int64), np.full(n, 1.0 / hw, np.float32)
-    any_cell = flat.any(1)
-    lo = np.where(any_cell, flat.argmax(1), 0).astype(np.int64)
-    hi = np.where(any_cell, hw - flat[:, ::-1].argmax(1), 0).astype(np.int64)
-    count = flat.sum(1)
-    inv = np.where(count > 0, 1.0 / np.maximum(count, 1), 0.0).astype(np.float32)
-    return lo, hi - lo, inv
+
+def _chunks(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``start (T,)`` int32 and ``coff (N + 1,)`` int64 of the chunks covering ``flat``."""
+    if HAVE_NUMBA:
+        starts, count = _greedy_chunks(np.ascontiguousarray(flat, np.bool_), CHUNK)
+    else:  # pragma: no cover - the store is only searched by the numba kernel
+        raise RuntimeError("the cell store needs numba (pip install numba)")
+    return starts, np.concatenate([[0], np.cumsum(count)]).astype(np.int64)
+
+
+_DTYPES = {"bf16": np.uint16, "int8": np.int8, "fp32": np.float32}
 
 
 @dataclass
 class CellStore:
-    """Unit cells of N templates, each kept over one contiguous cell span (module docstring).
-
-    ``lo[n]``, ``span[n]``: the template's first stored cell (row-major index into the h x w
-    grid) and the number of cells stored; with ``masked=True`` the span runs from the first to
-    the last mask cell, else all cells.
-    """
+    """Unit cells of N templates, kept as chunks of ``CHUNK`` cells (module docstring)."""
 
     kind: str  # "bf16", "int8" or "fp32"
-    vals: np.ndarray  # (sum_n C * span[n],) uint16 bf16 bits, int8 or float32
-    off: np.ndarray  # (N,) int64 offsets into vals
-    mask: np.ndarray  # (sum_n span[n],) uint8 mask over the span; int8: (0,) (see scale)
-    scale: np.ndarray  # int8: (sum_n span[n],) float32 per-cell scale, 0 off the mask; else (1,)
-    moff: np.ndarray  # (N,) int64 offsets into mask / scale
-    lo: np.ndarray  # (N,) int64
-    span: np.ndarray  # (N,) int64
+    vals: np.ndarray  # (T * C * CHUNK,) uint16 bf16 bits, int8 or float32
+    start: np.ndarray  # (T,) int32 first cell of each chunk (row-major grid index)
+    coff: np.ndarray  # (N + 1,) int64: template n owns chunks coff[n] .. coff[n + 1] - 1
+    mask: np.ndarray  # (T * CHUNK,) uint8 mask of the stored cells; int8: (0,) (see scale)
+    scale: np.ndarray  # int8: (T * CHUNK,) float32 per-cell scale, 0 off the mask; else (1,)
     inv_count: np.ndarray  # (N,) float32, 1 / |M| (0 for an empty mask)
 
     @classmethod
@@ -161,59 +208,77 @@ class CellStore:
         ``normalize``), ``mask (N, HW)`` uint8."""
         if kind not in KINDS:
             raise ValueError(f"cell store must be one of {KINDS}, not {kind!r}")
-        n, c, _ = cells.shape
-        store_mask = mask if masked else np.ones_like(mask)
-        lo, span, inv = _span(store_mask.astype(bool), masked)
-        moff = np.concatenate([[0], np.cumsum(span)[:-1]]).astype(np.int64)
-        total = int(span.sum())
-        vals = np.empty(total * c, {"bf16": np.uint16, "int8": np.int8, "fp32": np.float32}[kind])
-        mflat = np.empty(total if kind != "int8" else 0, np.uint8)
+        n, c, hw = cells.shape
+        real = mask.astype(bool)
+        start, coff = _chunks(real if masked else np.ones_like(real))
+        count = real.sum(1) if masked else np.full(n, hw)
+        inv = np.where(count > 0, 1.0 / np.maximum(count, 1), 0.0).astype(np.float32)
+        total = len(start) * CHUNK
+        vals = np.empty(total * c, _DTYPES[kind])
+        mflat = np.zeros(total if kind != "int8" else 0, np.uint8)
         scale = np.zeros(total if kind == "int8" else 1, np.float32)
+        lanes = np.arange(CHUNK)
         block = 4096  # convert in blocks: bounded float32 temporaries
         for s in range(0, n, block):
-            part = cells[s:s + block]
+            e = min(n, s + block)
+            part = cells[s:e]
             part = normalize(part) if normalize is not None else part
-            m = store_mask[s:s + block].astype(bool)
-            if kind != "int8":  # zeros off the mask add 0
-                v, sc = np.asarray(part * m[:, None], np.float32), None
-                v = to_bf16_bits(v) if kind == "bf16" else v
+            m = real[s:e] if masked else np.ones((e - s, hw), bool)
+            part = np.asarray(part, np.float32).reshape(e - s, c, hw)
+            if kind == "int8":
+                v, sc = quantize_int8(part)
+                sc = np.pad(sc * m, ((0, 0), (0, CHUNK)))
             else:
-                v, sc = quantize_int8(np.asarray(part, np.float32))
-                sc = sc * m
-            for k in range(len(v)):
-                i = s + k
-                a, length, o = lo[i], span[i], moff[i]
-                vals[o * c:(o + length) * c] = v[k, :, a:a + length].ravel()
-                if kind != "int8":
-                    mflat[o:o + length] = m[k, a:a + length]
-                else:
-                    scale[o:o + length] = sc[k, a:a + length]
-        return cls(kind, vals, moff * c, mflat, scale, moff, lo, span, inv)
+                v = np.asarray(part * m[:, None], np.float32)
+                v = to_bf16_bits(v) if kind == "bf16" else v
+            v = np.pad(v, ((0, 0), (0, 0), (0, CHUNK)))  # chunks may run past the grid
+            mp = np.pad(m, ((0, 0), (0, CHUNK)))
+            a, b = coff[s], coff[e]
+            tpl = np.repeat(np.arange(e - s), np.diff(coff[s:e + 1]))  # block-local template
+            cell = start[a:b, None].astype(np.int64) + lanes  # (T_b, CHUNK)
+            vals[a * c * CHUNK:b * c * CHUNK] = v[tpl[:, None, None], np.arange(c)[None, :, None],
+                                                  cell[:, None, :]].ravel()
+            if kind == "int8":
+                scale[a * CHUNK:b * CHUNK] = sc[tpl[:, None], cell].ravel()
+            else:
+                mflat[a * CHUNK:b * CHUNK] = mp[tpl[:, None], cell].ravel()
+        return cls(kind, vals, start, coff, mflat, scale, inv)
+
+    def __len__(self) -> int:
+        return len(self.inv_count)
+
+    @property
+    def stored_cells(self) -> int:
+        """Cells kept (chunks x CHUNK): what one query's search multiplies and reads."""
+        return len(self.start) * CHUNK
 
     @property
     def nbytes(self) -> int:
-        return sum(x.nbytes for x in (self.vals, self.off, self.mask, self.scale, self.moff,
-                                      self.lo, self.span, self.inv_count))
+        return sum(x.nbytes for x in (self.vals, self.start, self.coff, self.mask, self.scale,
+                                      self.inv_count))
+
+    def _scatter(self, n: int, per_chunk: np.ndarray, hw: int) -> np.ndarray:
+        """Chunk rows ``(T_n, ..., CHUNK)`` of template n onto the grid ``(..., HW)``."""
+        out = np.zeros(per_chunk.shape[1:-1] + (hw + CHUNK,), per_chunk.dtype)
+        for t, a in enumerate(self.start[self.coff[n]:self.coff[n + 1]]):
+            out[..., a:a + CHUNK] = per_chunk[t]
+        return out[..., :hw]
 
     def mask_of(self, n: int, hw: int) -> np.ndarray:
-        """Template n's mask ``(HW,)`` uint8 (zeros outside its span)."""
-        out = np.zeros(hw, np.uint8)
-        a, length, o = self.lo[n], self.span[n], self.moff[n]
-        src = self.mask[o:o + length] if self.kind != "int8" else self.scale[o:o + length] != 0
-        out[a:a + length] = src
-        return out
+        """Template n's mask ``(HW,)`` uint8."""
+        a, b = self.coff[n] * CHUNK, self.coff[n + 1] * CHUNK
+        src = self.mask[a:b] if self.kind != "int8" else (self.scale[a:b] != 0)
+        return self._scatter(n, src.astype(np.uint8).reshape(-1, CHUNK), hw)
 
     def cells(self, n: int, channels: int, hw: int) -> np.ndarray:
-        """Template n's decoded cells as float32 ``(C, HW)`` (zeros outside its span)."""
-        out = np.zeros((channels, hw), np.float32)
-        a, length, o = self.lo[n], self.span[n], self.off[n]
-        raw = self.vals[o:o + channels * length].reshape(channels, length)
-        if self.kind != "int8":
-            out[:, a:a + length] = from_bf16_bits(raw) if self.kind == "bf16" else raw
-        else:
-            m = self.moff[n]
-            out[:, a:a + length] = raw * self.scale[m:m + length]
-        return out
+        """Template n's decoded cells as float32 ``(C, HW)`` (zeros where nothing is stored)."""
+        a, b = self.coff[n], self.coff[n + 1]
+        raw = self.vals[a * channels * CHUNK:b * channels * CHUNK].reshape(-1, channels, CHUNK)
+        if self.kind == "bf16":
+            raw = from_bf16_bits(raw)
+        elif self.kind == "int8":
+            raw = raw * self.scale[a * CHUNK:b * CHUNK].reshape(-1, 1, CHUNK)
+        return self._scatter(n, np.asarray(raw, np.float32), hw)
 
 
 def sim_star_cpu(store: CellStore, rows: np.ndarray, queries: np.ndarray,
@@ -224,7 +289,8 @@ def sim_star_cpu(store: CellStore, rows: np.ndarray, queries: np.ndarray,
                            "use backend='torch'")
     out = np.empty((len(queries), len(rows)), np.float32)
     kernel = _kernel(store.kind, int(queries.shape[1]))
-    kernel(store.vals, store.off, store.scale, store.moff, store.lo, store.span, store.inv_count,
-           np.ascontiguousarray(rows, np.int64), np.ascontiguousarray(queries, np.float32),
-           np.float32(delta), out)
+    q = np.zeros((*queries.shape[:2], queries.shape[2] + CHUNK), np.float32)
+    q[:, :, :queries.shape[2]] = queries  # a chunk may run CHUNK - 1 cells past the grid
+    kernel(store.vals, store.start, store.coff, store.scale, store.inv_count,
+           np.ascontiguousarray(rows, np.int64), q, np.float32(delta), out)
     return out
