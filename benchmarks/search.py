@@ -5,8 +5,10 @@ rotations of the view's map, elliptical masks): 1,204 = 1,204 views (LINEMOD: 4 
 no in-plane), 21,672 = 602 views x 36 in-plane (T-LESS), 92,232 = 2,562 views x 36
 (``tless-dense``); any other size n is n views. For each size and cell store (bf16, int8):
 
-* ``single``: one query per call (``SearchIndex.scores``), ms per query;
+* ``single``: one query per call (``SearchIndex.topk``, k = 1), ms per query;
 * ``batched``: 64 queries per call, ms per query;
+* ``int8+rerank``: the int8 store whose best 2 templates are re-scored in float32 from the
+  bank's maps (``SearchIndex.set_rerank``, what ``matcher.eval --store int8`` does);
 * ``read floor``: one vectorised, threaded pass over the bytes a search reads (cell values, and
   the int8 per-cell scales; the faster of a numba OR-reduction and torch's max): no
   single-query search can be faster on this machine;
@@ -138,13 +140,13 @@ def feature_rate(name: str, n_img: int = 32, batch: int = 16) -> float:
 
 
 def bench_store(index: SearchIndex, qs, rq, exact, plans, args) -> dict:
-    scores = index.scores
+    search = index.topk  # top-1: what a search returns (+ the re-rank where it is set)
     n_single = args.single
     res = {"store_MB": index.nbytes / 1e6,
            "ms_read_floor": read_floor_ms(index._store, args.repeats),
-           "ms_single": median_ms(lambda: [scores(qs[i:i + 1]) for i in range(n_single)],
+           "ms_single": median_ms(lambda: [search(qs[i:i + 1]) for i in range(n_single)],
                                   args.repeats) / n_single,
-           "ms_batched": median_ms(lambda: scores(qs), args.repeats) / len(qs)}
+           "ms_batched": median_ms(lambda: search(qs), args.repeats) / len(qs)}
     res["single_over_floor"] = res["ms_single"] / res["ms_read_floor"]
     res["top1_agree_fp32"] = float((index.topk(qs).rows[:, 0] == exact).mean())
     full = index.topk(rq).rows[:, 0]
@@ -174,7 +176,9 @@ def bench_size(n: int, args, rng) -> dict:
                                             .mean())
     plans = plans_for(bank)
     for kind in args.stores.split(","):
-        index = SearchIndex(bank.maps, bank.masks, store=kind)
+        index = SearchIndex(bank.maps, bank.masks, store=kind.removesuffix("+rerank"))
+        if kind.endswith("+rerank"):  # what matcher.eval --store int8 searches
+            index.set_rerank(lambda r: (bank.maps[r], bank.masks[r]), 2)
         res["stores"][kind] = bench_store(index, qs, rq, exact, plans, args)
         res["mean_stored_cells"] = index._store.stored_cells / n
         del index
@@ -209,10 +213,9 @@ def eval_sets(checkpoint: str, banks: list[str], query_files: list[str], args) -
     t = ev.templates
     indexes = {"fp32": SearchIndex(maps, masks, t.obj, backend="torch", dtype=torch.float32)}
     for kind in args.stores.split(","):
-        indexes[kind] = SearchIndex(maps, masks, t.obj, store=kind)
-    if "int8" in indexes:  # what matcher.eval --store int8 searches: + the exact re-rank
-        indexes["int8+rerank"] = SearchIndex(maps, masks, t.obj, store="int8")
-        indexes["int8+rerank"].set_rerank(feature_reader(feats), 2)
+        indexes[kind] = SearchIndex(maps, masks, t.obj, store=kind.removesuffix("+rerank"))
+        if kind.endswith("+rerank"):  # what matcher.eval --store int8 searches
+            indexes[kind].set_rerank(feature_reader(feats), 2)
     plan = plan_from_poses(t.obj, t.view_dir, t.inplane_deg, inplane_step=3, view_factor=2)
     out = {"templates": len(t.obj), "coarse_rows": len(plan.coarse), "sets": {}}
     for path in query_files:
@@ -319,7 +322,9 @@ def figure(results: list[dict], path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="1204,21672")
-    ap.add_argument("--stores", default="bf16,int8")
+    ap.add_argument("--stores", default="bf16,int8,int8+rerank",
+                    help="cell stores; int8+rerank: int8 whose best 2 are re-scored in fp32 "
+                         "from the bank's features (SearchIndex.set_rerank)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--single", type=int, default=8, help="queries timed one at a time")
     ap.add_argument("--recall-queries", type=int, default=200)

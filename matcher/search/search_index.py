@@ -16,8 +16,9 @@ Backends: ``"numba"`` (CPU: one fused pass over a cell store, ``store="bf16"`` (
 ``"int8"`` (about 60 % of bf16's bytes) or ``"fp32"`` (exact); ``matcher/search/kernels.py``
 states the quantisation rules and the layout) and
 ``"torch"`` (any device, float16 on CUDA / float32 on CPU; ``matcher.search.similarity``, blocked
-over templates). ``"auto"`` picks numba on CPU when installed. The numba store keeps each template's
-mask span only; ``unmasked=True`` also keeps every cell, which the "without M" ablation needs.
+over templates). ``"auto"`` picks numba on CPU when installed. The numba store keeps the
+chunks of 8 cells that cover each template's mask; ``unmasked=True`` also keeps every cell,
+which the "without M" ablation needs.
 Memory is bounded by the store plus ``Q x block`` scores: queries are processed in batches of
 ``batch`` (default 64). ``topk(..., plan=...)`` searches coarse-to-fine
 (``matcher.search.coarse_fine``) instead of scoring every row.
@@ -62,6 +63,20 @@ def _unit_cells(maps: np.ndarray) -> np.ndarray:
     """(N, C, h, w) -> (N, C, h*w) float32, unit norm along C (zero cells stay zero)."""
     x = np.ascontiguousarray(maps, np.float32).reshape(len(maps), maps.shape[1], -1)
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
+
+
+def _exact_scores(q: np.ndarray, t: np.ndarray, m: np.ndarray, *, use_mask: bool = True,
+                  use_occlusion: bool = True, delta: float = DEFAULT_DELTA) -> np.ndarray:
+    """float32 Sim* / Sim of one query's unit cells ``q (C, HW)`` against a few templates'
+    ``t (R, C, HW)``, masks ``m (R, HW)`` (``matcher.search.similarity``'s rule, in numpy: the
+    re-rank scores 2-4 templates, where torch's per-call overhead and thread pool cost more
+    than the arithmetic, 6 ms per query measured)."""
+    m = m if use_mask else np.ones_like(m)
+    cos = np.einsum("ci,rci->ri", q, t)
+    if use_occlusion:
+        cos = np.where(cos > delta, cos, np.float32(0.0))
+    count = m.sum(1)
+    return np.where(count > 0, (cos * m).sum(1) / np.maximum(count, 1), 0.0).astype(np.float32)
 
 
 def _select(s: np.ndarray, rows: np.ndarray, k: int) -> Hits:
@@ -211,12 +226,11 @@ class SearchIndex:
         reader, _ = self._rerank
         uniq = np.unique(hits.rows)
         maps, masks = reader(uniq)
-        t = torch.from_numpy(np.asarray(maps, np.float32))
-        m = torch.from_numpy((np.asarray(masks) > 0).astype(np.float32))
-        q = torch.from_numpy(_np(queries)).float()
+        t = _unit_cells(np.asarray(maps))
+        m = (np.asarray(masks) > 0).reshape(len(uniq), -1).astype(np.float32)
+        q = _unit_cells(_np(queries))
         pos = np.searchsorted(uniq, hits.rows)  # (Q, n): each query's own candidates only
-        s = np.stack([similarity(q[j:j + 1], t[p], m[p], **kw)[0].numpy()
-                      for j, p in enumerate(torch.from_numpy(pos))])
+        s = np.stack([_exact_scores(q[j], t[p], m[p], **kw) for j, p in enumerate(pos)])
         order = np.argsort(-s, axis=1, kind="stable")[:, :k]
         return Hits(np.take_along_axis(hits.rows, order, 1), np.take_along_axis(s, order, 1))
 
