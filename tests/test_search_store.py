@@ -167,6 +167,22 @@ def test_int8_with_exact_rerank_is_the_fp32_top_k():
         index.set_rerank(lambda rows: None, 0)
 
 
+def test_coarse_to_fine_is_reranked_too():
+    """A plan whose coarse rows are every template finds the exhaustive candidates; with the
+    re-rank set, its top-1 is fp32's, as the exhaustive search's."""
+    from matcher.search.coarse_fine import CoarseToFine
+
+    rng = np.random.default_rng(6)
+    t, m, qs = near_tie_bank(rng, spread=0.02, q=96)
+    ref = fp32_scores(t, m, qs).argmax(1)
+    n = len(t)
+    plan = CoarseToFine(np.arange(n), np.zeros(n + 1, np.int64), np.zeros(0, np.int64), keep=8)
+    index = SearchIndex(t, m, backend="numba", store="int8")
+    assert (index.topk(qs, plan=plan).rows[:, 0] != ref).any()  # near ties int8 swaps
+    index.set_rerank(lambda rows: (t[rows], m[rows]), 4)
+    assert (index.topk(qs, plan=plan).rows[:, 0] == ref).all()
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the device tool)")
 @pytest.mark.parametrize("kind", kernels.KINDS)
 def test_cuda_search_equals_cpu_store(kind):

@@ -28,7 +28,7 @@ Exact re-rank (``set_rerank(reader, n)``, used with the int8 store): the exhaust
 those rows only (e.g. the bank's float16 ``/features`` on disk), so the store's quantisation
 cannot swap near-tied templates and the memory stays the store's. Measured on 200
 LINEMOD-protocol scenes over 21,672 templates: int8 top-1 = fp32 98.5 % alone, 100 % with the
-best 2 re-ranked. Not applied to coarse-to-fine searches.
+best 2 re-ranked. Coarse-to-fine searches re-rank their best ``n`` the same way.
 """
 
 from __future__ import annotations
@@ -241,10 +241,11 @@ class SearchIndex:
         ``plan``: search coarse-to-fine (``matcher.search.coarse_fine``) instead of scoring
         every row: the best ``k`` of the coarse rows and of the refined neighbourhoods."""
         rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
-        if plan is not None:
-            return self._topk_coarse_fine(queries, k, rows, plan, kw)
         n = k if self._rerank is None else max(k, self._rerank[1])
-        hits = _select(self.scores(queries, rows, **kw), rows, n)
+        if plan is not None:
+            hits = self._topk_coarse_fine(queries, n, rows, plan, kw)
+        else:
+            hits = _select(self.scores(queries, rows, **kw), rows, n)
         if self._rerank is None:
             return hits
         return self._reranked(queries, hits, min(k, hits.rows.shape[1]), kw)
