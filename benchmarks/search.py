@@ -11,7 +11,8 @@ no in-plane), 21,672 = 602 views x 36 in-plane (T-LESS), 92,232 = 2,562 views x 
   bank's maps (``SearchIndex.set_rerank``, what ``matcher.eval --store int8`` does);
 * ``read floor``: one vectorised, threaded pass over the bytes a search reads (cell values, and
   the int8 per-cell scales; the faster of a numba OR-reduction and torch's max): no
-  single-query search can be faster on this machine;
+  single-query search can be faster on this machine. ``x floor`` is the median of the ratios
+  of single-query and floor passes timed alternately (both sides see the same machine);
 * ``store``: bytes of the template store; ``peak RSS`` of the process so far;
 * ``top-1 = fp32``: top-1 of the store against float32 Sim* (Eq. 6; the kernel on an fp32
   store, checked against the torch reference at the smaller sizes), 64 queries;
@@ -57,6 +58,21 @@ def median_ms(f, repeats: int) -> float:
     return float(np.median(times) * 1000)
 
 
+def paired_ms(f, g, repeats: int) -> tuple[float, float, float]:
+    """Medians (ms) of ``f`` and ``g`` timed alternately, and the median of their per-pair
+    ratio: the machine's state (its memory bandwidth varies by +-20 % between minutes on a
+    shared host) is then the same for both sides of each ratio."""
+    f(), g()
+    a, b = [], []
+    for _ in range(repeats):
+        for fn, out in ((f, a), (g, b)):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+    a, b = np.array(a) * 1000, np.array(b) * 1000
+    return float(np.median(a)), float(np.median(b)), float(np.median(a / b))
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -82,16 +98,17 @@ def _or_reduce(words):
     return part
 
 
-def read_floor_ms(store: kernels.CellStore, repeats: int) -> float:
-    """One pass over the bytes a search reads (cell values, int8 scales), all threads: the
-    faster of a numba OR-reduction over 64-bit words and torch's max over 16-bit words (on
-    the idle machine torch read 395 MB in 16.5 ms, numba in 28.5 ms; on the busy one torch's
-    pool took 8 ms for 22 MB, numba 1.2 ms)."""
+def read_floor(store: kernels.CellStore, repeats: int):
+    """One pass over the bytes a search reads (cell values, int8 scales), all threads, as a
+    function: the faster (over ``repeats`` runs) of a numba OR-reduction over 64-bit words and
+    torch's max over 16-bit words (on the idle machine torch read 395 MB in 16.5 ms, numba in
+    28.5 ms; on the busy one torch's pool took 8 ms for 22 MB, numba 1.2 ms)."""
     parts = [x.view(np.uint8)[:x.nbytes // 8 * 8].view(np.uint64)
              for x in (store.vals, store.scale)]
     words = [torch.from_numpy(x.view(np.int16)) for x in (store.vals, store.scale)]
-    return min(median_ms(lambda: [_or_reduce(p) for p in parts], repeats),
-               median_ms(lambda: [w.max() for w in words], repeats))
+    numba_pass = lambda: [_or_reduce(p) for p in parts]  # noqa: E731
+    torch_pass = lambda: [w.max() for w in words]  # noqa: E731
+    return min((numba_pass, torch_pass), key=lambda f: median_ms(f, repeats))
 
 
 def fp32_top1(maps: np.ndarray, masks: np.ndarray, qs: np.ndarray, block: int = 16384):
@@ -142,12 +159,14 @@ def feature_rate(name: str, n_img: int = 32, batch: int = 16) -> float:
 def bench_store(index: SearchIndex, qs, rq, exact, plans, args) -> dict:
     search = index.topk  # top-1: what a search returns (+ the re-rank where it is set)
     n_single = args.single
-    res = {"store_MB": index.nbytes / 1e6,
-           "ms_read_floor": read_floor_ms(index._store, args.repeats),
-           "ms_single": median_ms(lambda: [search(qs[i:i + 1]) for i in range(n_single)],
-                                  args.repeats) / n_single,
+    floor = read_floor(index._store, args.repeats)
+    # single queries and the floor timed alternately: the ratio of each pair, then the median
+    single, ms_floor, ratio = paired_ms(
+        lambda: [search(qs[i:i + 1]) for i in range(n_single)], floor, args.repeats)
+    res = {"store_MB": index.nbytes / 1e6, "ms_read_floor": ms_floor,
+           "ms_single": single / n_single,
            "ms_batched": median_ms(lambda: search(qs), args.repeats) / len(qs)}
-    res["single_over_floor"] = res["ms_single"] / res["ms_read_floor"]
+    res["single_over_floor"] = ratio / n_single
     res["top1_agree_fp32"] = float((index.topk(qs).rows[:, 0] == exact).mean())
     full = index.topk(rq).rows[:, 0]
     res["coarse_to_fine"] = {}
