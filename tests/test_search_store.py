@@ -202,10 +202,12 @@ def test_int8_halves_the_values():
     a = SearchIndex(t, m, backend="numba", store="bf16")._store
     b = SearchIndex(t, m, backend="numba", store="int8")._store
     assert b.vals.nbytes * 2 == a.vals.nbytes
-    cells = a.stored_cells
-    assert b.stored_cells == cells
-    assert a.nbytes - a.vals.nbytes < cells * 1 + 64 * len(t)  # + one mask byte per cell
-    assert b.nbytes - b.vals.nbytes < cells * 4 + 64 * len(t)  # + one float32 scale per cell
+    cells, chunks = a.stored_cells, len(a.start)
+    assert b.stored_cells == cells and a.start.dtype == np.uint16
+    # beside the values: per chunk its first cell (2 B) and, bf16, one mask byte; per
+    # template 12 B (chunk offset, 1 / |M|); int8: one float32 scale per cell
+    assert a.nbytes - a.vals.nbytes == chunks * 3 + len(t) * 12 + 8 + 4
+    assert b.nbytes - b.vals.nbytes == chunks * 2 + cells * 4 + len(t) * 12 + 8
 
 
 @pytest.mark.parametrize("kind", kernels.KINDS)

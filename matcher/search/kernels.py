@@ -21,13 +21,14 @@ benchmark's synthetic banks. Queries are read at ``start[t] + i`` from a copy pa
 ``CHUNK`` zero cells. Three stores (``CellStore.kind``):
 
 * ``"bf16"``: unit cells as bfloat16 bit patterns (``uint16``, round to nearest even), plus one
-  mask byte per stored cell (kept for ``mask_of`` only). Per-cell cosine error <= ~4e-3.
+  mask byte per chunk (bit i: cell i; kept for ``mask_of`` only). Per-cell cosine error <=
+  ~4e-3.
 * ``"int8"``: per-cell scale. Cell x (unit norm) is stored as ``v = round(127 * x / max|x|)``
   (int8 in [-127, 127]) and ``scale = 1 / ||v||`` (float32, one per stored cell), so the decoded
   cell ``scale * v`` has unit norm again (the quantisation moves its direction only); ``scale``
   is 0 off the mask (that is the mask: ``mask_of`` is ``scale != 0``) and 1 for an all-zero mask
-  cell. 1 B per value + 4 B per cell: 20 B per cell against bf16's 33 (16 channels).
-* ``"fp32"``: unit cells as float32 (as bf16 otherwise): exact, 65 B per cell; the reference
+  cell. 1 B per value + 4 B per cell: 20 B per cell against bf16's 32 (16 channels).
+* ``"fp32"``: unit cells as float32 (as bf16 otherwise): exact, 64 B per cell; the reference
   of the benchmarks at sizes where the torch search is too slow.
 
 The "without M" ablation needs every cell: a second, full store built on first use
@@ -53,7 +54,8 @@ except ImportError:  # pragma: no cover - the torch path is used instead
 SIM_NO_THRESHOLD = -2.0  # below any cosine: Sim (Eq. 4) as Sim* with this delta (no -inf: fastmath)
 KINDS = ("bf16", "int8", "fp32")
 BLOCK = 32  # templates per thread task: one scratch allocation per block, fair load balance
-CHUNK = 8  # cells per stored chunk: 8 float32 lanes (one AVX2 vector); 16 stores 13 % more
+CHUNK = 8  # cells per stored chunk: 8 float32 lanes (one AVX2 vector); 16 stores 13 % more;
+# at most 8: a chunk's mask is one byte
 PREFETCH_BYTES = 2048  # how far ahead of the arithmetic a template's bytes are fetched: 1 and
 # 4 KB measured alike, 8 KB slower (single query, 21,672 synthetic templates, 2 cores)
 
@@ -178,11 +180,14 @@ if HAVE_NUMBA:
 
 
 def _chunks(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``start (T,)`` int32 and ``coff (N + 1,)`` int64 of the chunks covering ``flat``."""
+    """``start (T,)`` (uint16 for grids up to 65,528 cells, else int32) and ``coff (N + 1,)``
+    int64 of the chunks covering ``flat``."""
     if HAVE_NUMBA:
         starts, count = _greedy_chunks(np.ascontiguousarray(flat, np.bool_), CHUNK)
     else:  # pragma: no cover - the store is only searched by the numba kernel
         raise RuntimeError("the cell store needs numba (pip install numba)")
+    if flat.shape[1] + CHUNK <= np.iinfo(np.uint16).max:
+        starts = starts.astype(np.uint16)
     return starts, np.concatenate([[0], np.cumsum(count)]).astype(np.int64)
 
 
@@ -195,9 +200,9 @@ class CellStore:
 
     kind: str  # "bf16", "int8" or "fp32"
     vals: np.ndarray  # (T * C * CHUNK,) uint16 bf16 bits, int8 or float32
-    start: np.ndarray  # (T,) int32 first cell of each chunk (row-major grid index)
+    start: np.ndarray  # (T,) uint16 (or int32) first cell of each chunk (row-major index)
     coff: np.ndarray  # (N + 1,) int64: template n owns chunks coff[n] .. coff[n + 1] - 1
-    mask: np.ndarray  # (T * CHUNK,) uint8 mask of the stored cells; int8: (0,) (see scale)
+    mask: np.ndarray  # (T,) uint8, bit i: cell i of the chunk is a mask cell; int8: (0,)
     scale: np.ndarray  # int8: (T * CHUNK,) float32 per-cell scale, 0 off the mask; else (1,)
     inv_count: np.ndarray  # (N,) float32, 1 / |M| (0 for an empty mask)
 
@@ -215,7 +220,8 @@ class CellStore:
         inv = np.where(count > 0, 1.0 / np.maximum(count, 1), 0.0).astype(np.float32)
         total = len(start) * CHUNK
         vals = np.empty(total * c, _DTYPES[kind])
-        mflat = np.zeros(total if kind != "int8" else 0, np.uint8)
+        mbits = np.zeros(len(start) if kind != "int8" else 0, np.uint8)
+        weights = (1 << np.arange(CHUNK)).astype(np.uint8)  # cell i -> bit i
         scale = np.zeros(total if kind == "int8" else 1, np.float32)
         lanes = np.arange(CHUNK)
         block = 4096  # convert in blocks: bounded float32 temporaries
@@ -241,8 +247,8 @@ class CellStore:
             if kind == "int8":
                 scale[a * CHUNK:b * CHUNK] = sc[tpl[:, None], cell].ravel()
             else:
-                mflat[a * CHUNK:b * CHUNK] = mp[tpl[:, None], cell].ravel()
-        return cls(kind, vals, start, coff, mflat, scale, inv)
+                mbits[a:b] = (mp[tpl[:, None], cell] * weights).sum(1, dtype=np.uint8)
+        return cls(kind, vals, start, coff, mbits, scale, inv)
 
     def __len__(self) -> int:
         return len(self.inv_count)
@@ -266,9 +272,12 @@ class CellStore:
 
     def mask_of(self, n: int, hw: int) -> np.ndarray:
         """Template n's mask ``(HW,)`` uint8."""
-        a, b = self.coff[n] * CHUNK, self.coff[n + 1] * CHUNK
-        src = self.mask[a:b] if self.kind != "int8" else (self.scale[a:b] != 0)
-        return self._scatter(n, src.astype(np.uint8).reshape(-1, CHUNK), hw)
+        a, b = self.coff[n], self.coff[n + 1]
+        if self.kind == "int8":
+            src = self.scale[a * CHUNK:b * CHUNK].reshape(-1, CHUNK) != 0
+        else:
+            src = (self.mask[a:b, None] >> np.arange(CHUNK, dtype=np.uint8)) & 1
+        return self._scatter(n, src.astype(np.uint8), hw)
 
     def cells(self, n: int, channels: int, hw: int) -> np.ndarray:
         """Template n's decoded cells as float32 ``(C, HW)`` (zeros where nothing is stored)."""
