@@ -49,7 +49,15 @@ def test_scores_match_brute_force(backend, flags):
     got = index.scores(qs, **flags)
     ref = brute(qs, t, m, **flags)
     tol = 1e-2 if backend == "numba" else 1e-5  # bf16 cell store
-    np.testing.assert_allclose(got, ref, atol=tol)
+    if backend == "numba" and flags.get("use_occlusion", True):
+        # a cosine within bf16 rounding of delta may cross it: that moves a score by up to
+        # max(delta, its cosine) / |M|, so most scores are within tol, none beyond that
+        err = np.abs(got - ref)
+        count = m.reshape(len(m), -1).sum(1)
+        bound = tol + (max(flags.get("delta", 0.2), 0.0) + 1e-2) / np.maximum(count, 1)
+        assert (err <= tol).mean() >= 0.97 and (err <= bound[None]).all()
+    else:
+        np.testing.assert_allclose(got, ref, atol=tol)
     assert got[:, 3].tolist() == [0.0] * len(qs) or flags.get("use_mask") is False
 
 

@@ -45,7 +45,10 @@ def decoded_scores(store, qs, c, hw, delta=0.2):
     """float64 Sim* of the decoded cells: what the kernel must compute from this store."""
     cells = np.stack([store.cells(n, c, hw) for n in range(len(store))]).astype(np.float64)
     masks = np.stack([store.mask_of(n, hw) for n in range(len(store))]).astype(np.float64)
-    cos = np.einsum("qci,nci->qni", unit(qs).astype(np.float32).astype(np.float64), cells)
+    q = unit(qs).astype(np.float32)
+    if store.layout == "pairs":  # the hardware bf16 dot product rounds the query to bf16 too
+        q = kernels.from_bf16_bits(kernels.to_bf16_bits(q))
+    cos = np.einsum("qci,nci->qni", q.astype(np.float64), cells)
     kept = np.where(cos > delta, cos, 0.0) * masks[None]
     count = masks.sum(1)
     return np.where(count > 0, kept.sum(2) / np.maximum(count, 1), 0.0)
@@ -79,7 +82,8 @@ def test_store_round_trip_and_exact_scores(kind):
         assert index._store.mask_of(n, hw).tolist() == m[n].ravel().tolist()
     got = index.scores(qs)
     ref = decoded_scores(index._store, qs, t.shape[1], hw)
-    np.testing.assert_allclose(got, ref, atol=2e-6)  # the kernel is exact on its store
+    # the kernel is exact on its store (vdpbf16ps rounds each pair sum to float32: 1e-5)
+    np.testing.assert_allclose(got, ref, atol=1e-5 if index._store.layout == "pairs" else 2e-6)
     assert got[:, 5].tolist() == [0.0] * len(qs)
     tol = 1e-5 if kind == "fp32" else 5e-3  # quantisation error
     np.testing.assert_allclose(got, fp32_scores(t, m, qs), atol=tol)
@@ -122,8 +126,9 @@ def test_odd_grid_and_edge_cells_score_exactly(kind):
     index = SearchIndex(t, m, backend="numba", store=kind, unmasked=True)
     for n in range(len(t)):
         assert index._store.mask_of(n, 63).tolist() == m[n].ravel().tolist()
+    exact = 1e-5 if index._store.layout == "pairs" else 2e-6
     np.testing.assert_allclose(index.scores(qs), decoded_scores(index._store, qs, 16, 63),
-                               atol=2e-6)
+                               atol=exact)
     tol = 1e-5 if kind == "fp32" else 5e-3  # quantisation error (no threshold to cross)
     sim = SearchIndex(t, m, backend="torch").scores(qs, use_occlusion=False)
     np.testing.assert_allclose(index.scores(qs, use_occlusion=False), sim, atol=tol)
@@ -132,6 +137,34 @@ def test_odd_grid_and_edge_cells_score_exactly(kind):
     full = SearchIndex(t, np.ones_like(m), backend="torch").scores(qs, use_occlusion=False)
     np.testing.assert_allclose(index.scores(qs, use_mask=False, use_occlusion=False), full,
                                atol=tol)
+
+
+@pytest.mark.skipif(not kernels.bf16_dot.HAVE_BF16_DOT, reason="needs AVX512-BF16")
+def test_bf16_pairs_layout_and_portable_kernel_agree():
+    """The hardware bf16 dot product (pairs layout, bfloat16 query) against the portable
+    kernel on the same bf16 cells (planar layout, float32 query): same decoded cells, scores
+    within the query's bfloat16 rounding; the pairs layout is refused where it cannot run."""
+    rng = np.random.default_rng(9)
+    t, m, qs = near_tie_bank(rng, views=20, variants=4, q=16)
+    raw, flat = unit(t).astype(np.float32), m.reshape(len(m), -1)
+    pairs = kernels.CellStore.build(raw, flat, kind="bf16", pairs=True)
+    planar = kernels.CellStore.build(raw, flat, kind="bf16", pairs=False)
+    assert (pairs.layout, planar.layout) == ("pairs", "planar")
+    for n in (0, 7, len(t) - 1):
+        np.testing.assert_array_equal(pairs.cells(n, 16, 144), planar.cells(n, 16, 144))
+        np.testing.assert_array_equal(pairs.mask_of(n, 144), planar.mask_of(n, 144))
+    q, rows = unit(qs).astype(np.float32), np.arange(len(t))
+    a = kernels.sim_star_cpu(pairs, rows, q, 0.2)
+    b = kernels.sim_star_cpu(planar, rows, q, 0.2)
+    err = np.abs(a - b)  # a cosine within the rounding of delta may cross it: delta / |M|
+    assert (err < 1e-3).mean() >= 0.97 and err.max() < 0.21 / flat.sum(1).min()
+    assert (a.argmax(1) == b.argmax(1)).mean() >= 0.9
+    np.testing.assert_allclose(a, decoded_scores(pairs, qs, 16, 144), atol=1e-5)
+    np.testing.assert_allclose(b, decoded_scores(planar, qs, 16, 144), atol=2e-6)
+    with pytest.raises(ValueError, match="pairs layout"):
+        kernels.CellStore.build(raw, flat, kind="int8", pairs=True)
+    with pytest.raises(ValueError, match="even C"):
+        kernels.CellStore.build(raw[:, :15], flat, kind="bf16", pairs=True)
 
 
 @pytest.mark.parametrize("kind", kernels.KINDS)

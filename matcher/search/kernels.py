@@ -51,6 +51,8 @@ try:
 except ImportError:  # pragma: no cover - the torch path is used instead
     HAVE_NUMBA = False
 
+from matcher.search import bf16_dot  # noqa: E402
+
 SIM_NO_THRESHOLD = -2.0  # below any cosine: Sim (Eq. 4) as Sim* with this delta (no -inf: fastmath)
 KINDS = ("bf16", "int8", "fp32")
 BLOCK = 32  # templates per thread task: one scratch allocation per block, fair load balance
@@ -160,6 +162,27 @@ if HAVE_NUMBA:
                         out[j, k] = acc * inv_count[n]
         return kernel
 
+    @functools.cache
+    def _pairs_kernel(channels: int):
+        """The bf16 kernel of the "pairs" layout: hardware bfloat16 dot products
+        (``matcher.search.bf16_dot``), a bfloat16 query ``(Q, C / 2 * S)``."""
+        pairs = channels // 2
+        score = bf16_dot.template_score(pairs, PREFETCH_BYTES // 2)
+
+        @njit(parallel=True, fastmath=True, cache=True)
+        def kernel(vals, start, coff, inv_count, rows, q, delta, out):
+            n_rows, n_q = rows.shape[0], q.shape[0]
+            stride = np.uint64(q.shape[1] // pairs)
+            for blk in prange((n_rows + BLOCK - 1) // BLOCK):  # pragma: no cover - compiled
+                for j in range(n_q):
+                    qj = q[j]
+                    for k in range(blk * BLOCK, min(n_rows, (blk + 1) * BLOCK)):
+                        n = rows[k]
+                        out[j, k] = score(vals, start, np.uint64(coff[n]),
+                                          np.uint64(coff[n + 1]), qj, stride,
+                                          delta) * inv_count[n]
+        return kernel
+
     @njit(cache=True)
     def _greedy_chunks(flat, w):  # pragma: no cover - compiled
         """First cells ``(T,)`` int32 of the chunks covering each row of ``flat (N, HW)`` bool
@@ -205,15 +228,22 @@ class CellStore:
     mask: np.ndarray  # (T,) uint8, bit i: cell i of the chunk is a mask cell; int8: (0,)
     scale: np.ndarray  # int8: (T * CHUNK,) float32 per-cell scale, 0 off the mask; else (1,)
     inv_count: np.ndarray  # (N,) float32, 1 / |M| (0 for an empty mask)
+    layout: str = "planar"  # "planar": vals[(t C + c) CHUNK + i]; bf16 "pairs": bf16_dot's
 
     @classmethod
     def build(cls, cells: np.ndarray, mask: np.ndarray, masked: bool = True,
-              normalize=None, kind: str = "bf16") -> CellStore:
+              normalize=None, kind: str = "bf16", pairs: bool | None = None) -> CellStore:
         """``cells (N, C, HW)`` float cells (unit norm along C, or made so block by block by
-        ``normalize``), ``mask (N, HW)`` uint8."""
+        ``normalize``), ``mask (N, HW)`` uint8. ``pairs``: bf16 in the layout of the hardware
+        dot product (default: where the CPU has it and C is even)."""
         if kind not in KINDS:
             raise ValueError(f"cell store must be one of {KINDS}, not {kind!r}")
         n, c, hw = cells.shape
+        auto = bf16_dot.HAVE_BF16_DOT and kind == "bf16" and c % 2 == 0
+        pairs = auto if pairs is None else bool(pairs)
+        if pairs and (kind != "bf16" or c % 2 or not bf16_dot.HAVE_BF16_DOT):
+            raise ValueError(f"the pairs layout needs the bf16 store, an even C and a CPU with "
+                             f"AVX512-BF16, got {kind!r} with C = {c}")
         real = mask.astype(bool)
         start, coff = _chunks(real if masked else np.ones_like(real))
         count = real.sum(1) if masked else np.full(n, hw)
@@ -242,13 +272,15 @@ class CellStore:
             a, b = coff[s], coff[e]
             tpl = np.repeat(np.arange(e - s), np.diff(coff[s:e + 1]))  # block-local template
             cell = start[a:b, None].astype(np.int64) + lanes  # (T_b, CHUNK)
-            vals[a * c * CHUNK:b * c * CHUNK] = v[tpl[:, None, None], np.arange(c)[None, :, None],
-                                                  cell[:, None, :]].ravel()
+            got = v[tpl[:, None, None], np.arange(c)[None, :, None], cell[:, None, :]]
+            if pairs:  # (T_b, C, CHUNK) -> (T_b, C / 2, CHUNK, 2)
+                got = got.reshape(b - a, c // 2, 2, CHUNK).transpose(0, 1, 3, 2)
+            vals[a * c * CHUNK:b * c * CHUNK] = got.ravel()
             if kind == "int8":
                 scale[a * CHUNK:b * CHUNK] = sc[tpl[:, None], cell].ravel()
             else:
                 mbits[a:b] = (mp[tpl[:, None], cell] * weights).sum(1, dtype=np.uint8)
-        return cls(kind, vals, start, coff, mbits, scale, inv)
+        return cls(kind, vals, start, coff, mbits, scale, inv, "pairs" if pairs else "planar")
 
     def __len__(self) -> int:
         return len(self.inv_count)
@@ -283,6 +315,9 @@ class CellStore:
         """Template n's decoded cells as float32 ``(C, HW)`` (zeros where nothing is stored)."""
         a, b = self.coff[n], self.coff[n + 1]
         raw = self.vals[a * channels * CHUNK:b * channels * CHUNK].reshape(-1, channels, CHUNK)
+        if self.layout == "pairs":
+            raw = raw.reshape(-1, channels // 2, CHUNK, 2).transpose(0, 1, 3, 2).reshape(
+                -1, channels, CHUNK)
         if self.kind == "bf16":
             raw = from_bf16_bits(raw)
         elif self.kind == "int8":
@@ -297,9 +332,15 @@ def sim_star_cpu(store: CellStore, rows: np.ndarray, queries: np.ndarray,
         raise RuntimeError("the CPU search kernel needs numba (pip install numba); "
                            "use backend='torch'")
     out = np.empty((len(queries), len(rows)), np.float32)
-    kernel = _kernel(store.kind, int(queries.shape[1]))
-    q = np.zeros((*queries.shape[:2], queries.shape[2] + CHUNK), np.float32)
-    q[:, :, :queries.shape[2]] = queries  # a chunk may run CHUNK - 1 cells past the grid
-    kernel(store.vals, store.start, store.coff, store.scale, store.inv_count,
-           np.ascontiguousarray(rows, np.int64), q, np.float32(delta), out)
+    n_q, c, hw = queries.shape
+    q = np.zeros((n_q, c, hw + CHUNK), np.float32)
+    q[:, :, :hw] = queries  # a chunk may run CHUNK - 1 cells past the grid
+    rows = np.ascontiguousarray(rows, np.int64)
+    if store.layout == "pairs":  # bf16 query, channel pairs interleaved per cell
+        qb = to_bf16_bits(q.reshape(n_q, c // 2, 2, hw + CHUNK).transpose(0, 1, 3, 2))
+        _pairs_kernel(c)(store.vals, store.start, store.coff, store.inv_count, rows,
+                         qb.reshape(n_q, -1), np.float32(delta), out)
+        return out
+    _kernel(store.kind, c)(store.vals, store.start, store.coff, store.scale, store.inv_count,
+                           rows, q, np.float32(delta), out)
     return out
