@@ -22,7 +22,10 @@ benchmark's synthetic banks. Queries are read at ``start[t] + i`` from a copy pa
 
 * ``"bf16"``: unit cells as bfloat16 bit patterns (``uint16``, round to nearest even), plus one
   mask byte per chunk (bit i: cell i; kept for ``mask_of`` only). Per-cell cosine error <=
-  ~4e-3.
+  ~4e-3. On CPUs with AVX512-BF16 the store takes the "pairs" layout of
+  ``matcher.search.bf16_dot`` and is searched with hardware bfloat16 dot products (the query
+  rounded to bfloat16 too: 2x faster); elsewhere (``CellStore.build(pairs=False)``) the
+  portable kernel below.
 * ``"int8"``: per-cell scale. Cell x (unit norm) is stored as ``v = round(127 * x / max|x|)``
   (int8 in [-127, 127]) and ``scale = 1 / ||v||`` (float32, one per stored cell), so the decoded
   cell ``scale * v`` has unit norm again (the quantisation moves its direction only); ``scale``
@@ -162,6 +165,7 @@ if HAVE_NUMBA:
                         out[j, k] = acc * inv_count[n]
         return kernel
 
+    # numba's cache keys on this file: after changing bf16_dot's code generation, touch it
     @functools.cache
     def _pairs_kernel(channels: int):
         """The bf16 kernel of the "pairs" layout: hardware bfloat16 dot products
