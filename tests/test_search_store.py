@@ -54,6 +54,17 @@ def decoded_scores(store, qs, c, hw, delta=0.2):
     return np.where(count > 0, kept.sum(2) / np.maximum(count, 1), 0.0)
 
 
+def test_bf16_bits_round_to_nearest_even_as_torch():
+    rng = np.random.default_rng(10)
+    x = np.concatenate([rng.standard_normal(20000).astype(np.float32) * 10.0 ** rng.integers(
+        -30, 30, 20000), np.float32([0.0, -0.0, 1.0, 1.00390625, 1.01171875, -1.01171875,
+                                     3e38, 1e-40, -1e-40])]).astype(np.float32)
+    ref = torch.from_numpy(x).to(torch.bfloat16).view(torch.int16).numpy().view(np.uint16)
+    np.testing.assert_array_equal(kernels.to_bf16_bits(x), ref)  # ties to even included
+    np.testing.assert_array_equal(kernels.from_bf16_bits(ref), torch.from_numpy(x).to(
+        torch.bfloat16).float().numpy())
+
+
 def test_int8_quantisation_rule():
     rng = np.random.default_rng(0)
     cells = unit(rng.standard_normal((50, 16, 9)).astype(np.float32))

@@ -66,11 +66,11 @@ PREFETCH_BYTES = 2048  # how far ahead of the arithmetic a template's bytes are 
 
 
 def to_bf16_bits(x: np.ndarray) -> np.ndarray:
-    """float32 array -> bfloat16 bit patterns (uint16), round to nearest even (torch's rule)."""
-    import torch
-
-    t = torch.from_numpy(np.ascontiguousarray(x, np.float32)).to(torch.bfloat16)
-    return t.view(torch.int16).numpy().view(np.uint16)
+    """float32 array -> bfloat16 bit patterns (uint16), round to nearest even (torch's rule for
+    finite values; tests/test_search_store.py). numpy: each bf16 search converts its query,
+    and no torch op (nor torch's thread pool) runs beside the search kernel's threads."""
+    bits = np.ascontiguousarray(x, np.float32).view(np.uint32)
+    return ((bits + (np.uint32(0x7FFF) + ((bits >> 16) & 1))) >> 16).astype(np.uint16)
 
 
 def from_bf16_bits(bits: np.ndarray) -> np.ndarray:
