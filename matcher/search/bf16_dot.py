@@ -5,7 +5,8 @@ cells x 2 channels per instruction (256-bit), so the C channels of a chunk of 8 
 instructions, with no decoding of the stored bits (the portable kernel of
 ``matcher.search.kernels`` widens each value and multiplies it in float32: about 3x the
 instructions). Measured on 21,672 synthetic templates (2 cores, ``benchmarks/search.py``):
-batched 4.1 against 6.3 ms per query with the portable kernel. The query is rounded to bfloat16 too; the products are exact in float32 and summed in
+batched 4.1 against 6.3 ms per query with the portable kernel. The query is rounded to
+bfloat16 too; the products are exact in float32 and summed in
 float32, so a cosine moves by at most ~4e-3 more than with the portable kernel (the tests bound
 both against the float32 search).
 
