@@ -7,7 +7,8 @@ its cells in registers, accumulate the C-wide dot products of one chunk of ``CHU
 time (vectorised over the chunk's cells, channels unrolled: C is a compile-time constant),
 threshold and sum, and write one number per (query, template). Threads run over blocks of
 templates; each template's bytes are prefetched ``PREFETCH_BYTES`` ahead of the arithmetic
-(without it a single query waits on memory: 1.5-2.7x the read floor, measured).
+(a single query over 21,672 synthetic templates took 18.1 ms without, 14.2-14.7 ms with it, in
+the first version of this layout).
 
 Layout (chunks): each template keeps only the chunks of ``CHUNK`` consecutive cells (row-major
 index into the h x w grid) that cover its mask, chosen greedily (a chunk starts at the first mask
@@ -24,8 +25,8 @@ benchmark's synthetic banks. Queries are read at ``start[t] + i`` from a copy pa
   mask byte per chunk (bit i: cell i; kept for ``mask_of`` only). Per-cell cosine error <=
   ~4e-3. On CPUs with AVX512-BF16 the store takes the "pairs" layout of
   ``matcher.search.bf16_dot`` and is searched with hardware bfloat16 dot products (the query
-  rounded to bfloat16 too: 2x faster); elsewhere (``CellStore.build(pairs=False)``) the
-  portable kernel below.
+  rounded to bfloat16 too; batched 4.1 against 6.3 ms per query); elsewhere
+  (``CellStore.build(pairs=False)``) the portable kernel below.
 * ``"int8"``: per-cell scale. Cell x (unit norm) is stored as ``v = round(127 * x / max|x|)``
   (int8 in [-127, 127]) and ``scale = 1 / ||v||`` (float32, one per stored cell), so the decoded
   cell ``scale * v`` has unit norm again (the quantisation moves its direction only); ``scale``
