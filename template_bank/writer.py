@@ -142,10 +142,15 @@ class BankWriter:
 
     def _create_dataset(self, group: h5py.Group, f: schema.Field) -> None:
         row = f.row_shape(self.height, self.width)
-        chunk_rows = 1 if f.is_image else _SMALL_CHUNK
+        # Images: one compressed chunk per row, written once. Per-row scalars and poses share
+        # chunks of many rows, so every batch rewrites a chunk that holds committed rows; a
+        # compressed chunk is rewritten whole, and a SIGKILL in the middle left it unreadable
+        # (resume failed: "filter returned failure during read"). Uncompressed, only the new
+        # rows' bytes are written (about 130 B per row in all).
+        compressed = dict(compression="gzip", compression_opts=self._gzip, shuffle=True)
         ds = group.create_dataset(f.name, shape=(0, *row), maxshape=(None, *row), dtype=f.dtype,
-                                  chunks=(chunk_rows, *row), compression="gzip",
-                                  compression_opts=self._gzip, shuffle=True)
+                                  chunks=(1 if f.is_image else _SMALL_CHUNK, *row),
+                                  **(compressed if f.is_image else {}))
         ds.attrs["unit"] = f.unit
         ds.attrs["doc"] = f.doc
         if f.name == "depth":

@@ -42,6 +42,19 @@ def test_round_trip_templates(tmp_path):
         assert row["obj_id"] == 1 and row["rgb"].shape == (24, 24, 3)
 
 
+def test_images_compressed_and_per_row_fields_plain(tmp_path):
+    """Per-row fields share chunks across batches: they are stored uncompressed, so a batch
+    writes only its own rows' bytes and a SIGKILL mid-write cannot make committed rows in the
+    same chunk unreadable (a compressed chunk is rewritten whole; CI saw that resume fail)."""
+    path = write(tmp_path / "b.h5")
+    with h5py.File(path) as f:
+        group = f["templates"]
+        for name, ds in group.items():
+            image = ds.chunks[0] == 1 and ds.ndim >= 3
+            assert (ds.compression == "gzip") == image, name
+            assert image or ds.chunks[0] > 1, name
+
+
 def test_fancy_index_any_order(tmp_path):
     rows = bankgen.template_rows()
     with tb.load_bank(write(tmp_path / "b.h5", rows)) as bank:
