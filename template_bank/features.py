@@ -95,9 +95,10 @@ class FeatureWriter:
             group.create_dataset("maps", shape=(n, channels, gh, gw), dtype=dtype,
                                  chunks=(1, channels, gh, gw), compression="gzip",
                                  compression_opts=schema.DEFAULT_GZIP_LEVEL, shuffle=True)
+            # uncompressed: a block of rows shares a chunk with committed rows, and a
+            # compressed chunk cut short by a SIGKILL made them unreadable (writer.py)
             group.create_dataset("masks", shape=(n, gh, gw), dtype="uint8",
-                                 chunks=(min(n, 1024) or 1, gh, gw), compression="gzip",
-                                 compression_opts=schema.DEFAULT_GZIP_LEVEL, shuffle=True)
+                                 chunks=(min(n, 1024) or 1, gh, gw))
         self._group = group
 
     @property

@@ -255,6 +255,9 @@ def test_features_round_trip_and_staleness(tmp_path):
     assert got_maps.dtype == np.float16
     np.testing.assert_allclose(got_maps, maps, atol=2e-3, rtol=1e-3)
     np.testing.assert_array_equal(got_masks, masks)
+    with h5py.File(path) as f:  # maps one chunk per row (compressed), masks shared (plain)
+        assert f["features/maps"].compression == "gzip" and f["features/maps"].chunks[0] == 1
+        assert f["features/masks"].compression is None
     with pytest.raises(tb.BankError, match="computed by checkpoint abababababab"):
         tb.load_features(path, "cd" * 32)
     assert tb.validate_bank(path) == []

@@ -62,6 +62,7 @@ KINDS = ("bf16", "int8", "fp32")
 BLOCK = 32  # templates per thread task: one scratch allocation per block, fair load balance
 CHUNK = 8  # cells per stored chunk: 8 float32 lanes (one AVX2 vector); 16 stores 13 % more;
 # at most 8: a chunk's mask is one byte
+assert bf16_dot.CELLS == CHUNK  # the hardware kernel's chunk (it cannot import this module)
 PREFETCH_BYTES = 2048  # how far ahead of the arithmetic a template's bytes are fetched: 1 and
 # 4 KB measured alike, 8 KB slower (single query, 21,672 synthetic templates, 2 cores)
 

@@ -68,9 +68,11 @@ def _unit_cells(maps: np.ndarray) -> np.ndarray:
 def _exact_scores(q: np.ndarray, t: np.ndarray, m: np.ndarray, *, use_mask: bool = True,
                   use_occlusion: bool = True, delta: float = DEFAULT_DELTA) -> np.ndarray:
     """float32 Sim* / Sim of one query's unit cells ``q (C, HW)`` against a few templates'
-    ``t (R, C, HW)``, masks ``m (R, HW)`` (``matcher.search.similarity``'s rule, in numpy: the
-    re-rank scores 2-4 templates, where torch's per-call overhead and thread pool cost more
-    than the arithmetic, 6 ms per query measured)."""
+    ``t (R, C, HW)``, masks ``m (R, HW)``: ``matcher.search.similarity``'s rule restated in
+    numpy for the re-rank's 2-4 candidates (tests/test_search_store.py holds it to the fp32
+    search). Measured per single query at 21,672 templates: torch's ``similarity`` added 6 ms
+    (per-call overhead, its thread pool beside the kernel's), an fp32 cell store of the
+    candidates searched by the same kernel 2-3 ms (building the store), this 0.5 ms."""
     m = m if use_mask else np.ones_like(m)
     cos = np.einsum("ci,rci->ri", q, t)
     if use_occlusion:
