@@ -17,6 +17,7 @@ interrupt takes effect when the operator returns, at most one frame later.
 from __future__ import annotations
 
 import signal
+import sys
 from contextlib import contextmanager
 
 _requested = 0  # the signal number, 0 when none arrived
@@ -30,11 +31,25 @@ def _handler(signum, frame) -> None:
         raise KeyboardInterrupt
 
 
+def _unraisable(info) -> None:
+    """A ``KeyboardInterrupt`` swallowed in a weakref callback or ``__del__`` after our handler
+    recorded the signal: not an error (it takes effect at :func:`check`), so no traceback on
+    stderr (CI saw one in a run that exited 130 as it should)."""
+    if _requested and issubclass(info.exc_type, KeyboardInterrupt):
+        return
+    _previous_hook(info)
+
+
+_previous_hook = sys.unraisablehook
+
+
 def install() -> dict:
     """Route SIGINT and SIGTERM through the recording handler (main thread only); returns the
     previous handlers for :func:`restore`."""
-    global _requested
+    global _requested, _previous_hook
     _requested = 0
+    if sys.unraisablehook is not _unraisable:
+        _previous_hook, sys.unraisablehook = sys.unraisablehook, _unraisable
     previous = {}
     try:
         for signum in (signal.SIGINT, signal.SIGTERM):
@@ -47,6 +62,8 @@ def install() -> dict:
 def restore(previous: dict) -> None:
     global _requested
     _requested = 0
+    if sys.unraisablehook is _unraisable:
+        sys.unraisablehook = _previous_hook
     for signum, handler in previous.items():
         # None: the previous handler was installed from C (Blender's own Python has one), which
         # Python cannot reinstall; ours stays, it only records the signal and interrupts

@@ -194,3 +194,27 @@ def test_an_interrupt_that_surfaces_as_another_error_still_exits_130(capsys):
     # without an interrupt the error is what it is
     assert guard.run_cli("matcher.x", lambda: (_ for _ in ()).throw(ValueError("bad")),
                          (ValueError,)) == 2
+
+
+def test_a_swallowed_interrupt_prints_no_traceback(monkeypatch):
+    """SIGINT inside a weakref callback is 'Exception ignored' by Python: once recorded it is
+    no error (it takes effect at check()), so the previous hook (which prints the traceback)
+    does not see it; other errors still reach it, and restore() puts it back."""
+    import signal as sig
+    import sys
+    import types
+
+    from template_bank import interrupt as it
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda info: seen.append(info.exc_type))
+    hook = sys.unraisablehook
+
+    def info(exc):
+        return types.SimpleNamespace(exc_type=exc, exc_value=exc(), exc_traceback=None,
+                                     err_msg=None, object=None)
+    with it.handling():
+        sys.unraisablehook(info(KeyboardInterrupt))  # no signal recorded: an ordinary error
+        it._requested = sig.SIGINT
+        sys.unraisablehook(info(KeyboardInterrupt))  # recorded: swallowed
+        sys.unraisablehook(info(ValueError))
+    assert seen == [KeyboardInterrupt, ValueError] and sys.unraisablehook is hook
