@@ -46,7 +46,7 @@ def decoded_scores(store, qs, c, hw, delta=0.2):
     cells = np.stack([store.cells(n, c, hw) for n in range(len(store))]).astype(np.float64)
     masks = np.stack([store.mask_of(n, hw) for n in range(len(store))]).astype(np.float64)
     q = unit(qs).astype(np.float32)
-    if store.layout == "pairs":  # the hardware bf16 dot product rounds the query to bf16 too
+    if store.layout == "quads":  # the hardware bf16 dot product rounds the query to bf16 too
         q = kernels.from_bf16_bits(kernels.to_bf16_bits(q))
     cos = np.einsum("qci,nci->qni", q.astype(np.float64), cells)
     kept = np.where(cos > delta, cos, 0.0) * masks[None]
@@ -94,7 +94,7 @@ def test_store_round_trip_and_exact_scores(kind):
     got = index.scores(qs)
     ref = decoded_scores(index._store, qs, t.shape[1], hw)
     # the kernel is exact on its store (vdpbf16ps rounds each pair sum to float32: 1e-5)
-    np.testing.assert_allclose(got, ref, atol=1e-5 if index._store.layout == "pairs" else 2e-6)
+    np.testing.assert_allclose(got, ref, atol=1e-5 if index._store.layout == "quads" else 2e-6)
     assert got[:, 5].tolist() == [0.0] * len(qs)
     tol = 1e-5 if kind == "fp32" else 5e-3  # quantisation error
     np.testing.assert_allclose(got, fp32_scores(t, m, qs), atol=tol)
@@ -137,7 +137,7 @@ def test_odd_grid_and_edge_cells_score_exactly(kind):
     index = SearchIndex(t, m, backend="numba", store=kind, unmasked=True)
     for n in range(len(t)):
         assert index._store.mask_of(n, 63).tolist() == m[n].ravel().tolist()
-    exact = 1e-5 if index._store.layout == "pairs" else 2e-6
+    exact = 1e-5 if index._store.layout == "quads" else 2e-6
     np.testing.assert_allclose(index.scores(qs), decoded_scores(index._store, qs, 16, 63),
                                atol=exact)
     tol = 1e-5 if kind == "fp32" else 5e-3  # quantisation error (no threshold to cross)
@@ -151,31 +151,49 @@ def test_odd_grid_and_edge_cells_score_exactly(kind):
 
 
 @pytest.mark.skipif(not kernels.bf16_dot.HAVE_BF16_DOT, reason="needs AVX512-BF16")
-def test_bf16_pairs_layout_and_portable_kernel_agree():
-    """The hardware bf16 dot product (pairs layout, bfloat16 query) against the portable
+def test_bf16_quads_layout_and_portable_kernel_agree():
+    """The hardware bf16 dot product (quads layout, bfloat16 query) against the portable
     kernel on the same bf16 cells (planar layout, float32 query): same decoded cells, scores
-    within the query's bfloat16 rounding; the pairs layout is refused where it cannot run."""
+    within the query's bfloat16 rounding; the quads layout is refused where it cannot run."""
     rng = np.random.default_rng(9)
     t, m, qs = near_tie_bank(rng, views=20, variants=4, q=16)
     raw, flat = unit(t).astype(np.float32), m.reshape(len(m), -1)
-    pairs = kernels.CellStore.build(raw, flat, kind="bf16", pairs=True)
-    planar = kernels.CellStore.build(raw, flat, kind="bf16", pairs=False)
-    assert (pairs.layout, planar.layout) == ("pairs", "planar")
+    quads = kernels.CellStore.build(raw, flat, kind="bf16", quads=True)
+    planar = kernels.CellStore.build(raw, flat, kind="bf16", quads=False)
+    assert (quads.layout, planar.layout) == ("quads", "planar")
     for n in (0, 7, len(t) - 1):
-        np.testing.assert_array_equal(pairs.cells(n, 16, 144), planar.cells(n, 16, 144))
-        np.testing.assert_array_equal(pairs.mask_of(n, 144), planar.mask_of(n, 144))
+        np.testing.assert_array_equal(quads.cells(n, 16, 144), planar.cells(n, 16, 144))
+        np.testing.assert_array_equal(quads.mask_of(n, 144), planar.mask_of(n, 144))
     q, rows = unit(qs).astype(np.float32), np.arange(len(t))
-    a = kernels.sim_star_cpu(pairs, rows, q, 0.2)
+    a = kernels.sim_star_cpu(quads, rows, q, 0.2)
     b = kernels.sim_star_cpu(planar, rows, q, 0.2)
     err = np.abs(a - b)  # a cosine within the rounding of delta may cross it: delta / |M|
     assert (err < 1e-3).mean() >= 0.97 and err.max() < 0.21 / flat.sum(1).min()
     assert (a.argmax(1) == b.argmax(1)).mean() >= 0.9
-    np.testing.assert_allclose(a, decoded_scores(pairs, qs, 16, 144), atol=1e-5)
+    np.testing.assert_allclose(a, decoded_scores(quads, qs, 16, 144), atol=1e-5)
     np.testing.assert_allclose(b, decoded_scores(planar, qs, 16, 144), atol=2e-6)
-    with pytest.raises(ValueError, match="pairs layout"):
-        kernels.CellStore.build(raw, flat, kind="int8", pairs=True)
-    with pytest.raises(ValueError, match="even C"):
-        kernels.CellStore.build(raw[:, :15], flat, kind="bf16", pairs=True)
+    with pytest.raises(ValueError, match="quads layout"):
+        kernels.CellStore.build(raw, flat, kind="int8", quads=True)
+    with pytest.raises(ValueError, match="multiple of 4"):
+        kernels.CellStore.build(raw[:, :14], flat, kind="bf16", quads=True)
+    assert kernels.CellStore.build(unit(t[:, :14]), flat).layout == "planar"  # auto: C % 4
+
+
+@pytest.mark.skipif(not kernels.bf16_dot.HAVE_BF16_DOT, reason="needs AVX512-BF16")
+@pytest.mark.parametrize("c", [4, 8, 32])
+def test_bf16_quads_kernel_other_channel_counts(c):
+    """The hardware kernel's code is generated per channel count: each computes Sim* of its
+    decoded cells (C = 16 above)."""
+    rng = np.random.default_rng(c)
+    t = rng.standard_normal((40, c, 144)).astype(np.float32)
+    m = (rng.random((40, 144)) < 0.5).astype(np.uint8)
+    qs = rng.standard_normal((3, c, 144)).astype(np.float32)
+    qs[1] = t[5] + 0.3 * qs[1]  # one query near template 5
+    store = kernels.CellStore.build(unit(t).astype(np.float32), m)
+    assert store.layout == "quads"
+    got = kernels.sim_star_cpu(store, np.arange(40), unit(qs).astype(np.float32), 0.2)
+    np.testing.assert_allclose(got, decoded_scores(store, qs, c, 144), atol=1e-5)
+    assert got[1].argmax() == 5
 
 
 @pytest.mark.parametrize("kind", kernels.KINDS)

@@ -1,22 +1,29 @@
 """Sim* of one template on CPUs with AVX512-BF16: bfloat16 dot products in hardware (numba).
 
-``vdpbf16ps`` multiplies pairs of bfloat16 values and adds both products to a float32 lane: 8
-cells x 2 channels per instruction (256-bit), so the C channels of a chunk of 8 cells take C / 2
-instructions, with no decoding of the stored bits (the portable kernel of
-``matcher.search.kernels`` widens each value and multiplies it in float32: about 3x the
-instructions). Measured on 21,672 synthetic templates (2 cores, ``benchmarks/search.py``):
-batched 4.1 against 6.3 ms per query with the portable kernel. The query is rounded to
-bfloat16 too; the products are exact in float32 and summed in
-float32, so a cosine moves by at most ~4e-3 more than with the portable kernel (the tests bound
-both against the float32 search).
+``vdpbf16ps`` (512-bit) multiplies pairs of bfloat16 values and adds both products to each of
+16 float32 lanes, so one instruction covers 8 cells x 4 channels, and the C channels of a chunk
+of 8 cells take C / 4 instructions, with no decoding of the stored bits (the portable kernel of
+``matcher.search.kernels`` widens each value and multiplies it in float32: about 6x the
+instructions). Lanes 2i and 2i + 1 hold two halves of cell i's dot product; one in-register
+swap and add gives each of them the whole (then every kept cell is summed twice, and the sum
+halved: exact in float32). The query is rounded to bfloat16 too; the products are exact in
+float32 and summed in float32, so a cosine moves by at most ~4e-3 more than with the portable
+kernel (the tests bound both against the float32 search).
 
-Layout ("pairs"): channel pairs interleaved per cell. Chunk t holds ``P = C / 2`` vectors of
-16 values; vector p is ``[c=2p, 2p+1 of cell 0, of cell 1, ..., of cell 7]``:
-``vals[t * 16P + 16p + 2i + r]`` is channel ``2p + r`` of the chunk's cell i. The query is laid
-out the same way over the whole grid, ``q[p * S + 2 * cell + r]`` with ``S = 2 (HW + CHUNK)``.
+Measured on 21,672 synthetic templates (2 cores, one process, kernels timed alternately): the
+single query takes 0.77x the time of the first hardware layout (256-bit, two channels per lane:
+"pairs", session 8), 1.2x the read floor against 1.5x; with the templates in L1 (the compute
+alone) 0.6x. Four accumulators instead of one, or prefetching 1 or 4 KB ahead instead of 2,
+measured alike.
 
-``HAVE_BF16_DOT``: the host CPU has AVX512-BF16 and AVX512-VL (Intel Cooper Lake, Sapphire
-Rapids and later, AMD Zen 4 and later); elsewhere the portable kernel runs.
+Layout ("quads"): channels in groups of 4 per cell. Chunk t holds ``G = C / 4`` vectors of 32
+values; vector g is ``[c = 4g .. 4g + 3 of cell 0, of cell 1, ..., of cell 7]``:
+``vals[t * 32G + 32g + 4i + r]`` is channel ``4g + r`` of the chunk's cell i. The query is laid
+out the same way over the whole grid, ``q[g * S + 4 * cell + r]`` with ``S = 4 (HW + CHUNK)``,
+so the 32 query values of a chunk starting at any cell are one contiguous load.
+
+``HAVE_BF16_DOT``: the host CPU has AVX512-BF16 (Intel Cooper Lake, Sapphire Rapids and later,
+AMD Zen 4 and later); elsewhere the portable kernel runs.
 """
 
 from __future__ import annotations
@@ -31,11 +38,11 @@ try:
     from numba.extending import intrinsic
 
     _features = llvm.get_host_cpu_features()
-    HAVE_BF16_DOT = bool(_features.get("avx512bf16") and _features.get("avx512vl"))
+    HAVE_BF16_DOT = bool(_features.get("avx512bf16") and _features.get("avx512f"))
 except ImportError:  # pragma: no cover - no numba: the torch search runs
     HAVE_BF16_DOT = False
 
-CELLS = 8  # cells per chunk: one 256-bit register of float32 sums (kernels.CHUNK)
+CELLS = 8  # cells per chunk (kernels.CHUNK): 8 cells x 2 halves = one 512-bit register
 
 if HAVE_BF16_DOT:
     class _BFloat(ir.types._BaseFloatType):
@@ -54,12 +61,12 @@ if HAVE_BF16_DOT:
     _BFloat._create_instance()
 
     @functools.cache
-    def template_score(pairs: int, prefetch_values: int):
+    def template_score(quads: int, prefetch_values: int):
         """An intrinsic ``f(vals, start, t0, t1, q, q_stride, delta) -> float32``: the sum over
         chunks t0 .. t1 - 1 and their cells of the channel dot product d when d > delta (the
         numerator of Sim*; module docstring's layout). Each chunk's bytes are prefetched
         ``prefetch_values`` values ahead."""
-        lines = max(1, 32 * pairs // 64)
+        lanes = 2 * CELLS
 
         @intrinsic
         def score(typingctx, vals, start, t0, t1, q, q_stride, delta):
@@ -71,44 +78,46 @@ if HAVE_BF16_DOT:
                     context, builder, v).data
                 vdata, sdata, qdata = arr(0, va), arr(1, sa), arr(4, qa)
                 f32, i16, i32, i64 = ir.FloatType(), ir.IntType(16), ir.IntType(32), ir.IntType(64)
-                v8f, v16i, v16b = (ir.VectorType(f32, CELLS), ir.VectorType(i16, 2 * CELLS),
-                                   ir.VectorType(_BFloat(), 2 * CELLS))
+                vf, vi, vb = (ir.VectorType(f32, lanes), ir.VectorType(i16, 2 * lanes),
+                              ir.VectorType(_BFloat(), 2 * lanes))
                 dot = cgutils.get_or_insert_function(
-                    builder.module, ir.FunctionType(v8f, [v8f, v16b, v16b]),
-                    "llvm.x86.avx512bf16.dpbf16ps.256")
+                    builder.module, ir.FunctionType(vf, [vf, vb, vb]),
+                    "llvm.x86.avx512bf16.dpbf16ps.512")
                 fetch = cgutils.get_or_insert_function(
                     builder.module, ir.FunctionType(ir.VoidType(), [vdata.type, i32, i32, i32]),
                     "llvm.prefetch.p0")
-                zero = ir.Constant(v8f, None)
+                zero = ir.Constant(vf, None)
                 d = builder.insert_element(zero, dl, i32(0))
-                d = builder.shuffle_vector(d, zero, ir.Constant(ir.VectorType(i32, CELLS),
-                                                                [0] * CELLS))
+                d = builder.shuffle_vector(d, zero, ir.Constant(ir.VectorType(i32, lanes),
+                                                                [0] * lanes))
+                swap = ir.Constant(ir.VectorType(i32, lanes), [j ^ 1 for j in range(lanes)])
                 total = cgutils.alloca_once_value(builder, zero)
 
-                def load(data, index):  # 16 values (32 bytes) as 16 bfloat16
-                    ptr = builder.bitcast(builder.gep(data, [index]), v16i.as_pointer())
-                    return builder.bitcast(builder.load(ptr, align=2), v16b)
+                def load(data, index):  # 32 values (64 bytes, one cache line) as bfloat16
+                    ptr = builder.bitcast(builder.gep(data, [index]), vi.as_pointer())
+                    return builder.bitcast(builder.load(ptr, align=2), vb)
 
                 with cgutils.for_range(builder, builder.sub(a1, a0)) as loop:
                     t = builder.add(a0, loop.index)
-                    base = builder.mul(t, i64(2 * CELLS * pairs))
-                    for line in range(lines):  # read, keep in all levels, data
+                    base = builder.mul(t, i64(4 * CELLS * quads))
+                    for line in range(quads):  # read, keep in all levels, data
                         at = builder.gep(vdata, [builder.add(base, i64(prefetch_values
                                                                        + 32 * line))])
                         builder.call(fetch, [at, i32(0), i32(3), i32(1)])
-                    cell = builder.zext(builder.load(builder.gep(sdata, [t])), i64)
-                    q0 = builder.mul(cell, i64(2))
+                    q0 = builder.mul(builder.zext(builder.load(builder.gep(sdata, [t])), i64),
+                                     i64(4))
                     acc = zero
-                    for p in range(pairs):
-                        acc = builder.call(dot, [acc, load(vdata, builder.add(base, i64(16 * p))),
+                    for g in range(quads):
+                        acc = builder.call(dot, [acc, load(vdata, builder.add(base, i64(32 * g))),
                                                  load(qdata, builder.add(q0, builder.mul(
-                                                     qs, i64(p))))])
+                                                     qs, i64(g))))])
+                    acc = builder.fadd(acc, builder.shuffle_vector(acc, acc, swap))
                     kept = builder.select(builder.fcmp_ordered(">", acc, d), acc, zero)
                     builder.store(builder.fadd(builder.load(total), kept), total)
-                lanes = builder.load(total)
-                out = builder.extract_element(lanes, i32(0))
-                for i in range(1, CELLS):
-                    out = builder.fadd(out, builder.extract_element(lanes, i32(i)))
-                return out
+                sums = builder.load(total)
+                out = builder.extract_element(sums, i32(0))
+                for i in range(1, lanes):
+                    out = builder.fadd(out, builder.extract_element(sums, i32(i)))
+                return builder.fmul(out, ir.Constant(f32, 0.5))  # each cell was counted twice
             return sig, codegen
         return score

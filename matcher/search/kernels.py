@@ -23,10 +23,10 @@ benchmark's synthetic banks. Queries are read at ``start[t] + i`` from a copy pa
 
 * ``"bf16"``: unit cells as bfloat16 bit patterns (``uint16``, round to nearest even), plus one
   mask byte per chunk (bit i: cell i; kept for ``mask_of`` only). Per-cell cosine error <=
-  ~4e-3. On CPUs with AVX512-BF16 the store takes the "pairs" layout of
+  ~4e-3. On CPUs with AVX512-BF16 (and C a multiple of 4) the store takes the "quads" layout of
   ``matcher.search.bf16_dot`` and is searched with hardware bfloat16 dot products (the query
-  rounded to bfloat16 too; batched 4.1 against 6.3 ms per query); elsewhere
-  (``CellStore.build(pairs=False)``) the portable kernel below.
+  rounded to bfloat16 too); elsewhere (``CellStore.build(quads=False)``) the portable kernel
+  below.
 * ``"int8"``: per-cell scale. Cell x (unit norm) is stored as ``v = round(127 * x / max|x|)``
   (int8 in [-127, 127]) and ``scale = 1 / ||v||`` (float32, one per stored cell), so the decoded
   cell ``scale * v`` has unit norm again (the quantisation moves its direction only); ``scale``
@@ -168,17 +168,18 @@ if HAVE_NUMBA:
         return kernel
 
     # numba's cache keys on this file: after changing bf16_dot's code generation, touch it
+    # (bf16_dot: 512-bit "quads", session 9)
     @functools.cache
-    def _pairs_kernel(channels: int):
-        """The bf16 kernel of the "pairs" layout: hardware bfloat16 dot products
-        (``matcher.search.bf16_dot``), a bfloat16 query ``(Q, C / 2 * S)``."""
-        pairs = channels // 2
-        score = bf16_dot.template_score(pairs, PREFETCH_BYTES // 2)
+    def _quads_kernel(channels: int):
+        """The bf16 kernel of the "quads" layout: hardware bfloat16 dot products
+        (``matcher.search.bf16_dot``), a bfloat16 query ``(Q, C / 4 * S)``."""
+        quads = channels // 4
+        score = bf16_dot.template_score(quads, PREFETCH_BYTES // 2)
 
         @njit(parallel=True, fastmath=True, cache=True)
         def kernel(vals, start, coff, inv_count, rows, q, delta, out):
             n_rows, n_q = rows.shape[0], q.shape[0]
-            stride = np.uint64(q.shape[1] // pairs)
+            stride = np.uint64(q.shape[1] // quads)
             for blk in prange((n_rows + BLOCK - 1) // BLOCK):  # pragma: no cover - compiled
                 for j in range(n_q):
                     qj = q[j]
@@ -234,22 +235,22 @@ class CellStore:
     mask: np.ndarray  # (T,) uint8, bit i: cell i of the chunk is a mask cell; int8: (0,)
     scale: np.ndarray  # int8: (T * CHUNK,) float32 per-cell scale, 0 off the mask; else (1,)
     inv_count: np.ndarray  # (N,) float32, 1 / |M| (0 for an empty mask)
-    layout: str = "planar"  # "planar": vals[(t C + c) CHUNK + i]; bf16 "pairs": bf16_dot's
+    layout: str = "planar"  # "planar": vals[(t C + c) CHUNK + i]; bf16 "quads": bf16_dot's
 
     @classmethod
     def build(cls, cells: np.ndarray, mask: np.ndarray, masked: bool = True,
-              normalize=None, kind: str = "bf16", pairs: bool | None = None) -> CellStore:
+              normalize=None, kind: str = "bf16", quads: bool | None = None) -> CellStore:
         """``cells (N, C, HW)`` float cells (unit norm along C, or made so block by block by
-        ``normalize``), ``mask (N, HW)`` uint8. ``pairs``: bf16 in the layout of the hardware
-        dot product (default: where the CPU has it and C is even)."""
+        ``normalize``), ``mask (N, HW)`` uint8. ``quads``: bf16 in the layout of the hardware
+        dot product (default: where the CPU has it and C is a multiple of 4)."""
         if kind not in KINDS:
             raise ValueError(f"cell store must be one of {KINDS}, not {kind!r}")
         n, c, hw = cells.shape
-        auto = bf16_dot.HAVE_BF16_DOT and kind == "bf16" and c % 2 == 0
-        pairs = auto if pairs is None else bool(pairs)
-        if pairs and (kind != "bf16" or c % 2 or not bf16_dot.HAVE_BF16_DOT):
-            raise ValueError(f"the pairs layout needs the bf16 store, an even C and a CPU with "
-                             f"AVX512-BF16, got {kind!r} with C = {c}")
+        auto = bf16_dot.HAVE_BF16_DOT and kind == "bf16" and c % 4 == 0
+        quads = auto if quads is None else bool(quads)
+        if quads and (kind != "bf16" or c % 4 or not bf16_dot.HAVE_BF16_DOT):
+            raise ValueError(f"the quads layout needs the bf16 store, C a multiple of 4 and a "
+                             f"CPU with AVX512-BF16, got {kind!r} with C = {c}")
         real = mask.astype(bool)
         start, coff = _chunks(real if masked else np.ones_like(real))
         count = real.sum(1) if masked else np.full(n, hw)
@@ -279,14 +280,14 @@ class CellStore:
             tpl = np.repeat(np.arange(e - s), np.diff(coff[s:e + 1]))  # block-local template
             cell = start[a:b, None].astype(np.int64) + lanes  # (T_b, CHUNK)
             got = v[tpl[:, None, None], np.arange(c)[None, :, None], cell[:, None, :]]
-            if pairs:  # (T_b, C, CHUNK) -> (T_b, C / 2, CHUNK, 2)
-                got = got.reshape(b - a, c // 2, 2, CHUNK).transpose(0, 1, 3, 2)
+            if quads:  # (T_b, C, CHUNK) -> (T_b, C / 4, CHUNK, 4)
+                got = got.reshape(b - a, c // 4, 4, CHUNK).transpose(0, 1, 3, 2)
             vals[a * c * CHUNK:b * c * CHUNK] = got.ravel()
             if kind == "int8":
                 scale[a * CHUNK:b * CHUNK] = sc[tpl[:, None], cell].ravel()
             else:
                 mbits[a:b] = (mp[tpl[:, None], cell] * weights).sum(1, dtype=np.uint8)
-        return cls(kind, vals, start, coff, mbits, scale, inv, "pairs" if pairs else "planar")
+        return cls(kind, vals, start, coff, mbits, scale, inv, "quads" if quads else "planar")
 
     def __len__(self) -> int:
         return len(self.inv_count)
@@ -321,8 +322,8 @@ class CellStore:
         """Template n's decoded cells as float32 ``(C, HW)`` (zeros where nothing is stored)."""
         a, b = self.coff[n], self.coff[n + 1]
         raw = self.vals[a * channels * CHUNK:b * channels * CHUNK].reshape(-1, channels, CHUNK)
-        if self.layout == "pairs":
-            raw = raw.reshape(-1, channels // 2, CHUNK, 2).transpose(0, 1, 3, 2).reshape(
+        if self.layout == "quads":
+            raw = raw.reshape(-1, channels // 4, CHUNK, 4).transpose(0, 1, 3, 2).reshape(
                 -1, channels, CHUNK)
         if self.kind == "bf16":
             raw = from_bf16_bits(raw)
@@ -342,9 +343,9 @@ def sim_star_cpu(store: CellStore, rows: np.ndarray, queries: np.ndarray,
     q = np.zeros((n_q, c, hw + CHUNK), np.float32)
     q[:, :, :hw] = queries  # a chunk may run CHUNK - 1 cells past the grid
     rows = np.ascontiguousarray(rows, np.int64)
-    if store.layout == "pairs":  # bf16 query, channel pairs interleaved per cell
-        qb = to_bf16_bits(q.reshape(n_q, c // 2, 2, hw + CHUNK).transpose(0, 1, 3, 2))
-        _pairs_kernel(c)(store.vals, store.start, store.coff, store.inv_count, rows,
+    if store.layout == "quads":  # bf16 query, channels in groups of 4 per cell
+        qb = to_bf16_bits(q.reshape(n_q, c // 4, 4, hw + CHUNK).transpose(0, 1, 3, 2))
+        _quads_kernel(c)(store.vals, store.start, store.coff, store.inv_count, rows,
                          qb.reshape(n_q, -1), np.float32(delta), out)
         return out
     _kernel(store.kind, c)(store.vals, store.start, store.coff, store.scale, store.inv_count,
