@@ -53,6 +53,12 @@ DEFAULTS: dict = {
     #                             object: training.sampler); 0: random batches (paper)
     "negative_min_deg": None,   # a same-object template within this view angle of a query's
     #                             positive is no negative for it; None: only the identical one
+    "hard_negatives": 0,        # > 0: per pair, this many templates of its positive's object
+    #                             (same in-plane angle) at the views nearest to the positive's
+    #                             beyond hard_negative_min_deg: extra negatives of every query of
+    #                             the batch (a deviation: the paper has in-batch negatives only)
+    "hard_negative_min_deg": 12.0,  # a hard negative's view is at least this far from the
+    #                             positive's (deg; level-2 neighbours are about 15 deg apart)
     "epochs": 20,
     "max_steps": None,          # stop after this many optimiser steps (None: epochs only)
     "lr": None,                 # None: the model's default
@@ -147,6 +153,8 @@ _RANGES = {
     "batch_objects": (int, 0, True, None, False),
     "backbone_lr_scale": (float, 0, False, None, False),
     "negative_min_deg": (float, 0, True, 180, True),
+    "hard_negatives": (int, 0, True, None, False),
+    "hard_negative_min_deg": (float, 0, True, 180, False),
 }
 
 

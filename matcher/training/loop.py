@@ -23,8 +23,9 @@ done, 2 bad input (file / argument / config key named), 1 failed run, 130 interr
 The loop below reads top to bottom: config -> data -> model -> optimiser -> (resume) ->
 epochs of (steps, validation Acc15, checkpoint). Deviations from the paper, documented: the
 InfoNCE negatives are the other pairs of the same process's batch (under DDP each process keeps
-its own in-batch negatives; BatchNorm statistics are per process, no SyncBN); the triplet
-baseline's negative of a pair is the template of the next pair in the batch. Checkpoints are
+its own in-batch negatives; BatchNorm statistics are per process, no SyncBN), plus with
+``hard_negatives`` the neighbouring views of each positive (``training.hard_negatives``); the
+triplet baseline's negative of a pair is the template of the next pair in the batch. Checkpoints are
 taken at the end of every epoch, every ``checkpoint_every`` steps and when ``max_steps`` stops
 a run; a resumed run continues with the same data order and augmentations (seeded by seed,
 epoch and pair), so an interrupted + resumed run equals an uninterrupted one. Interrupting
@@ -51,6 +52,7 @@ from matcher.nets.efficientnet_lite import TrunkCache
 from matcher.nets.image_input import DataError
 from matcher.nets.models import MODEL_DEFAULTS, build_model
 from matcher.training.config import DEFAULTS, ConfigError, describe
+from matcher.training.hard_negatives import neighbour_views
 from matcher.training.losses import info_nce, triplet_pairwise
 from matcher.training.pairs import PairDataset
 from matcher.training.run_dir import RunDir
@@ -117,9 +119,11 @@ def lr_lambda(cfg):
 def make_loader(data: TrainingData, cfg: dict, procs: Processes):
     """(dataset, sampler, loader, batch per process) of the training pairs."""
     torch.manual_seed(cfg["seed"])
+    hard = (neighbour_views(data.index, data.pairs[:, 2], cfg["hard_negatives"],
+                            cfg["hard_negative_min_deg"]) if cfg["hard_negatives"] else None)
     dataset = PairDataset(data.qbanks, data.pairs, data.index, data.input_size, cfg["augment"],
                           cfg["seed"], cfg["augment_p"], cfg["noise_std"],
-                          cfg["augment_versions"], cfg["align_inplane"])
+                          cfg["augment_versions"], cfg["align_inplane"], hard)
     batch = min(cfg["batch_size"], len(dataset) // procs.world)
     if batch < 2:
         raise DataError(f"{len(dataset)} pairs over {procs.world} processes: fewer than 2 per "
@@ -223,7 +227,12 @@ def save_trunk_cache(model, cfg: dict, procs: Processes) -> None:
 # ------------------------------------------------------------------ the epoch loop
 def _train_step(learner: Learner, cfg: dict, device, batch, index, epoch: int, out: Path):
     """One optimiser step on a batch of (query, template, mask, template id); the loss."""
-    q, t, tmask, tids = batch
+    q, t, tmask, tids = batch[:4]
+    cols = tids
+    if len(batch) > 4:  # hard negatives: (B, k, ...) appended after the pairs' templates
+        himg, hmask, hids = batch[4:]
+        t, tmask = torch.cat([t, himg.flatten(0, 1)]), torch.cat([tmask, hmask.flatten(0, 1)])
+        cols = torch.cat([tids, hids.flatten()])
     q, t, tmask = q.to(device), t.to(device), tmask.to(device)
     # bf16 autocast (cfg "amp"): about 2x faster convolutions on CPUs with AVX512-BF16
     # and on CUDA; weights, optimiser and the similarity / loss stay float32.
@@ -232,9 +241,10 @@ def _train_step(learner: Learner, cfg: dict, device, batch, index, epoch: int, o
     feats = feats.float()
     fq, ft = feats[:len(q)], feats[len(q):]
     if cfg["loss"] == "triplet":
-        loss = triplet_pairwise(fq, ft, ft.roll(1, 0), cfg["triplet_margin"])
+        loss = triplet_pairwise(fq, ft[:len(q)], ft[:len(q)].roll(1, 0), cfg["triplet_margin"])
     else:
-        ignore = negatives_to_ignore(tids, index.obj, index.view_dir, cfg["negative_min_deg"])
+        ignore = negatives_to_ignore(tids, index.obj, index.view_dir, cfg["negative_min_deg"],
+                                     cols)
         loss = info_nce(pair_scores(learner.model, fq, ft, tmask, cfg), cfg["tau"],
                         cfg["exclude_positive"], None if ignore is None else ignore.to(device))
     if not torch.isfinite(loss):

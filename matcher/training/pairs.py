@@ -93,13 +93,16 @@ def pair_queries(qbank: Bank, index: TemplateTable, rows: np.ndarray, max_deg: f
 
 
 class PairDataset(torch.utils.data.Dataset):
-    """(query image, template image, template mask) per pair; banks opened lazily per worker."""
+    """(query image, template image, template mask, template id) per pair, and with ``hard``
+    its hard negatives' images ``(k, 3, S, S)``, masks ``(k, S, S)`` and ids ``(k,)``
+    (``training.hard_negatives``); banks opened lazily per worker."""
 
     def __init__(self, qbanks: list[Bank], pairs: np.ndarray, index: TemplateTable, size: int,
                  augment: bool = False, seed: int = 0, augment_p: float = 0.5,
                  noise_std: float = 0.02, augment_versions: int = 0,
-                 align_inplane: bool = False):
+                 align_inplane: bool = False, hard: np.ndarray | None = None):
         self.qbanks, self.pairs, self.index, self.size = qbanks, pairs, index, size
+        self.hard = hard  # (P, k) template ids of each pair's hard negatives, or None
         self.align_inplane = align_inplane
         self.versions = int(augment_versions)  # > 0: epoch e augments as epoch e % versions
         self.augment, self.seed = augment, seed
@@ -121,18 +124,27 @@ class PairDataset(torch.utils.data.Dataset):
             epoch = self.epoch % self.versions if self.versions else self.epoch
             rng = np.random.default_rng([self.seed, epoch, i])
             rgb = augment_rgb(rgb, rng, self.augment_p, self.noise_std)
-        tbank = self.index.banks[self.index.bank[t]]
-        trow = int(self.index.row[t])
         q = fit(to_tensor(rgb), self.size)
-        timg = fit(to_tensor(tbank.read("rgb", trow)), self.size)
-        tmask = fit(torch.from_numpy(tbank.read("mask", trow).astype(np.float32))[None],
-                    self.size, "nearest")[0]
+        timg, tmask = self.template(t)
         if self.align_inplane:
             turn = self.residual_inplane(qb, qrow, t)
             if turn:
                 timg = rotate_images(timg[None], turn)[0]
                 tmask = (rotate_images(tmask[None, None], turn)[0, 0] > 0.5).float()
-        return q, timg, tmask, t
+        if self.hard is None:
+            return q, timg, tmask, t
+        imgs, masks = zip(*(self.template(int(h)) for h in self.hard[i]), strict=True)
+        return (q, timg, tmask, t, torch.stack(imgs), torch.stack(masks),
+                torch.from_numpy(self.hard[i].copy()))
+
+    def template(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Template ``t``'s image ``(3, S, S)`` float32 RGB in [0, 1] and mask ``(S, S)``."""
+        tbank = self.index.banks[self.index.bank[t]]
+        trow = int(self.index.row[t])
+        timg = fit(to_tensor(tbank.read("rgb", trow)), self.size)
+        tmask = fit(torch.from_numpy(tbank.read("mask", trow).astype(np.float32))[None],
+                    self.size, "nearest")[0]
+        return timg, tmask
 
     def residual_inplane(self, qb: int, qrow: int, t: int) -> float:
         """Query minus template in-plane angle, deg in [-180, 180) (0 without the field)."""

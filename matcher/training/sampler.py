@@ -88,23 +88,26 @@ class ObjectBatchSampler:
 
 
 def negatives_to_ignore(tids: torch.Tensor, obj: np.ndarray, view_dir: np.ndarray,
-                        min_deg: float | None) -> torch.Tensor | None:
-    """``(B, B)`` bool: template j is no negative for pair i (besides i's own positive).
+                        min_deg: float | None,
+                        columns: torch.Tensor | None = None) -> torch.Tensor | None:
+    """``(B, M)`` bool: template j is no negative for pair i (besides i's own positive).
 
-    Template j of pair j is left out of pair i's denominator when it is the same template as
-    i's positive, or (``min_deg`` not None) a template of the same object whose view is within
-    ``min_deg`` degrees of i's positive: such a template is a correct answer for query i
-    (Acc15 counts it right), not a negative. ``min_deg`` None keeps the paper's loss (every
-    other pair a negative) apart from identical templates, which are never negatives.
+    ``tids (B,)``: the pairs' positive templates; ``columns (M,)``: the templates scored
+    against every query (default ``tids``; with hard negatives ``tids`` then theirs). Template
+    j is left out of pair i's denominator when it is the same template as i's positive, or
+    (``min_deg`` not None) a template of the same object whose view is within ``min_deg``
+    degrees of i's positive: such a template is a correct answer for query i (Acc15 counts it
+    right), not a negative. ``min_deg`` None keeps the paper's loss (every other pair a
+    negative) apart from identical templates, which are never negatives.
     """
     t = tids.cpu().numpy().astype(np.int64)
-    same = t[:, None] == t[None, :]
+    c = t if columns is None else columns.cpu().numpy().astype(np.int64)
+    same = t[:, None] == c[None, :]
     if min_deg is not None:
-        d = view_dir[t]
-        cos = np.clip(d @ d.T, -1.0, 1.0)
+        cos = np.clip(view_dir[t] @ view_dir[c].T, -1.0, 1.0)
         close = np.degrees(np.arccos(cos)) < float(min_deg)
-        same |= (obj[t][:, None] == obj[t][None, :]) & close
-    np.fill_diagonal(same, False)
+        same |= (obj[t][:, None] == obj[c][None, :]) & close
+    np.fill_diagonal(same, False)  # the first B columns: the positives
     if not same.any():
         return None
     return torch.from_numpy(same).to(tids.device)

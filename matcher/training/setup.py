@@ -50,6 +50,8 @@ def resolve_config(args, out: Path) -> dict:
                           f"{cfg['loss']!r}, {cfg['score']!r}")
     if cfg["loss"] == "triplet" and not cfg["model"].endswith("-global"):
         raise ConfigError("loss=triplet is the global baseline's loss: use a *-global model")
+    if cfg["loss"] == "triplet" and cfg["hard_negatives"]:
+        raise ConfigError("hard_negatives are InfoNCE negatives: loss=triplet has none")
     return cfg
 
 
