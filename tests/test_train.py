@@ -297,6 +297,37 @@ def test_resume_mid_epoch_equals_uninterrupted(tmp_path, tiny):
     assert torch.load(tmp_path / "b" / "state.pt", weights_only=True)["step"] == 8
 
 
+def test_swallowed_ctrl_c_stops_training_at_the_next_step(tmp_path, tiny, monkeypatch, capsys):
+    """A SIGINT whose KeyboardInterrupt a weakref callback swallowed (h5py, torch: Python prints
+    "Exception ignored" and goes on) was still recorded by the handler: the loop checks it
+    every step and exits 130 keeping the last checkpoint (a session-9 run went on after Ctrl-C);
+    the resumed run equals an uninterrupted one."""
+    import signal
+
+    from matcher.training import loop
+    from template_bank import interrupt
+
+    _, t, q = tiny
+    common = ["--templates", t, "--queries", q, *FAST, "augment=true", "epochs=3"]
+    assert main(common + ["--out", str(tmp_path / "a")]) == 0
+    step = loop._train_step
+
+    def recorded_at_step_3(learner, *args):
+        loss = step(learner, *args)
+        if learner.step == 3:  # the handler ran, its KeyboardInterrupt was lost
+            interrupt._requested = signal.SIGINT
+        return loss
+
+    monkeypatch.setattr(loop, "_train_step", recorded_at_step_3)
+    assert main(common + ["--out", str(tmp_path / "b")]) == 130
+    assert "--resume continues" in capsys.readouterr().err
+    state = torch.load(tmp_path / "b" / "state.pt", weights_only=True)
+    assert (state["epoch"], state["step"]) == (1, 2)  # epoch 1's checkpoint, not step 3
+    monkeypatch.setattr(loop, "_train_step", step)
+    assert main(common + ["--out", str(tmp_path / "b"), "--resume"]) == 0
+    assert trainbanks.same_outputs(tmp_path / "a", tmp_path / "b", 32)
+
+
 def test_synthetic_test_sets_are_refused_for_training(tmp_path, tiny, capsys):
     _, t, _ = tiny
     rows = trainbanks.render_rows((1, 2), 32, level=1, queries=True, seed=3)

@@ -66,7 +66,7 @@ from matcher.training.setup import (
     start_processes,
 )
 from matcher.training.validation import pair_scores, validate
-from template_bank import BankError
+from template_bank import BankError, interrupt
 
 
 class TrainingError(RuntimeError):
@@ -268,6 +268,8 @@ def _one_epoch(learner, cfg, procs, loader, index, run_dir, epoch, done_batches)
                disable=not (procs.master and cfg["progress"]), leave=False)
     t0, seen, losses = time.perf_counter(), 0, []
     for pairs in bar:
+        # a Ctrl-C that a weakref callback swallowed (h5py, torch) was recorded: stop here
+        interrupt.check()
         losses.append(_train_step(learner, cfg, procs.device, pairs, index, epoch, run_dir.out))
         seen += len(pairs[0]) * procs.world
         done_batches += 1

@@ -19,6 +19,7 @@ from matcher.search.query_rotation import best_rotation, rotate_images
 from matcher.search.search_index import SearchIndex
 from matcher.search.similarity import grid_mask, sim, sim_star
 from matcher.training.pairs import TemplateDataset
+from template_bank import interrupt
 
 
 def pair_scores(model, feats_q, feats_t, masks, cfg) -> torch.Tensor:
@@ -35,6 +36,7 @@ def _template_features(model, index, tids, device, batch):
     loader = torch.utils.data.DataLoader(TemplateDataset(index, tids, model.input_size),
                                          batch_size=batch)
     for img, mask in loader:
+        interrupt.check()  # a recorded Ctrl-C stops validation too (training.loop)
         t_feats.append(model(img.to(device)))
         t_masks.append(mask.to(device))
     return torch.cat(t_feats), torch.cat(t_masks)
@@ -67,6 +69,7 @@ def validate(model, index, val, cfg, device, batch=64) -> dict:
         obj = qb.read("obj_id").astype(np.int64)
         dirs = qb.read("view_dir")
         for start in range(0, len(rows), batch):
+            interrupt.check()
             r = rows[start:start + batch]
             imgs = torch.stack([fit(to_tensor(qb.read("rgb", int(i))), size) for i in r])
             imgs = imgs.to(device)
