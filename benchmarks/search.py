@@ -9,6 +9,9 @@ no in-plane), 21,672 = 602 views x 36 in-plane (T-LESS), 92,232 = 2,562 views x 
 * ``batched``: 64 queries per call, ms per query;
 * ``int8+rerank``: the int8 store whose best 2 templates are re-scored in float32 from the
   bank's maps (``SearchIndex.set_rerank``, what ``matcher.eval --store int8`` does);
+* ``torch-cuda`` (default where CUDA is present) and ``torch-cpu``: the torch search
+  (``SearchIndex(backend="torch")``: float16 on CUDA, float32 on the CPU); its read floor is
+  one max over its cells on the device, and ``peak_gpu_MB`` its CUDA memory;
 * ``read floor``: one vectorised, threaded pass over the bytes a search reads (cell values, and
   the int8 per-cell scales; the faster of a numba OR-reduction and torch's max): no
   single-query search can be faster on this machine. ``x floor`` is the median of the ratios
@@ -46,6 +49,7 @@ from matcher.search.search_index import SearchIndex
 from matcher.search.similarity import sim_star
 
 LAYOUT = {1204: (1204, 1), 21672: (602, 36), 92232: (2562, 36)}  # templates -> views, in-plane
+TORCH_STORES = {"torch-cpu": "cpu", "torch-cuda": "cuda"}  # SearchIndex(backend="torch") rows
 
 
 def median_ms(f, repeats: int) -> float:
@@ -111,6 +115,13 @@ def read_floor(store: kernels.CellStore, repeats: int):
     return min((numba_pass, torch_pass), key=lambda f: median_ms(f, repeats))
 
 
+def torch_floor(index: SearchIndex):
+    """The read floor of a torch-backend index: one max over its cells and masks on their
+    device (synchronised), the bytes its search reads."""
+    sync = torch.cuda.synchronize if index.device.type == "cuda" else (lambda: None)
+    return lambda: (index._cells.amax(), index._tmask.amax(), sync())
+
+
 def fp32_top1(maps: np.ndarray, masks: np.ndarray, qs: np.ndarray, block: int = 16384):
     """Top-1 of float32 Sim* (the kernel on an fp32 store, block by block over the float16
     maps; it equals the torch reference to float32 rounding: tests/test_search_store.py)."""
@@ -159,7 +170,8 @@ def feature_rate(name: str, n_img: int = 32, batch: int = 16) -> float:
 def bench_store(index: SearchIndex, qs, rq, exact, plans, args) -> dict:
     search = index.topk  # top-1: what a search returns (+ the re-rank where it is set)
     n_single = args.single
-    floor = read_floor(index._store, args.repeats)
+    floor = (read_floor(index._store, args.repeats) if index.backend == "numba"
+             else torch_floor(index))
     # single queries and the floor timed alternately: the ratio of each pair, then the median
     single, ms_floor, ratio = paired_ms(
         lambda: [search(qs[i:i + 1]) for i in range(n_single)], floor, args.repeats)
@@ -195,13 +207,19 @@ def bench_size(n: int, args, rng) -> dict:
                                             .mean())
     plans = plans_for(bank)
     for kind in args.stores.split(","):
-        index = SearchIndex(bank.maps, bank.masks, store=kind.removesuffix("+rerank"))
+        if kind in TORCH_STORES:  # the torch search (float16 on CUDA, float32 on the CPU)
+            index = SearchIndex(bank.maps, bank.masks, backend="torch",
+                                device=TORCH_STORES[kind])
+        else:
+            index = SearchIndex(bank.maps, bank.masks, store=kind.removesuffix("+rerank"))
+            res["mean_stored_cells"] = index._store.stored_cells / n
         if kind.endswith("+rerank"):  # what matcher.eval --store int8 searches
             index.set_rerank(lambda r: (bank.maps[r], bank.masks[r]), 2)
         res["stores"][kind] = bench_store(index, qs, rq, exact, plans, args)
-        res["mean_stored_cells"] = index._store.stored_cells / n
         del index
         res["stores"][kind]["peak_rss_MB"] = peak_rss_mb()
+        if kind == "torch-cuda":
+            res["stores"][kind]["peak_gpu_MB"] = torch.cuda.max_memory_allocated() / 1e6
     if n <= args.reference_max:
         bank_t = torch.from_numpy(bank.maps.astype(np.float32))
         tm = torch.from_numpy(bank.masks).float()
@@ -341,9 +359,11 @@ def figure(results: list[dict], path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="1204,21672")
-    ap.add_argument("--stores", default="bf16,int8,int8+rerank",
-                    help="cell stores; int8+rerank: int8 whose best 2 are re-scored in fp32 "
-                         "from the bank's features (SearchIndex.set_rerank)")
+    ap.add_argument("--stores", default=None,
+                    help="cell stores (default bf16,int8,int8+rerank, and torch-cuda where "
+                         "CUDA is present); int8+rerank: int8 whose best 2 are re-scored in "
+                         "fp32 from the bank's features (SearchIndex.set_rerank); torch-cpu, "
+                         "torch-cuda: the torch search on that device")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--single", type=int, default=8, help="queries timed one at a time")
     ap.add_argument("--recall-queries", type=int, default=200)
@@ -355,6 +375,14 @@ def main(argv=None) -> int:
     ap.add_argument("--queries", nargs="+", default=[])
     ap.add_argument("--out", help="folder for search.json, table.md, cost_vs_bank.png")
     args = ap.parse_args(argv)
+    cuda = torch.cuda.is_available()
+    args.stores = args.stores or "bf16,int8,int8+rerank" + (",torch-cuda" if cuda else "")
+    for kind in args.stores.split(","):
+        if kind.removesuffix("+rerank") not in (*kernels.KINDS, *TORCH_STORES):
+            ap.error(f"--stores: unknown store {kind!r} (bf16, int8, fp32, int8+rerank, "
+                     f"torch-cpu, torch-cuda)")
+        if kind == "torch-cuda" and not cuda:
+            ap.error("--stores torch-cuda: no CUDA device here (torch.cuda.is_available())")
     rng = np.random.default_rng(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, numba kernel: "
           f"{kernels.HAVE_NUMBA}, {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}")
@@ -372,7 +400,7 @@ def main(argv=None) -> int:
         if "ms_reference" in r:
             print(f"  reference-style fp32: {r['ms_reference']:.0f} ms/query, "
                   f"{r['reference_MB']:.0f} MB; mask {r['mask_fraction']:.0%}, "
-                  f"{r['mean_stored_cells']:.0f} stored cells")
+                  f"{r.get('mean_stored_cells', float('nan')):.0f} stored cells")
     print(table(results))
     rates = {name: feature_rate(name) for name in filter(None, args.features.split(","))}
     for name, rate in rates.items():
