@@ -26,7 +26,7 @@ from test_render_util import (
 )
 
 from template_bank import load_bank
-from template_bank.lock import lock_path
+from template_bank.lock import lock_path, read_owner
 
 pytestmark = [pytest.mark.render, needs_bpy]
 TINY = ["--preset", "custom", "--level", "0", "--hemisphere", "upper", "--size", "32",
@@ -150,11 +150,18 @@ def _wait_for(predicate, proc, timeout=120):
         time.sleep(0.05)
 
 
+def _bank_writer_holds(out) -> bool:
+    owner = read_owner(lock_path(out))  # None: no lock file
+    return bool(owner) and not owner.get("what", "").startswith("render: checking")
+
+
 def test_second_render_to_the_same_out_is_refused(tmp_path):
     out = tmp_path / "bank.h5"
     nolock = {"HDF5_USE_FILE_LOCKING": "FALSE"}  # as on cluster file systems
     first = _start([*SLOW, "--out", out], nolock)
-    _wait_for(lambda: lock_path(out).exists(), first)
+    # the bank writer's lock, not the brief one of the --out check before it (argcheck): a
+    # SIGSTOP between the two left no lock, and the second render ran (CI under load, session 9)
+    _wait_for(lambda: _bank_writer_holds(out), first)
     first.send_signal(signal.SIGSTOP)  # keep the first one mid-render, however fast it is
     try:
         second = _start([*SLOW, "--samples", "2", "--overwrite", "--out", out], nolock)

@@ -105,8 +105,8 @@ def test_info_nce_variants_by_hand():
     assert info_nce(s, exclude_positive=False).item() == pytest.approx(incl, rel=1e-5)
     assert info_nce(s, exclude_positive=True).item() == pytest.approx(excl, rel=1e-5)
     assert info_nce(s) < info_nce(s.T.flip(0))  # a worse matching costs more
-    with pytest.raises(ValueError, match="square"):
-        info_nce(torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="M >= B"):  # fewer templates than queries
+        info_nce(torch.zeros(3, 2))
     with pytest.raises(ValueError, match="at least 2"):
         info_nce(torch.zeros(1, 1))
 
