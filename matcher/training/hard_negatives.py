@@ -17,11 +17,7 @@ import numpy as np
 
 from matcher.data.template_table import TemplateTable
 from matcher.nets.image_input import DataError
-
-
-def _circ_deg(a: np.ndarray, b: float) -> np.ndarray:
-    d = np.abs(a - b) % 360.0
-    return np.minimum(d, 360.0 - d)
+from matcher.training.pairs import _circ
 
 
 def neighbour_views(index: TemplateTable, positives: np.ndarray, k: int,
@@ -37,7 +33,7 @@ def neighbour_views(index: TemplateTable, positives: np.ndarray, k: int,
         t = int(t)
         if t not in table:
             cand = np.flatnonzero((index.obj == index.obj[t])
-                                  & (_circ_deg(index.inplane_deg, index.inplane_deg[t]) < 1e-3))
+                                  & (_circ(index.inplane_deg, index.inplane_deg[t]) < 1e-3))
             cos = np.clip(index.view_dir[cand] @ index.view_dir[t], -1.0, 1.0)
             ang = np.degrees(np.arccos(cos))
             far = ang >= min_deg

@@ -92,6 +92,17 @@ def pair_queries(qbank: Bank, index: TemplateTable, rows: np.ndarray, max_deg: f
     return rows[keep], positive[keep], counts
 
 
+def read_template(index: TemplateTable, t: int, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Template ``t``'s image ``(3, S, S)`` float32 RGB in [0, 1] and mask ``(S, S)`` float32
+    in {0, 1}, fitted to ``size``."""
+    bank = index.banks[index.bank[t]]
+    row = int(index.row[t])
+    img = fit(to_tensor(bank.read("rgb", row)), size)
+    mask = fit(torch.from_numpy(bank.read("mask", row).astype(np.float32))[None], size,
+               "nearest")[0]
+    return img, mask
+
+
 class PairDataset(torch.utils.data.Dataset):
     """(query image, template image, template mask, template id) per pair, and with ``hard``
     its hard negatives' images ``(k, 3, S, S)``, masks ``(k, S, S)`` and ids ``(k,)``
@@ -138,13 +149,7 @@ class PairDataset(torch.utils.data.Dataset):
                 torch.from_numpy(self.hard[i].copy()))
 
     def template(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Template ``t``'s image ``(3, S, S)`` float32 RGB in [0, 1] and mask ``(S, S)``."""
-        tbank = self.index.banks[self.index.bank[t]]
-        trow = int(self.index.row[t])
-        timg = fit(to_tensor(tbank.read("rgb", trow)), self.size)
-        tmask = fit(torch.from_numpy(tbank.read("mask", trow).astype(np.float32))[None],
-                    self.size, "nearest")[0]
-        return timg, tmask
+        return read_template(self.index, t, self.size)
 
     def residual_inplane(self, qb: int, qrow: int, t: int) -> float:
         """Query minus template in-plane angle, deg in [-180, 180) (0 without the field)."""
@@ -163,10 +168,4 @@ class TemplateDataset(torch.utils.data.Dataset):
         return len(self.ids)
 
     def __getitem__(self, i):
-        t = int(self.ids[i])
-        bank = self.index.banks[self.index.bank[t]]
-        row = int(self.index.row[t])
-        img = fit(to_tensor(bank.read("rgb", row)), self.size)
-        mask = fit(torch.from_numpy(bank.read("mask", row).astype(np.float32))[None],
-                   self.size, "nearest")[0]
-        return img, mask
+        return read_template(self.index, int(self.ids[i]), self.size)
