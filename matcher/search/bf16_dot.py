@@ -10,11 +10,12 @@ halved: exact in float32). The query is rounded to bfloat16 too; the products ar
 float32 and summed in float32, so a cosine moves by at most ~4e-3 more than with the portable
 kernel (the tests bound both against the float32 search).
 
-Measured on 21,672 synthetic templates (2 cores, one process, kernels timed alternately): the
-single query takes 0.77x the time of the first hardware layout (256-bit, two channels per lane:
-"pairs", session 8), 1.2x the read floor against 1.5x; with the templates in L1 (the compute
-alone) 0.6x. Four accumulators instead of one, or prefetching 1 or 4 KB ahead instead of 2,
-measured alike.
+Measured on 21,672 synthetic templates (2 cores, one process, kernels timed alternately, a
+scratch comparison with the first hardware layout, 256-bit "pairs" of session 8, which is no
+longer in the code): the single query takes 0.77x its time, 1.2x the read floor against 1.5x;
+with the templates in L1 (the compute alone) 0.6x. Four accumulators instead of one, or
+prefetching 1 or 4 KB ahead instead of 2, measured alike. The reproducible figures are
+``benchmarks/search.py``'s (README).
 
 Layout ("quads"): channels in groups of 4 per cell. Chunk t holds ``G = C / 4`` vectors of 32
 values; vector g is ``[c = 4g .. 4g + 3 of cell 0, of cell 1, ..., of cell 7]``:
