@@ -48,14 +48,12 @@ from pathlib import Path
 import numpy as np
 
 from template_bank import BankError, BankWriter
-from template_bank.crops import bbox_crop, virtual_box_crop
 from template_bank.pose_error import view_dir_from_pose
-from template_bank.poses import apply_inplane, look_at, project, transform
+from template_bank.poses import project, transform
 from template_bank.schema import CROP_TRUNCATED, DEFAULT_DEPTH_SCALE_MM
 
 from . import __version__
 from .backgrounds import Backgrounds
-from .config import LINEMOD_K
 from .errors import InputError
 from .job import JobResult
 from .mesh_source import MeshSource
@@ -64,6 +62,8 @@ from .progress import Progress
 from .qconfig import QUERY_DEFAULTS as QUERY_DEFAULTS  # re-exported (cli, tests)
 from .qconfig import distractor_pool, photo_pool_of
 from .qconfig import make_query_config as make_query_config
+from .qsample import inplane_of as inplane_of  # re-exported (tests)
+from .qsample import sample_camera, sample_distractors, sample_lights
 from .training import refuse_test_objects
 
 _Backgrounds = Backgrounds  # the old name (tests, benchmarks/queries.py)
@@ -109,116 +109,6 @@ def plan(num_objects: int, num_queries: int, num_shards: int = 1,
     total = num_objects * num_queries
     return [(g // num_queries, g % num_queries, g) for g in range(total)
             if (g * num_shards) // total == shard_index]
-
-
-def _rot(axis: int, deg: float) -> np.ndarray:
-    a = np.deg2rad(deg)
-    c, s = np.cos(a), np.sin(a)
-    i, j = [k for k in range(3) if k != axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
-def inplane_of(K_src, R_src, t_src, size: int) -> float:
-    """In-plane angle (deg, [0, 360)) of a pose relative to its up-aligned virtual crop."""
-    up = virtual_box_crop(K_src, R_src, t_src, size, align_up=True)
-    keep = virtual_box_crop(K_src, R_src, t_src, size, align_up=False)
-    M = keep.R_m2c @ up.R_m2c.T
-    return float(np.rad2deg(-np.arctan2(M[1, 0], M[0, 0])) % 360.0)
-
-
-def sample_camera(rng: np.random.Generator, q: dict, size: int, vertices_mm: np.ndarray):
-    """(R_m2c, t_m2c, K, inplane_deg) of the query crop camera (see module docstring)."""
-    if q["hemisphere"] == "upper":
-        z = rng.uniform(0.0, 1.0)
-    else:
-        z = rng.uniform(-1.0, 1.0)
-    phi = rng.uniform(0, 2 * np.pi)
-    view_dir = np.array([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z])
-    dist = rng.uniform(*q["distance_mm"])
-    R0, t0 = look_at(view_dir, dist)
-    roll = rng.uniform(-q["inplane_max_deg"], q["inplane_max_deg"])
-    off = _rot(0, rng.uniform(-q["offcentre_deg"], q["offcentre_deg"])) @ \
-        _rot(1, rng.uniform(-q["offcentre_deg"], q["offcentre_deg"]))
-    K_src = np.asarray(LINEMOD_K, dtype=np.float64)
-    shift = rng.uniform(-q["jitter_shift"], q["jitter_shift"], 2)
-    scale = rng.uniform(1 - q["jitter_scale"], 1 + q["jitter_scale"])
-    if q["crop"] == "virtual":
-        A = off @ _rot(2, rng.uniform(0, 360))  # any source roll: align_up removes it
-        R_src, t_src = A @ R0, A @ t0
-        vc = virtual_box_crop(K_src, R_src, t_src, size, q["box_side_mm"], align_up=True)
-        R, t = apply_inplane(vc.R_m2c, vc.t_m2c, roll)
-        K = vc.K_crop.copy()
-        K[0, 0] *= scale
-        K[1, 1] *= scale
-        K[:2, 2] += shift * size
-        return R, t, K, float(roll % 360.0)
-    A = off @ _rot(2, -roll)
-    R, t = A @ R0, A @ t0
-    uv = project(K_src, transform(R, t, vertices_mm))
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    wh = hi - lo + 1.0
-    centre = (lo + hi) / 2.0 + shift * wh.max()
-    wh = wh * scale
-    bbox = np.r_[centre - (wh - 1) / 2.0, wh]
-    bc = bbox_crop(K_src, bbox, size, q["bbox_scale"])
-    return R, t, bc.K_crop, inplane_of(K_src, R, t, size)
-
-
-def _random_quat(rng) -> np.ndarray:
-    q = rng.normal(size=4)
-    return q / np.linalg.norm(q)
-
-
-def sample_distractors(rng, q: dict, R, t, K, size: int, target_radius_mm: float,
-                       pool_radii: list[float]) -> list[dict]:
-    """Placements {pool, location_mm (object / world frame), quat, radius_mm}."""
-    n_occ = 0 if rng.random() < q["p_no_occluder"] else int(rng.integers(q["occluders"][0],
-                                                                         q["occluders"][1] + 1))
-    n_clut = int(rng.integers(q["clutter"][0], q["clutter"][1] + 1))
-    pool = rng.permutation(len(pool_radii))[:n_occ + n_clut]
-    d = float(t[2])
-    centre = project(K, t[None])[0]
-    fx = K[0, 0]
-    Kinv = np.linalg.inv(K)
-    out = []
-    for k, index in enumerate(pool.tolist()):
-        radius = rng.uniform(*q["occluder_radius_mm"])
-        if k < n_occ:
-            z_hi = d - target_radius_mm - radius
-            z_lo = max(0.4 * d, radius + 60.0)
-            z = rng.uniform(z_lo, max(z_hi, z_lo + 1.0))
-            reach = fx * target_radius_mm / d + fx * radius / z
-            offset = rng.uniform(*q["occluder_overlap"]) * reach
-            a = rng.uniform(0, 2 * np.pi)
-            uv = centre + offset * np.array([np.cos(a), np.sin(a)])
-        else:
-            z = rng.uniform(d + target_radius_mm + radius, d + target_radius_mm + radius + 400)
-            uv = rng.uniform(-0.1 * size, 1.1 * size, 2)
-        X = z * (Kinv @ np.r_[uv, 1.0])
-        world = R.T @ (X - t)
-        out.append({"pool": int(index), "location_mm": world.tolist(),
-                    "quat": _random_quat(rng).tolist(), "radius_mm": float(radius)})
-    return out
-
-
-def sample_lights(rng, q: dict, R, t) -> list[dict]:
-    import colorsys
-
-    cam_dir = -R.T @ t
-    cam_dir = cam_dir / np.linalg.norm(cam_dir)
-    out = []
-    for _ in range(int(rng.integers(q["lights"][0], q["lights"][1] + 1))):
-        direction = cam_dir + rng.normal(size=3) * 0.9
-        direction /= np.linalg.norm(direction)
-        dist = rng.uniform(*q["light_distance_mm"])
-        colour = colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, q["light_saturation_max"]),
-                                     1.0)
-        out.append({"location_mm": (direction * dist).tolist(),
-                    "energy_w": float(rng.uniform(*q["light_energy_w"]) * (dist / 2000.0) ** 2),
-                    "colour": list(colour), "radius_mm": float(rng.uniform(20, 200))})
-    return out
 
 
 def measure_visibility(mask: np.ndarray, target_depth_mm: np.ndarray,
