@@ -208,10 +208,11 @@ class Lite0Local(LiteMixin, FeatureNet):
     s16 = True   # concatenate the upsampled stride-16 features
     raw = False  # no head: the frozen stride-8 features themselves
     context = False  # head with 3x3 convolutions (lite0-ctx) instead of the 1x1 head
+    variant = "lite0"  # the EfficientNet-Lite trunk (efficientnet_lite.VARIANTS)
 
     def __init__(self, config, imagenet: bool = True):
         super().__init__(config)
-        self.trunk = LiteTrunk(s16=self.s16, imagenet=imagenet)
+        self.trunk = LiteTrunk(s16=self.s16, imagenet=imagenet, variant=self.variant)
         # The blocks end in a linear projection (signed features): no ReLU before the head.
         ch, dim = sum(self.trunk.channels), int(config["feature_dim"])
         if self.raw:
@@ -269,6 +270,9 @@ MODELS: dict[str, type] = {
     "lite0-ft16": _subclass(Lite0Local, "lite0-ft16", "lite0", tune_s16=True),
     "lite0-ctx": _subclass(Lite0Local, "lite0-ctx", "lite0-ctx", context=True),
     "lite0-global": Lite0Global,
+    "lite2": _subclass(Lite0Local, "lite2", "lite2", variant="lite2"),
+    "lite2-raw": _subclass(Lite0Local, "lite2-raw", "lite2", s16=False, raw=True,
+                           variant="lite2"),
 }
 
 # name -> defaults (input size, C, learning rate of the paper).
@@ -285,6 +289,8 @@ MODEL_DEFAULTS: dict[str, dict] = {
     "lite0-ft16": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-ctx": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
+    "lite2": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
+    "lite2-raw": {"input_size": 224, "feature_dim": 48, "lr": 1e-3},
 }
 
 
@@ -305,9 +311,10 @@ def model_config(name: str, **cfg) -> dict:
         raise ValueError(f"model {name!r}: input_size {out['input_size']} is too small (>= 16)")
     if out["feature_dim"] < 1:
         raise ValueError(f"model {name!r}: feature_dim must be >= 1")
-    if name == "lite0-raw" and out["feature_dim"] != 40:
-        raise ValueError(f"model {name!r}: feature_dim is the trunk's 40 channels (no head), "
-                         f"got {out['feature_dim']}")
+    raw_dim = {"lite0-raw": 40, "lite2-raw": 48}.get(name)
+    if raw_dim and out["feature_dim"] != raw_dim:
+        raise ValueError(f"model {name!r}: feature_dim is the trunk's {raw_dim} channels (no "
+                         f"head), got {out['feature_dim']}")
     return out
 
 
