@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from matcher.nets.efficientnet_lite import LiteMixin, LiteTrunk
+from matcher.nets.efficientnet_lite import VARIANTS, LiteMixin, LiteTrunk
 from matcher.nets.pointwise import PointwiseMLP
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -311,7 +311,8 @@ def model_config(name: str, **cfg) -> dict:
         raise ValueError(f"model {name!r}: input_size {out['input_size']} is too small (>= 16)")
     if out["feature_dim"] < 1:
         raise ValueError(f"model {name!r}: feature_dim must be >= 1")
-    raw_dim = {"lite0-raw": 40, "lite2-raw": 48}.get(name)
+    raw_dim = VARIANTS[MODELS[name].variant].channels[0] if getattr(MODELS[name], "raw",
+                                                                      False) else None
     if raw_dim and out["feature_dim"] != raw_dim:
         raise ValueError(f"model {name!r}: feature_dim is the trunk's {raw_dim} channels (no "
                          f"head), got {out['feature_dim']}")
