@@ -13,9 +13,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from template_bank.inputs import refuse_input_out
 from template_bank.lock import LockedError, WriterLock
 
 from .errors import InputError
+from .qconfig import BACKGROUNDS
 
 # Options whose parser default is None, so that "given" can be told from "left at default".
 TEMPLATE_ONLY = ("preset", "level", "hemisphere", "inplane_steps", "distance_mm", "inplane")
@@ -77,16 +79,24 @@ def load_config_file(path: Path) -> dict:
     return data
 
 
-def refuse_out_is_input(out: Path, sources) -> None:
-    """``--overwrite --out models/obj_000001.ply`` would replace the mesh with the bank."""
-    target = out.resolve()
+def render_inputs(sources, args) -> list[tuple[str, object]]:
+    """Every file render reads: the meshes, their models_info.json, --config, --backgrounds."""
+    inputs: list[tuple[str, object]] = [("--config", args.config)]
+    backgrounds = getattr(args, "backgrounds", None)
+    if backgrounds and backgrounds not in BACKGROUNDS:  # else a folder of images
+        inputs.append(("--backgrounds", backgrounds))
     for source in sources:
-        if source.path is None:
-            continue
-        inputs = [source.path, source.path.parent / "models_info.json"]
-        if target in [p.resolve() for p in inputs]:
-            raise InputError(f"--out {out} is an input of {source.label}; write the bank "
-                             f"to another file (nothing was changed)")
+        if source.path is not None:
+            inputs += [(source.label, source.path),
+                       (f"models_info.json of obj {source.obj_id}",
+                        source.path.parent / "models_info.json")]
+    return inputs
+
+
+def refuse_out_is_input(out: Path, sources, args) -> None:
+    """``--overwrite --out models/obj_000001.ply`` (or ``--out`` the --config file) would
+    replace the input with the bank."""
+    refuse_input_out(out, render_inputs(sources, args), InputError)
 
 
 def refuse_live_writer(out: Path) -> None:

@@ -314,7 +314,7 @@ def make_job(args):
     viewpoints = _viewpoints(args) if args.mode == "templates" else None
     out = _check_out(args)
     sources = discover(args.models, args.obj_ids, args.units)
-    argcheck.refuse_out_is_input(out, sources)
+    argcheck.refuse_out_is_input(out, sources, args)
     named = args.models.startswith(("builtin:", "training:"))
     models = args.models if named else str(Path(args.models).resolve())
     if args.mode == "queries":

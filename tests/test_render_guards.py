@@ -76,6 +76,23 @@ def test_out_equal_to_an_input_mesh_is_refused(tmp_path, capsys):
     assert mesh.read_bytes() == before and not lock_path(mesh).exists()
 
 
+@pytest.mark.parametrize("which", ["config", "models_info"])
+def test_out_equal_to_another_input_is_refused(tmp_path, capsys, which):
+    mesh = write_box(tmp_path / "obj_000001.ply")
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"grey": 0.3}))
+    info = tmp_path / "models_info.json"
+    info.write_text(json.dumps({"1": {"diameter": 78.1}}))
+    victim = config if which == "config" else info
+    before = {p: p.read_bytes() for p in (mesh, config, info)}
+    code, text = _main(["--models", mesh, *TINY, "--config", config, "--overwrite", "--out",
+                        victim], capsys)
+    assert code == 2 and f"--out {victim} is an input of" in text, text
+    assert str(victim) in text.split("is an input of")[1]
+    assert {p: p.read_bytes() for p in before} == before and not lock_path(victim).exists()
+    assert not victim.with_name(victim.name + ".partial").exists()
+
+
 def test_models_folder_without_models_info_warns_by_name(tmp_path, capsys):
     (tmp_path / "models").mkdir()
     write_box(tmp_path / "models" / "obj_000001.ply")

@@ -93,6 +93,7 @@ from template_bank.bop_io import BopFormatError, PlyError, read_ply
 from template_bank.dataset_defs import DatasetDef, load_dataset_def, load_definition_file
 from template_bank.exceptions import BankError
 from template_bank.h5util import sha256_file
+from template_bank.inputs import refuse_input_out
 from template_bank.writer import partial_path
 
 PRODUCER = "matcher.prepare 0.1.0"
@@ -353,6 +354,17 @@ def write_plan(plan: Plan, out: Path, *, overwrite: bool = False, batch: int = 3
         raise
 
 
+def plan_inputs(args, plan: Plan) -> list[tuple[str, Path | None]]:
+    """Every file (or scene folder) prepare reads: an ``--out`` among them is refused."""
+    scenes = sorted({r.scene_id for r in plan.records})
+    return [("--definition", args.definition), ("--targets", args.targets),
+            ("the BOP target list", args.root / TARGETS_FILE),
+            ("models_info.json", plan.models_dir / "models_info.json"),
+            *[(f"the model of obj {o.obj_id}", model_path(plan.models_dir, o.obj_id))
+              for o in plan.objects],
+            *[(f"scene {s}", plan.split_path / f"{s:06d}") for s in scenes]]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Exit 0 done, 2 bad input or usage (the message names the file), 130 interrupted (the
     partial file is removed by ``write_plan``); the matcher commands' convention (guard.py)."""
@@ -363,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.out.parent.is_dir():
             raise PrepareError(f"{args.out}: output folder {args.out.parent} does not exist")
         plan = make_plan(args)
+        refuse_input_out(args.out, plan_inputs(args, plan), PrepareError)
         path = write_plan(plan, args.out, overwrite=args.overwrite, batch=max(args.batch, 1),
                           progress=not args.quiet)
     except (PrepareError, BopFormatError, PlyError, BankError, ValueError, KeyError) as err:
