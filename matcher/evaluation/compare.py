@@ -7,7 +7,8 @@ Rows are (method, variant) of every report, columns its query sets; this is the 
 comparison when the reports are local features (with / without M and O) and the global
 baseline on the same unseen-object test set. Writes ``comparison.md`` (next to the first report
 unless ``--out``) and ``figures/comparison.png`` beside it; ``--append-to`` adds the table and
-the figure to a report.md.
+the figure to a report.md. An existing ``--out`` (or chart) is replaced only with
+``--overwrite``; exit 2 for a bad report or output, the message names the file.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import sys
 from pathlib import Path
 
 from matcher import guard
+from template_bank.inputs import refuse_input_out
 
 
 def load(paths) -> list[dict]:
@@ -53,23 +55,38 @@ def table(reports: list[dict]) -> tuple[str, dict]:
     return "\n".join(lines) + "\n", bars
 
 
+def check_outputs(args, out: Path, fig: Path) -> None:
+    """Before anything is written: an existing file is replaced only with --overwrite (a
+    mistyped --out once turned a bank into markdown), and never an input."""
+    refuse_input_out(out, [(f"report {p}", p) for p in args.reports]
+                     + [("--append-to", args.append_to)], ValueError)
+    for path, what in ((out, "--out"), (fig, "the chart")):
+        if path.is_dir():
+            raise ValueError(f"{what} {path}: is a folder")
+        if path.exists() and not args.overwrite:
+            raise ValueError(f"{what} {path}: exists; pass --overwrite to replace it")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m matcher.compare",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("reports", nargs="+", help="metrics.json files of matcher.eval")
     ap.add_argument("--out", help="comparison.md path (default: beside the first report)")
     ap.add_argument("--append-to", help="a report.md to which the comparison is appended")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace an existing --out (and its figures/comparison.png)")
     args = ap.parse_args(argv)
+    out = Path(args.out) if args.out else Path(args.reports[0]).with_name("comparison.md")
+    fig = out.parent / "figures" / "comparison.png"
     try:
         reports = load(args.reports)
+        check_outputs(args, out, fig)
     except ValueError as err:
         print(f"matcher.compare: error: {err}", file=sys.stderr)
-        return 2
+        return guard.EXIT_USAGE
     from matcher.evaluation.figures import bar_chart
 
-    out = Path(args.out) if args.out else Path(args.reports[0]).with_name("comparison.md")
     text, bars = table(reports)
-    fig = out.parent / "figures" / "comparison.png"
     bar_chart(bars, fig, title="Acc15 on the test set: local vs global, ablations")
     md = ("## Local vs global features, with and without M and O\n\n" + text + "\n"
           f"![comparison]({fig.relative_to(out.parent)})\n")
