@@ -22,6 +22,7 @@ from template_bank import interrupt
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 REPORT_MARKER = "eval_report.json"
 RUN_FILES = ("model.safetensors", "state.pt", "config.json", "checkpoint.json")
+METRICS = "metrics.jsonl"
 
 
 class OutputError(ValueError):
@@ -171,22 +172,49 @@ def drop_partial(out: Path, tool: str = "matcher.eval") -> None:
 
 # ------------------------------------------------------------------ matcher.train runs
 def check_run_out(out: Path, resume: bool, overwrite: bool) -> None:
-    """Refuse to start a new run over a trained one unless ``--overwrite`` (then its files go)."""
+    """Refuse to start a new run over a trained one unless ``--overwrite`` (then its files go);
+    a ``metrics.jsonl`` without a checkpoint is replaced only with ``--overwrite``, and only
+    when train wrote it (a person's log of the same name is never replaced)."""
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out}: is a file, not a run directory")
     if resume and overwrite:
         raise OutputError("--resume and --overwrite exclude each other")
     held = [n for n in RUN_FILES if (out / n).exists()]
-    if resume or not held:
+    if resume:
+        return
+    if not held:
+        _check_lone_log(out / METRICS, overwrite)
         return
     if not overwrite:
         raise OutputError(f"--out {out}: holds a training run ({', '.join(held)}); pass "
                           f"--resume to continue it or --overwrite to replace it")
 
 
+def _check_lone_log(log: Path, overwrite: bool) -> None:
+    if not log.exists():
+        return
+    if not _written_by_train(log):
+        raise OutputError(f"--out {log.parent}: holds {log}, which matcher.train did not write "
+                          f"(its first line is not train's data record); refused, also with "
+                          f"--overwrite: choose a new folder or move the file away")
+    if not overwrite:
+        raise OutputError(f"--out {log.parent}: holds {log} of a run that saved no checkpoint; "
+                          f"pass --overwrite to replace it")
+
+
+def _written_by_train(log: Path) -> bool:
+    """train's log opens with its data summary, ``{"kind": "data", ...}``."""
+    try:
+        with open(log) as handle:
+            first = json.loads(handle.readline())
+    except (OSError, ValueError):
+        return False
+    return isinstance(first, dict) and first.get("kind") == "data"
+
+
 def clear_run(out: Path) -> None:
     """--overwrite: remove the previous run's own files (nothing else in the folder)."""
-    for name in (*RUN_FILES, "metrics.jsonl"):
+    for name in (*RUN_FILES, METRICS):
         (out / name).unlink(missing_ok=True)
     for name in ("tb", "best"):  # tensorboard events, the best-epoch checkpoint: train's own
         shutil.rmtree(out / name, ignore_errors=True)

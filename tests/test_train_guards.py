@@ -71,6 +71,25 @@ def test_existing_run_refused_without_resume_or_overwrite(tmp_path, tiny, traine
             ].count("data") == 1
 
 
+def test_a_lone_metrics_log_is_never_replaced_silently(tmp_path, tiny, capsys):
+    _, t, q = tiny
+    out = tmp_path / "run"
+    out.mkdir()
+    mine = out / "metrics.jsonl"
+    mine.write_text('{"loss": 1.0}\n')  # a person's own log of that name
+    args = ["--templates", t, "--queries", q, "--out", str(out), *FAST, "epochs=1"]
+    for extra in ([], ["--overwrite"]):
+        assert main(args + extra) == 2
+        err = capsys.readouterr().err
+        assert f"{mine}, which matcher.train did not write" in err and err.count("\n") == 1
+        assert _snapshot(out) == {"metrics.jsonl": b'{"loss": 1.0}\n'}
+    mine.write_text('{"kind": "data", "pairs": 3}\n')  # train's, of a run without checkpoint
+    assert main(args) == 2
+    assert "pass --overwrite to replace it" in capsys.readouterr().err
+    assert mine.read_text() == '{"kind": "data", "pairs": 3}\n'
+    assert main(args + ["--overwrite"]) == 0 and (out / "model.safetensors").is_file()
+
+
 @pytest.mark.parametrize("pair", ["batch_size=0", "epochs=-1", "lr=-0.001", "tau=0",
                                   "augment=yes", "workers=1.5"])
 def test_bad_config_values_refused_naming_the_key(tmp_path, tiny, capsys, pair):
