@@ -70,6 +70,8 @@ def resolve_checkpoint(spec: str | os.PathLike) -> Path:
 
 
 MANIFEST = "checkpoint.json"
+# what a checkpoint folder holds (a shipped one also its model card)
+RUN_FILES = ("model.safetensors", "config.json", "state.pt", MANIFEST, "MODEL_CARD.md")
 
 
 def _atomic(path: Path, write) -> str:

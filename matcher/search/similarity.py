@@ -26,6 +26,14 @@ DEFAULT_DELTA = 0.2
 DEFAULT_CHUNK = 1024  # templates per block of Sim*
 
 
+def check_delta(delta: float, what: str = "delta") -> float:
+    """``delta`` if it is a usable Sim* threshold: a cosine in [0, 1) (at 1 every cell is
+    occluded and every score 0); else ValueError naming ``what``."""
+    if not 0.0 <= float(delta) < 1.0:
+        raise ValueError(f"{what} {delta}: Sim*'s occlusion threshold is a cosine in [0, 1)")
+    return float(delta)
+
+
 def normalize(features: torch.Tensor) -> torch.Tensor:
     """Unit-normalise ``(N, C, H, W)`` feature maps along C (zero vectors stay zero)."""
     return F.normalize(features, dim=1, eps=1e-8)
