@@ -22,6 +22,17 @@ from .reader import Bank
 from .validate import validate_bank
 
 
+def _positive_int(text: str) -> int:
+    """--max-problems 0 (or -1) stopped before the first check and printed OK for any file."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _validate(args) -> int:
     status = 0
     for path in args.files:
@@ -90,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("validate", help="check files against the contract (SCHEMA.md)")
     p.add_argument("files", nargs="+", help="bank or query-set files")
-    p.add_argument("--max-problems", type=int, default=50, help="stop after this many findings")
+    p.add_argument("--max-problems", type=_positive_int, default=50,
+                   help="stop after this many findings (at least 1)")
     p.set_defaults(run=_validate)
     p = sub.add_parser("info", help="print a summary of a bank")
     p.add_argument("file")

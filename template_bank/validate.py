@@ -15,9 +15,9 @@ import numpy as np
 
 from . import schema
 from .exceptions import BankError, ValidationError
-from .h5util import read_str_column, row_chunks
+from .h5util import first_duplicate, read_str_column, row_chunks
 from .header import read_header
-from .objects import OBJECT_COLUMNS_REQUIRED
+from .objects import OBJECT_COLUMNS_REQUIRED, symmetry_problem
 from .sphere import icosphere, view_directions
 
 BLOCK = 256  # rows per block for image checks
@@ -41,7 +41,11 @@ class _Problems(list):
 
 def validate_bank(path: str | os.PathLike, *, allow_incomplete: bool = False,
                   max_problems: int = 50) -> list[str]:
-    """All problems found in ``path`` (empty when valid). Never raises for a bad file."""
+    """All problems found in ``path`` (empty when valid). Never raises for a bad file; raises
+    ValueError for ``max_problems`` < 1, which would stop before the first check and call any
+    file valid."""
+    if max_problems < 1:
+        raise ValueError(f"max_problems must be at least 1, got {max_problems}")
     problems = _Problems(max_problems)
     try:
         from .h5util import open_h5
@@ -85,6 +89,7 @@ def _validate_open(h5: h5py.File, path: str, problems: _Problems, allow_incomple
     if n is None:
         return
     objects = _check_objects(h5, path, n, problems)
+    _check_row_keys(h5[header.kind], path, header.kind, problems)
     if objects is not None and not problems.full:
         _check_rows(h5, path, header, objects, problems)
     if "features" in h5 and not problems.full:
@@ -160,10 +165,25 @@ def _check_objects(h5: h5py.File, path: str, n: int, problems: _Problems):
         problems.add(f"{path}: /objects row ranges cover {expected_start} rows, the bank has {n}")
     for i, text in enumerate(read_str_column(group["symmetry"])):
         try:
-            json.loads(text)
+            problem = symmetry_problem(json.loads(text))
         except ValueError:
-            problems.add(f"{path}: /objects/symmetry[{i}] is not valid JSON")
+            problem = "not valid JSON"
+        if problem:
+            problems.add(f"{path}: /objects/symmetry[{i}] (obj {ids[i]}): {problem}")
     return {"ids": ids, "starts": starts, "counts": counts, "diameter": diam}
+
+
+def _check_row_keys(group: h5py.Group, path: str, kind: str, problems: _Problems) -> None:
+    """SCHEMA.md: row keys are unique (a duplicate counts a view twice in every metric)."""
+    names = schema.ROW_KEYS[kind]
+    if problems.full or any(name not in group for name in names):
+        return  # a missing key column is reported by _check_fields
+    keys = np.stack([group[name][()].astype(np.float64) for name in names], axis=1)
+    if (pair := first_duplicate(keys)) is not None:
+        a, b = pair
+        key = ", ".join(f"{n}={v:g}" for n, v in zip(names, keys[a].tolist(), strict=True))
+        problems.add(f"{path}: /{kind} rows {a} and {b} have the same row key ({key}); row "
+                     f"keys are unique (SCHEMA.md)")
 
 
 def _check_rows(h5: h5py.File, path: str, header, objects: dict, problems: _Problems) -> None:
@@ -198,10 +218,34 @@ def _first(rows: np.ndarray, bad: np.ndarray) -> int:
 
 def _row_problems(cols: dict, rows: np.ndarray, diameters: np.ndarray, header):
     """Per-row contract checks on one block; yields 'dataset[row]: problem' messages."""
+    yield from pose_problems(cols, rows, diameters, header.kind, header.image_size)
+    if "inplane_deg" in cols:
+        angle = cols["inplane_deg"]
+        if (bad := (angle < 0) | (angle >= 360)).any():
+            yield f"inplane_deg[{_first(rows, bad)}]: outside [0, 360)"
+    if "level" in cols:
+        yield from _check_sphere_ids(cols, rows)
+    yield from _check_images(cols, rows, header)
+    if header.kind == "queries":
+        yield from _check_queries(cols, rows)
+
+
+POSE_COLUMNS = ("R_m2c", "t_m2c", "K", "view_dir")
+
+
+def pose_problems(cols: dict, rows: np.ndarray, diameters: np.ndarray, kind: str,
+                  image_size: tuple[int, int]):
+    """The checks of the pose columns alone (``POSE_COLUMNS``): what ``matcher.eval`` runs on
+    every bank it reads, without the images, so that eval and validate accept the same poses."""
+    for name in POSE_COLUMNS:
+        values = np.asarray(cols[name], np.float64)
+        if (bad := ~np.isfinite(values.reshape(len(rows), -1)).all(axis=1)).any():
+            yield f"{name}[{_first(rows, bad)}]: contains NaN or inf"
+            return
     R, t, K = cols["R_m2c"], cols["t_m2c"], cols["K"]
-    h, w = header.image_size
-    ortho = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(R)
+    h, w = image_size
+    ortho = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2), initial=0.0)
+    det = np.linalg.det(R) if len(R) else np.ones(0)
     if (bad := (ortho > ROT_ATOL) | (np.abs(det - 1) > ROT_ATOL)).any():
         i = np.nonzero(bad)[0][0]
         yield (f"R_m2c[{rows[i]}]: not a rotation (max |R R^T - I| = {ortho[i]:.2e}, "
@@ -214,21 +258,12 @@ def _row_problems(cols: dict, rows: np.ndarray, diameters: np.ndarray, header):
                f"where millimetres are declared?")
     if (bad := t[:, 2] <= 0).any():
         yield f"t_m2c[{_first(rows, bad)}]: object behind the camera (z <= 0)"
-    yield from _check_K(K, rows, h, w, centre_inside=header.kind == "templates")
-    view = cols["view_dir"]
+    yield from _check_K(K, rows, h, w, centre_inside=kind == "templates")
     expected = -np.einsum("nji,nj->ni", R, t) / np.maximum(dist, 1e-12)[:, None]
-    if (bad := np.abs(view - expected).max(axis=1) > VIEW_DIR_ATOL).any():
+    if (bad := np.abs(cols["view_dir"] - expected).max(axis=1, initial=0.0)
+            > VIEW_DIR_ATOL).any():
         yield (f"view_dir[{_first(rows, bad)}]: differs from the direction -R^T t / |t| given "
                f"by the pose")
-    if "inplane_deg" in cols:
-        angle = cols["inplane_deg"]
-        if (bad := (angle < 0) | (angle >= 360)).any():
-            yield f"inplane_deg[{_first(rows, bad)}]: outside [0, 360)"
-    if "level" in cols:
-        yield from _check_sphere_ids(cols, rows)
-    yield from _check_images(cols, rows, header)
-    if header.kind == "queries":
-        yield from _check_queries(cols, rows)
 
 
 def _check_sphere_ids(cols: dict, rows: np.ndarray):
