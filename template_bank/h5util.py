@@ -78,3 +78,15 @@ def row_chunks(n: int, step: int):
     """Yield slices covering range(n) in blocks of ``step`` rows."""
     for start in range(0, n, step):
         yield slice(start, min(n, start + step))
+
+
+def first_duplicate(keys: np.ndarray) -> tuple[int, int] | None:
+    """Indices (a, b) of two rows of ``keys`` ((N, K) numbers) that are equal, None if all rows
+    differ: the check of the unique row keys (``schema.ROW_KEYS``) of validate and merge."""
+    keys = np.asarray(keys, np.float64).reshape(len(keys), -1)
+    order = np.lexsort(keys.T[::-1])
+    same = np.all(keys[order][1:] == keys[order][:-1], axis=1)
+    if not same.any():
+        return None
+    i = int(np.nonzero(same)[0][0])
+    return tuple(sorted((int(order[i]), int(order[i + 1]))))

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import interrupt, schema
 from .exceptions import BankError
-from .h5util import sha256_file
+from .h5util import first_duplicate, sha256_file
 from .reader import Bank
 from .shards import check_shard_set
 from .writer import BankWriter
@@ -61,10 +61,8 @@ def _check_keys(banks: list[Bank]) -> None:
     owner = np.concatenate([np.full(len(k), i) for i, k in enumerate(keys)])
     rows = np.concatenate([np.arange(len(k)) for k in keys])
     allkeys = np.concatenate(keys) if keys else np.zeros((0, len(names)))
-    order = np.lexsort(allkeys.T[::-1])
-    same = np.all(allkeys[order][1:] == allkeys[order][:-1], axis=1)
-    if same.any():
-        a, b = order[np.nonzero(same)[0][0]], order[np.nonzero(same)[0][0] + 1]
+    if (pair := first_duplicate(allkeys)) is not None:
+        a, b = pair
         key = dict(zip(names, allkeys[a].tolist(), strict=True))
         raise BankError(f"merge: duplicate row {key}: row {rows[a]} of {banks[owner[a]].path} "
                         f"and row {rows[b]} of {banks[owner[b]].path} (overlapping shards?)")
