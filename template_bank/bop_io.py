@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .objects import SYMMETRY_KEYS, symmetry_problem
+
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
     "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
@@ -61,6 +63,8 @@ def read_models_info(path: Path, *, require_diameter: bool = True) -> dict[int, 
             raise BopFormatError(f"{path}: object {obj_id} is not a JSON object")
         if require_diameter and not float(entry.get("diameter", 0)) > 0:
             raise BopFormatError(f"{path}: object {obj_id} has no positive 'diameter'")
+        if problem := symmetry_problem({k: entry[k] for k in SYMMETRY_KEYS if k in entry}):
+            raise BopFormatError(f"{path}: object {obj_id}: {problem}")
     return info
 
 

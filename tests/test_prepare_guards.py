@@ -75,3 +75,17 @@ def test_out_through_a_symlink_to_an_input_is_refused(bop, tmp_path, capsys):
                       "--out", link)
     assert code == 2 and f"--out {link} is an input of models_info.json" in text, text
     assert _files(bop) == before and link.is_symlink()
+
+
+def test_zero_symmetry_axis_in_models_info_is_refused(bop, tmp_path, capsys):
+    info = bop / "models" / "models_info.json"
+    data = json.loads(info.read_text())
+    data["2"]["symmetries_continuous"] = [{"axis": [0, 0, 0], "offset": [0, 0, 0]}]
+    info.write_text(json.dumps(data))
+    before = _files(bop)
+    out = tmp_path / "q.h5"
+    code, text = _run(capsys, "--dataset", "bop", "--root", bop, "--size", "64", "--out", out)
+    assert code == 2 and text.count("\n") == 1, text
+    assert f"{info}: object 2: symmetries_continuous[0]: axis [0, 0, 0] is not a finite, " \
+        f"non-zero 3-vector" in text
+    assert _files(bop) == before and not list(tmp_path.glob("q.h5*"))

@@ -93,6 +93,18 @@ def test_out_equal_to_another_input_is_refused(tmp_path, capsys, which):
     assert not victim.with_name(victim.name + ".partial").exists()
 
 
+def test_zero_symmetry_axis_in_models_info_is_refused(tmp_path, capsys):
+    (tmp_path / "models").mkdir()
+    write_box(tmp_path / "models" / "obj_000001.ply")
+    info = tmp_path / "models" / "models_info.json"
+    info.write_text(json.dumps({"1": {"diameter": 78.1, "symmetries_continuous": [
+        {"axis": [0, 0, 0], "offset": [0, 0, 0]}]}}))
+    out = tmp_path / "bank.h5"
+    code, text = _main(["--models", tmp_path / "models", *TINY, "--out", out], capsys)
+    assert code == 2 and f"{info}" in text and "axis [0, 0, 0] is not a finite" in text, text
+    assert _nothing_left(out)
+
+
 def test_models_folder_without_models_info_warns_by_name(tmp_path, capsys):
     (tmp_path / "models").mkdir()
     write_box(tmp_path / "models" / "obj_000001.ply")
