@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .exceptions import BankError
+from .exceptions import BankError, NotABankError
 from .features import FeatureSet
 from .h5util import attr_str, open_h5, read_json
 from .header import Header, check_header, read_header  # noqa: F401 (the header API)
@@ -37,14 +37,29 @@ class Bank:
         self._h5: h5py.File | None = None
         self._pid = -1
         h5 = self._file()
-        self.objects, self._row_start, self._row_count = read_objects(h5["objects"])
+        self.objects, self._row_start, self._row_count = self._tables(h5)
         self.fields = tuple(h5[self.kind].keys())
-        self.config = read_json(h5["meta"], "config")
-        self.versions = read_json(h5["meta"], "versions")
         self.producer = attr_str(h5, "producer", "")
         self.created_utc = attr_str(h5, "created_utc", "")
         self.depth_scale_mm = (float(h5[self.kind]["depth"].attrs["depth_scale_mm"])
                                if "depth" in self.fields else None)
+
+    def _tables(self, h5: h5py.File):
+        """The objects table and /meta; a damaged one is a BankError naming the file and the
+        dataset (``info`` printed a JSONDecodeError traceback, eval did not name the bank)."""
+        where = "/objects"
+        try:
+            tables = read_objects(h5["objects"])
+            where = "/meta/config"
+            self.config = read_json(h5["meta"], "config")
+            where = "/meta/versions"
+            self.versions = read_json(h5["meta"], "versions")
+        except (KeyError, ValueError, TypeError) as err:
+            self.close()
+            raise NotABankError(f"{self.path}: {where} is unreadable or not valid ("
+                                f"{type(err).__name__}: {err}); run python -m template_bank "
+                                f"validate {self.path}") from None
+        return tables
 
     # ------------------------------------------------------------ handle per process
     def _file(self) -> h5py.File:
