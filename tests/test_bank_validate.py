@@ -104,6 +104,18 @@ def blender_frame(h5):
     h5.attrs["camera_convention"] = "blender"
 
 
+def zero_axis(h5):
+    h5["objects"]["symmetry"][1] = '{"symmetries_continuous": [{"axis": [0, 0, 0]}]}'
+
+
+def same_key(names, group="templates"):
+    """Row 1 takes row 0's key: the same view (or instance) twice."""
+    def fn(h5):
+        for name in names:
+            h5[group][name][1] = h5[group][name][0]
+    return fn
+
+
 CORPUS = [
     ("complete false", lambda h5: h5.attrs.__setitem__("complete", False), "'complete' is false"),
     ("complete missing", lambda h5: h5.attrs.__delitem__("complete"), "'complete' is missing"),
@@ -134,6 +146,10 @@ CORPUS = [
     ("extra dataset", extra_dataset, "/templates/surprise: not part of schema 1.1.0"),
     ("convention", blender_frame, "'camera_convention' is 'blender', the contract says 'opencv'"),
     ("config", lambda h5: h5["meta"].__delitem__("config"), "/meta/config is missing"),
+    ("zero symmetry axis", zero_axis,
+     "/objects/symmetry[1] (obj 2): symmetries_continuous[0]: axis [0, 0, 0] is not"),
+    ("duplicate row key", same_key(["view_id", "view_dir", "R_m2c", "t_m2c", "rgb", "mask"]),
+     "/templates rows 0 and 1 have the same row key (obj_id=1, level=1, view_id="),
     ("empty", lambda h5: [h5["templates"][n].resize(0, axis=0) for n in h5["templates"]]
      + [h5["templates"].attrs.__setitem__("rows_committed", 0)], "/templates has no rows"),
 ]
@@ -184,6 +200,8 @@ QUERY_CORPUS = [
      "/queries/visib_fract[2]: 0.900 but mask_visib / mask = 0.5"),
     ("fraction range", set_row("visib_fract", 1, 1.5, group="queries"),
      "/queries/visib_fract[1]: outside [0, 1]"),
+    ("duplicate instance", same_key(["scene_id", "im_id", "inst_id"], group="queries"),
+     "/queries rows 0 and 1 have the same row key (obj_id=1, scene_id="),
     ("float rgb", replace("rgb", lambda a: a.astype(np.float32) / 255, group="queries"),
      "/queries/rgb: dtype float32, the contract says uint8"),
 ]
@@ -217,6 +235,33 @@ def test_cli_exit_codes_and_messages(bank, tmp_path):
     assert bad.returncode == 1 and "/templates/R_m2c[4]: not a rotation" in bad.stderr
     assert run("validate").returncode == 2
     assert run("info", tmp_path / "absent.h5").returncode == 1
+
+
+@pytest.mark.parametrize("limit", ["0", "-1"])
+def test_max_problems_below_one_is_refused_not_ok(bank, limit):
+    mutate(bank, set_row("t_m2c", 8, [np.nan, 0, 400]))
+    before = bank.read_bytes()
+    run = subprocess.run([sys.executable, "-m", "template_bank", "validate", "--max-problems",
+                          limit, str(bank)], capture_output=True, text=True)
+    assert run.returncode == 2 and "OK" not in run.stdout, run.stdout
+    assert f"--max-problems: must be at least 1, got {limit}" in run.stderr
+    with pytest.raises(ValueError, match="max_problems must be at least 1"):
+        tb.validate_bank(bank, max_problems=int(limit))
+    assert bank.read_bytes() == before
+
+
+@pytest.mark.parametrize("where,fn", [("/meta/config", lambda h5: h5["meta"]["config"].__setitem__(
+    (), "{not json")), ("/objects", zero_axis)])
+def test_info_on_a_damaged_table_is_one_line_naming_the_bank(bank, where, fn):
+    mutate(bank, fn)
+    before = bank.read_bytes()
+    run = subprocess.run([sys.executable, "-m", "template_bank", "info", str(bank)],
+                         capture_output=True, text=True)
+    assert run.returncode == 1 and "Traceback" not in run.stderr, run.stderr
+    assert run.stderr.count("\n") == 1 and f"{bank}: {where} is unreadable" in run.stderr
+    with pytest.raises(tb.NotABankError, match=where):  # what eval and index then report
+        tb.load_bank(bank)
+    assert bank.read_bytes() == before
 
 
 def test_cli_closed_stdout_exits_quietly(bank):
