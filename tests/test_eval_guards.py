@@ -100,11 +100,25 @@ def test_previous_report_replaced_only_with_overwrite_and_only_its_files(setup, 
     assert (out / "notes.md").read_text() == "mine" and (out / "metrics.json").is_file()
 
 
+def _broken(row, how):
+    if how == "scale":
+        return row * 1.5
+    if how == "other":
+        return np.roll(row, 1)  # still a unit vector
+    if how == "behind":
+        return row * np.array([1, 1, -1])
+    return np.full(row.shape, how)
+
+
 @pytest.mark.parametrize("which,name,row,value", [
     ("bank", "view_dir", 3, np.nan),
     ("queries", "view_dir", 4, "scale"),
     ("bank", "R_m2c", 2, np.nan),
     ("queries", "R_m2c", 5, "scale"),
+    # what only the validator used to check (a bank it called INVALID scored 96.9 %): a unit
+    # view_dir that the pose does not give, an object behind the camera
+    ("bank", "view_dir", 1, "other"),
+    ("queries", "t_m2c", 2, "behind"),
 ])
 def test_bad_geometry_refused_naming_file_dataset_row(setup, tmp_path, capsys, which, name,
                                                       row, value):
@@ -114,7 +128,7 @@ def test_bad_geometry_refused_naming_file_dataset_row(setup, tmp_path, capsys, w
     with h5py.File(target, "r+") as f:
         kind = "templates" if which == "bank" else "queries"
         d = f[kind][name]
-        d[row] = d[row] * 1.5 if value == "scale" else np.full(d.shape[1:], value)
+        d[row] = _broken(d[row], value)
     out = tmp_path / "ev"
     assert eval_main(_args(run, local, [lq], out)) == 2
     err = capsys.readouterr().err

@@ -1,44 +1,33 @@
 """Input checks of ``matcher.eval`` run before any compute, each naming file, dataset and row.
 
-The bank validator (``python -m template_bank validate``) checks the same geometry and much more,
-but reads every image; these checks read only the pose columns, so they cost milliseconds even on
-T-LESS banks and can run on every evaluation. They catch what would otherwise surface as a lower
+The pose checks are the bank validator's own (``template_bank.validate.pose_problems``; the
+validator also reads every image): run on the pose columns only, they cost milliseconds even on
+T-LESS banks and run on every evaluation. They catch what would otherwise surface as a lower
 Acc15 or a "mean pose error nan" after the whole run: NaN / inf poses, cameras or viewing
-directions, rotations that are not rotations, viewing directions that are not unit vectors.
+directions, rotations that are not rotations, objects behind the camera, viewing directions that
+the pose does not give.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from template_bank.validate import ROT_ATOL, VIEW_DIR_ATOL
+from template_bank.validate import POSE_COLUMNS, pose_problems
 
 
 class InputError(ValueError):
     """A bad input file or argument (exit 2)."""
 
 
-def _first_bad(path, kind: str, name: str, bad: np.ndarray, what: str) -> None:
-    if bad.any():
-        raise InputError(f"{path}: /{kind}/{name}[{int(np.flatnonzero(bad)[0])}] {what} "
-                         f"({int(bad.sum())} bad row(s))")
-
-
 def check_geometry(bank) -> None:
-    """Finite R_m2c / t_m2c / K / view_dir, R_m2c a rotation, view_dir of unit norm."""
-    cols = {name: np.asarray(bank.read(name), np.float64)
-            for name in ("R_m2c", "t_m2c", "K", "view_dir")}
-    for name, a in cols.items():
-        _first_bad(bank.path, bank.kind, name, ~np.isfinite(a.reshape(len(a), -1)).all(1),
-                   "contains NaN or inf")
-    R = cols["R_m2c"]
-    ortho = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(R) if len(R) else np.ones(0)
-    _first_bad(bank.path, bank.kind, "R_m2c", (ortho > ROT_ATOL) | (np.abs(det - 1) > ROT_ATOL),
-               "is not a rotation (R R^T != I or det != 1)")
-    norm = np.linalg.norm(cols["view_dir"], axis=1)
-    _first_bad(bank.path, bank.kind, "view_dir", np.abs(norm - 1) > VIEW_DIR_ATOL,
-               "is not a unit vector")
+    """The validator's pose checks (``template_bank.validate.pose_problems``: finite poses,
+    rotations, z > 0, pinhole K, view_dir given by the pose), on the pose columns only."""
+    cols = {name: np.asarray(bank.read(name), np.float64) for name in POSE_COLUMNS}
+    diameter = {o.obj_id: o.diameter_mm for o in bank.objects}
+    diameters = np.array([diameter.get(int(i), np.nan) for i in bank.read("obj_id")])
+    rows = np.arange(len(bank))
+    for problem in pose_problems(cols, rows, diameters, bank.kind, bank.image_size):
+        raise InputError(f"{bank.path}: /{bank.kind}/{problem}")
 
 
 def parse_objects(text: str | None) -> list[int] | None:
