@@ -90,6 +90,30 @@ def test_a_lone_metrics_log_is_never_replaced_silently(tmp_path, tiny, capsys):
     assert main(args + ["--overwrite"]) == 0 and (out / "model.safetensors").is_file()
 
 
+@pytest.mark.parametrize("option", ["--templates", "--queries"])
+def test_resume_with_other_banks_is_refused_naming_both(tmp_path, tiny, trained, capsys,
+                                                        option):
+    d, t, q = tiny
+    out = tmp_path / "run"
+    shutil.copytree(trained, out)
+    other = trainbanks.write(tmp_path / "other.h5", (3,), 32, level=1,
+                             queries=option == "--queries", seed=9)
+    given = {"--templates": [t], "--queries": [q]}
+    given[option] = [str(other)]
+    before = _snapshot(out)
+    args = ["--templates", *given["--templates"], "--queries", *given["--queries"], "--out",
+            str(out), *FAST, "epochs=2", "--resume"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"--resume: {option} {other} are not the banks the run in {out} was trained on" \
+        in err and (t if option == "--templates" else q) in err, err
+    assert _snapshot(out) == before
+    moved = tmp_path / "moved.h5"  # the same bank under another name resumes
+    shutil.copy(t, moved)
+    assert main(["--templates", str(moved), "--queries", q, "--out", str(out), *FAST,
+                 "epochs=2", "--resume"]) == 0
+
+
 @pytest.mark.parametrize("pair", ["batch_size=0", "epochs=-1", "lr=-0.001", "tau=0",
                                   "augment=yes", "workers=1.5"])
 def test_bad_config_values_refused_naming_the_key(tmp_path, tiny, capsys, pair):

@@ -4,6 +4,7 @@ validation Acc15 (the one chosen on the validation objects)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from pathlib import Path
@@ -17,6 +18,43 @@ from matcher.nets import checkpoint as ckpt
 if TYPE_CHECKING:
     from matcher.training.loop import Learner
     from matcher.training.setup import Processes, TrainingData
+
+
+# option -> the key of config.json that records its banks' checksums, {path: sha256}
+BANK_OPTIONS = {"templates": "banks", "queries": "queries", "val_templates": "val_templates",
+                "val_queries": "val_queries"}
+
+
+@functools.lru_cache(maxsize=64)
+def _sha256(path: str, size: int, mtime_ns: int) -> str:
+    return ckpt.sha256_file(path)
+
+
+def bank_sha256(path: str) -> str:
+    """sha256 of a bank, computed once per run (the resume check and every save use it)."""
+    st = Path(path).stat()
+    return _sha256(str(path), st.st_size, st.st_mtime_ns)
+
+
+def bank_record(args) -> dict:
+    """{config key: {path: sha256}} of the run's banks, as every checkpoint records them."""
+    return {key: {p: bank_sha256(p) for p in getattr(args, opt)}
+            for opt, key in BANK_OPTIONS.items()}
+
+
+def check_resume_banks(args, record: dict) -> None:
+    """``--resume`` with other banks would train on them and config.json would forget the
+    first ones' objects: refused, naming both (compared by content, so a moved bank is fine)."""
+    given = bank_record(args)
+    for opt, key in BANK_OPTIONS.items():
+        if key not in record:  # a run saved before the checksums were recorded
+            continue
+        if sorted(record[key].values()) != sorted(given[key].values()):
+            flag = "--" + opt.replace("_", "-")
+            raise ckpt.CheckpointError(
+                f"--resume: {flag} {' '.join(given[key]) or '(none)'} are not the banks the "
+                f"run in {args.out} was trained on ({' '.join(record[key]) or 'none'}, by "
+                f"sha256); resume with those, or start a new run in another --out")
 
 
 def log_line(path: Path, record: dict) -> None:
@@ -68,10 +106,7 @@ class RunDir:
         self.record = {"train": cfg, "world": procs.world, "pair_objects": data.pair_objs,
                        "val_objects": val_objects}
         if self.master:  # checksums of the training banks, recorded with every checkpoint
-            self.record["banks"] = {p: ckpt.sha256_file(p) for p in args.templates}
-            self.record["queries"] = {p: ckpt.sha256_file(p) for p in args.queries}
-            self.record["val_templates"] = {p: ckpt.sha256_file(p) for p in args.val_templates}
-            self.record["val_queries"] = {p: ckpt.sha256_file(p) for p in args.val_queries}
+            self.record.update(bank_record(args))
 
     def log(self, rec: dict) -> None:
         log_line(self.metrics, rec)

@@ -23,6 +23,7 @@ from matcher.nets.models import MODEL_DEFAULTS, MODELS
 from matcher.training.config import ConfigError, resolve
 from matcher.training.config import check as check_config
 from matcher.training.pairs import pair_queries, template_table
+from matcher.training.run_dir import check_resume_banks
 from template_bank import Bank, BankError
 
 
@@ -35,6 +36,7 @@ def resolve_config(args, out: Path) -> dict:
             raise ckpt.CheckpointError(f"--resume: {out} has no state.pt (nothing to resume)")
         if note := ckpt.verify(out):  # weights and state of one save, or refused
             print(f"warning: {note}", file=sys.stderr)
+        check_resume_banks(args, ckpt.read_config(out))
         config_file = str(out / "config.json")
     cfg = resolve(config_file, args.overrides)
     check_config(cfg)
