@@ -69,9 +69,12 @@ def run_report_cli(prog: str, out: Path, work, bad_input: tuple) -> int:
         drop_partial(out, prog)
         return f"nothing written to {out}"
 
-    rc = run_cli(prog, work, bad_input=bad_input, on_interrupt=interrupted)
-    if rc != EXIT_OK:
-        drop_partial(out, prog)
+    rc = EXIT_FAILED
+    try:  # an unforeseen error (a traceback) must not leave the partial folder either
+        rc = run_cli(prog, work, bad_input=bad_input, on_interrupt=interrupted)
+    finally:
+        if rc != EXIT_OK:
+            drop_partial(out, prog)
     return rc
 
 

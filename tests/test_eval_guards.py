@@ -201,3 +201,18 @@ def test_interrupt_inside_start_report_leaves_no_partial(tmp_path, monkeypatch):
     (foreign / "notes.txt").write_text("mine")
     guard.drop_partial(out)  # another tool's folder stays
     assert (foreign / "notes.txt").exists()
+
+
+def test_an_unforeseen_error_leaves_no_partial_report(tmp_path):
+    """A traceback (a bug) still removes the tool's own OUT.partial; nothing half-written."""
+    from matcher import guard
+
+    out = tmp_path / "ev"
+
+    def work():
+        guard.start_report(out)
+        raise IndexError("a bug")
+
+    with pytest.raises(IndexError):
+        guard.run_report_cli("matcher.eval", out, work, bad_input=(ValueError,))
+    assert not guard.partial_dir(out).exists() and not out.exists()

@@ -255,3 +255,21 @@ def test_precision_of_a_first_indexing_is_recorded(setup, tmp_path):
         assert b.features.extractor == "base+bf16"
     top = json.loads((out / "poses.json").read_text())[0]
     assert top["template_row"] == setup["row"]  # bf16 templates still find the pasted one
+
+
+@pytest.mark.parametrize("case", ["empty list", "all below --min-score"])
+def test_no_detection_left_is_an_empty_result_not_an_error(setup, tmp_path, capsys, case):
+    dets = tmp_path / "d.json"
+    dets.write_text("[]" if case == "empty list" else setup["dets"].read_text())
+    before = dets.read_bytes()
+    out = tmp_path / "none"
+    argv = ["--checkpoint", setup["run"], "--bank", setup["bank"], "--bop", str(setup["split"]),
+            "--detections", str(dets), "--out", str(out), "--quiet", "--cache-dir",
+            str(tmp_path), "--min-score", "0" if case == "empty list" else "0.95"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert f"{dets}: no detection with score >= --min-score" in err and "Traceback" not in err
+    assert load_results_csv(out / "results.csv") == []
+    assert json.loads((out / "poses.json").read_text()) == []
+    assert json.loads((out / "timing.json").read_text())["detections"] == 0
+    assert not (tmp_path / "none.partial").exists() and dets.read_bytes() == before

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -143,6 +144,9 @@ def plan(args) -> list[dict]:
             raise PredictError(f"{args.detections}: entry {i}: category_id {d.obj_id} is not in "
                                f"the banks (objects {sorted(have)}); use --any-object")
         by_image[(d.scene_id, d.im_id)].append(d)
+    if not by_image:  # an empty result, not an error: a detector may find nothing
+        print(f"warning: {args.detections}: no detection with score >= --min-score "
+              f"{args.min_score:g}: the results are empty", file=sys.stderr)
     images = []
     for (scene_id, im_id), dets in sorted(by_image.items()):
         path, K = _frame(split, scene_id, im_id)
@@ -223,7 +227,7 @@ def predict(args) -> tuple[Path, int]:
         timings += tim
     save_results_csv(tmp / "results.csv", rows)
     save_poses_json(tmp / "poses.json", records)
-    split = {k: float(np.median([t[k] for t in timings])) for k in timings[0]}
+    split = {k: float(np.median([t[k] for t in timings])) for k in (timings or [{}])[0]}
     (tmp / "timing.json").write_text(json.dumps(
         {"detections": len(timings), "median_s": split, "total_median_s": sum(split.values()),
          "checkpoint": str(args.checkpoint), "banks": [str(b) for b in predictor.banks]},
