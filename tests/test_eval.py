@@ -275,3 +275,47 @@ def test_ground_truth_template_matches_the_inplane_variant():
     assert Evaluation.gt_template(ev, dirs[4], 1) == 3  # by view: the first of that view
     table.inplane_deg = np.zeros(6)  # no in-plane variants: by viewing direction only
     assert Evaluation.gt_template(ev, dirs[0], 1, rot_z(-95.0) @ R1) == 0
+
+
+def _with_delta(run, tmp_path, delta) -> str:
+    """A copy of ``run`` whose config records Sim*'s delta (as scripts/export_frozen.py does)."""
+    import shutil
+
+    dst = tmp_path / f"run_delta{delta}"
+    shutil.copytree(run, dst)
+    cfg = json.loads((dst / "config.json").read_text())
+    (dst / "config.json").write_text(json.dumps({**cfg, "search": {"delta": delta}}))
+    (dst / "checkpoint.json").unlink()  # the manifest's config hash no longer holds
+    return str(dst)
+
+
+def test_the_checkpoints_delta_is_the_default_and_delta_overrides_it(setup, tmp_path, capsys):
+    from matcher.evaluation.estimator import PoseEstimator
+
+    d, bank, q, other, run = setup
+    local = _copy(bank, tmp_path)
+    run9 = _with_delta(run, tmp_path, 0.9)
+
+    def acc(*args):
+        out = tmp_path / f"r{len(list(tmp_path.iterdir()))}"
+        assert eval_main(["--bank", str(local), "--queries", q, "--out", str(out),
+                          "--no-progress", "--figures", "0", "--reindex", *args]) == 0
+        return json.loads((out / "metrics.json").read_text())
+
+    plain, high = acc("--checkpoint", run), acc("--checkpoint", run9)
+    same = acc("--checkpoint", run9, "--delta", "0.2")
+    assert same["acc15"] == plain["acc15"]
+    assert high["acc15"] != plain["acc15"]  # at 0.9 most random cells count as occluded
+    # --ablations honours the base delta: its first variant is Sim* at the checkpoint's 0.9
+    abl = acc("--checkpoint", run9, "--ablations", "--deltas", "0.2")
+    assert abl["sets"]["q"]["variants"]["Sim* (M, O)"]["acc15"] == high["acc15"]
+    assert abl["sets"]["q"]["variants"]["delta=0.2"]["acc15"] == plain["acc15"]
+    assert PoseEstimator(run9, [local]).delta == 0.9
+    assert PoseEstimator(run9, [local], delta=0.1).delta == 0.1
+    for bad in (["--delta", "7"], ["--ablations", "--deltas", "0,1.5"]):
+        out = tmp_path / "bad"
+        assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
+                          str(out), "--no-progress", *bad]) == 2
+        assert "[0, 1)" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(ValueError, match="delta 2"):
+        PoseEstimator(run, [local], delta=2)

@@ -86,7 +86,41 @@ def test_output_shapes_and_grid(name, shape):
         model(torch.rand(1, 3, 64, 64))
 
 
-@pytest.mark.parametrize("name,channels", [("lite0-raw", 40), ("lite2-raw", 48)])
+def test_two_depth_raw_features_are_the_trunks_blocks_4_and_7():
+    """lite0-raw7: blocks 4 (40 ch, 28x28) and 7 (80 ch, 14x14 upsampled) of the ImageNet
+    trunk, concatenated; lite0-raw7n: each part at unit norm per cell, so that the cosine of
+    two cells is the mean of the parts' cosines."""
+    import torch.nn.functional as F
+    from efficientnet_lite_pytorch import EfficientNet
+
+    ref = EfficientNet.from_name("efficientnet-lite0")
+    ref.load_state_dict(lite.imagenet_state_dict("lite0"))
+    ref.eval()
+    raw7, raw7n = build_model("lite0-raw7").eval(), build_model("lite0-raw7n").eval()
+    assert raw7.trunk.channels == (40, 80) and len(raw7.trunk.blocks) == 8
+    x = torch.rand(2, 3, 224, 224, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        h = ref._swish(ref._bn0(ref._conv_stem(raw7.normalize(x))))
+        outs = []
+        for block in ref._blocks[:8]:
+            h = block(h)
+            outs.append(h)
+        a, b = raw7(x), raw7n(x)
+    up = F.interpolate(outs[7], size=(28, 28), mode="bilinear", align_corners=False)
+    torch.testing.assert_close(a, torch.cat([outs[4], up], 1), atol=1e-4, rtol=1e-3)
+    torch.testing.assert_close(b, torch.cat([F.normalize(outs[4], dim=1),
+                                             F.normalize(up, dim=1)], 1), atol=1e-4, rtol=1e-3)
+    # cos of the concatenation of two unit parts = the mean of the parts' cosines
+    cos = F.cosine_similarity(b[0], b[1], dim=0)
+    parts = (F.cosine_similarity(b[0, :40], b[1, :40], dim=0)
+             + F.cosine_similarity(b[0, 40:], b[1, 40:], dim=0)) / 2
+    torch.testing.assert_close(cos, parts, atol=1e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="stride-16 cut"):
+        lite.LiteTrunk(imagenet=False, last_s16=4)
+
+
+@pytest.mark.parametrize("name,channels", [("lite0-raw", 40), ("lite0-raw7", 120),
+                                           ("lite0-raw7n", 120), ("lite2-raw", 48)])
 def test_raw_has_no_head_and_fixed_channels(name, channels):
     with pytest.raises(ValueError, match=f"{channels} channels"):
         build_model(name, feature_dim=16, imagenet=False)

@@ -29,6 +29,7 @@ from matcher.evaluation.evaluator import Evaluation
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.nets.image_input import fit, size_message, to_tensor
 from matcher.search.query_rotation import rotate_images, unrotate
+from matcher.search.similarity import check_delta
 
 RESIZE_HOW = "pass resize=True to resize"
 
@@ -47,12 +48,14 @@ class Hypothesis:
 class PoseEstimator:
     def __init__(self, checkpoint, banks, *, device: str = "cpu", objects=None,
                  resize: bool = False, progress: bool = False, precision: str = "float32",
-                 query_rotations=(0.0,)):
+                 query_rotations=(0.0,), delta: float | None = None):
         """``progress``: a tqdm bar while a bank's missing features are computed, in
-        ``precision`` (``matcher.nets.inference``; banks that have them are used as they are)."""
+        ``precision`` (``matcher.nets.inference``; banks that have them are used as they are).
+        ``delta``: Sim*'s occlusion threshold (default: the checkpoint's, else the paper's)."""
         self._ev = Evaluation(checkpoint, [str(b) for b in banks], device=device,
                               progress=progress, objects=objects, resize=resize, how=RESIZE_HOW,
                               precision=precision, query_rotations=query_rotations)
+        self.delta = self._ev.delta if delta is None else check_delta(delta, "delta")
         self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
         self._obj_ids = sorted(int(o) for o in np.unique(self._ev.templates.obj))
@@ -102,7 +105,7 @@ class PoseEstimator:
             raise ValueError(f"features of {len(feats)} crops given, expected one per query "
                              f"rotation ({len(ev.rotations)}): pass features(crop_rgb)")
         rows = ev.index.rows_of([obj_id]) if obj_id is not None else ev.search_rows
-        hits = ev.index.topk(feats, k, rows=rows)
+        hits = ev.index.topk(feats, k, rows=rows, delta=self.delta)
         # the best k (template, rotation) pairs over all rotations, a template once
         order = np.argsort(-hits.scores, axis=None, kind="stable")
         best: dict[int, tuple[float, float]] = {}

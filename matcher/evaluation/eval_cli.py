@@ -41,7 +41,7 @@ from matcher.nets.checkpoint import CheckpointError, read_config
 from matcher.nets.image_input import check_size
 from matcher.search.feature_store import RESIZE_HOW
 from matcher.search.query_rotation import parse_rotations
-from matcher.search.similarity import DEFAULT_DELTA
+from matcher.search.similarity import DEFAULT_DELTA, check_delta
 from template_bank import BankError
 
 PROTOCOLS = {"all-objects": "search over the templates of every object of the test group",
@@ -72,8 +72,9 @@ def parse_args(argv=None):
     ap.add_argument("--ablations", action="store_true",
                     help="also without M, without O, both, and a delta sweep")
     ap.add_argument("--deltas", default="0,0.1,0.3,0.4", help="delta sweep of --ablations")
-    ap.add_argument("--delta", type=float, default=DEFAULT_DELTA,
-                    help="occlusion threshold of Sim*")
+    ap.add_argument("--delta", type=float, default=None,
+                    help="occlusion threshold of Sim*, a cosine in [0, 1) (default: the one "
+                         f"the checkpoint records, else {DEFAULT_DELTA})")
     ap.add_argument("--figures", type=int, default=8, help="rows of the qualitative grid")
     ap.add_argument("--vsd", action="store_true", help="VSD error per query (T-LESS metric; "
                                                        "needs --models)")
@@ -102,13 +103,15 @@ def parse_args(argv=None):
     return ap.parse_args(argv)
 
 
-def _variants(args, is_global: bool) -> list[Variant]:
+def _variants(args, is_global: bool, delta: float) -> list[Variant]:
+    """``delta``: ``--delta``, else the checkpoint's (``Evaluation.delta``)."""
     if is_global:  # one cosine per pair: the mask / occlusion switches do not apply
         return [Variant("cosine (global)")]
+    delta = delta if args.delta is None else args.delta
     if not args.ablations:
-        return [Variant(delta=args.delta)]
+        return [Variant(delta=delta)]
     deltas = [float(x) for x in args.deltas.split(",") if x.strip()]
-    return ablation_variants(deltas)
+    return ablation_variants(deltas, delta)
 
 
 def _vsd_errors(ev: Evaluation, qbank, pred: dict, models_dir: Path) -> np.ndarray:
@@ -231,7 +234,7 @@ def evaluate(args) -> Path:
                  "warnings": set_warnings(label, q_obj, searched, protocol == "known-object",
                                           results["trained_objects"]),
                  "variants": {}}
-        for k, variant in enumerate(_variants(args, ev.model.is_global)):
+        for k, variant in enumerate(_variants(args, ev.model.is_global, ev.delta)):
             ts = time.perf_counter()
             pred = ev.run(qbank, rows, feats, variant, protocol == "known-object",
                           with_translation=k == 0, group=args.group)
@@ -268,9 +271,15 @@ def _preflight(args, out: Path):
     if args.batch < 1:
         raise inputs.InputError(f"--batch {args.batch}: must be >= 1")
     try:  # parsed again per query set; a bad token must fail now, not after the first set
-        _variants(args, False)
+        deltas = [float(x) for x in args.deltas.split(",") if x.strip()]
     except ValueError as err:
         raise inputs.InputError(f"--deltas {args.deltas!r}: {err}") from None
+    try:
+        for d in ([] if args.delta is None else [args.delta]) + (deltas if args.ablations
+                                                                  else []):
+            check_delta(d, "--delta" if d == args.delta else "--deltas value")
+    except ValueError as err:
+        raise inputs.InputError(str(err)) from None
     objects = inputs.parse_objects(args.objects)
     tbanks = inputs.open_banks(args.bank, "--bank")
     have = inputs.bank_objects(tbanks)

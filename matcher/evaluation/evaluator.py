@@ -29,7 +29,7 @@ import torch
 from matcher.data.template_table import TemplateTable
 from matcher.evaluation.metrics import query_errors
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
-from matcher.nets.checkpoint import load_model
+from matcher.nets.checkpoint import load_model, read_config
 from matcher.nets.image_input import check_size, fit, to_tensor
 from matcher.search.coarse_fine import plan_from_poses
 from matcher.search.feature_store import RESIZE_HOW, checkpoint_sha, index_bank
@@ -40,7 +40,7 @@ from matcher.search.query_rotation import (
     unrotate,
 )
 from matcher.search.search_index import SearchIndex
-from matcher.search.similarity import DEFAULT_DELTA
+from matcher.search.similarity import DEFAULT_DELTA, check_delta
 from template_bank import Bank, BankError
 
 
@@ -62,13 +62,27 @@ class Variant:
                 "delta": self.delta}
 
 
-def ablation_variants(deltas=(0.0, 0.1, 0.3, 0.4)) -> list[Variant]:
-    """The paper's ablations: without O (Sim, Eq. 4), without M, without both, a delta sweep."""
-    out = [Variant(), Variant("no O (Sim)", use_occlusion=False),
-           Variant("no M", use_mask=False), Variant("no M, no O", False, False)]
-    out += [Variant(f"delta={d:g}", delta=float(d)) for d in deltas
-            if abs(d - DEFAULT_DELTA) > 1e-9]
+def ablation_variants(deltas=(0.0, 0.1, 0.3, 0.4), delta: float = DEFAULT_DELTA
+                      ) -> list[Variant]:
+    """The paper's ablations: without O (Sim, Eq. 4), without M, without both (all at
+    ``delta``), and a delta sweep (its values other than ``delta``)."""
+    out = [Variant(delta=delta), Variant("no O (Sim)", use_occlusion=False, delta=delta),
+           Variant("no M", use_mask=False, delta=delta),
+           Variant("no M, no O", False, False, delta=delta)]
+    out += [Variant(f"delta={d:g}", delta=float(d)) for d in deltas if abs(d - delta) > 1e-9]
     return out
+
+
+def checkpoint_delta(checkpoint) -> float:
+    """Sim*'s occlusion threshold a checkpoint was chosen with (``config.json`` ``search.delta``,
+    written by ``scripts/export_frozen.py``), else the paper's ``DEFAULT_DELTA``."""
+    search = read_config(checkpoint).get("search") or {}
+    if "delta" not in search:
+        return DEFAULT_DELTA
+    try:
+        return check_delta(search["delta"], "search.delta")
+    except (TypeError, ValueError) as err:
+        raise EvalError(f"{checkpoint}: config.json: {err}") from None
 
 
 def _features(model, sha: str, path: str, reindex: bool, progress: bool, resize: bool, how: str,
@@ -127,6 +141,7 @@ class Evaluation:
         self.resize, self.how = resize, how
         self.model = load_model(checkpoint, map_location=device).to(device)
         self.sha = checkpoint_sha(checkpoint)
+        self.delta = checkpoint_delta(checkpoint)  # the default of every search below
         self.batch = batch
         self.progress = progress
         maps, masks, banks, fsets = [], [], [], []

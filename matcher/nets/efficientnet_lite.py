@@ -23,6 +23,10 @@ occlusion mask). Registered variants (``matcher.nets.models.MODELS``):
   than the 1x1 head, see the shipped model's card).
 * ``lite0-raw``: stage-3 features as they are (C = 40, no head, nothing trained): the floor any
   training must beat (the issue's "frozen ImageNet Lite0" column).
+* ``lite0-raw7`` / ``lite0-raw7n``: the frozen trunk at two depths, no head, nothing trained:
+  stage 3 (40 ch) and stage 4's end (block 7, 80 ch, stride 16, upsampled to 28x28),
+  concatenated (C = 120); ``-n`` scales each part to unit norm per cell first, so that Sim*'s
+  cosine is the mean of the two depths' cosines instead of being dominated by the larger one.
 * ``lite0-global`` (224 -> D): the same trunk features, global average pool, BatchNorm1d
   (centring: see ``models.Lite0Global``), FC 256, ReLU, FC D: the global baseline on the same
   backbone.
@@ -117,7 +121,8 @@ class LiteTrunk(nn.Module):
     "lite2"); returns (stride-8, stride-16) feature maps, or the stride-8 one only
     (``s16=False``: the later blocks are not built)."""
 
-    def __init__(self, s16: bool = True, imagenet: bool = True, variant: str = "lite0"):
+    def __init__(self, s16: bool = True, imagenet: bool = True, variant: str = "lite0",
+                 last_s16: int | None = None):
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"unknown EfficientNet-Lite variant {variant!r}; known: "
@@ -131,11 +136,16 @@ class LiteTrunk(nn.Module):
             if missing:
                 raise RuntimeError(f"{imagenet_weights_file(variant)}: weights do not fit "
                                    f"EfficientNet-{variant.title()} (missing {missing[:3]})")
-        last = v.last_s16 if s16 else v.last_s8
+        # last_s16: an earlier cut of the stride-16 part (lite0 block 7 ends stage 4, 80 ch)
+        last = (last_s16 or v.last_s16) if s16 else v.last_s8
+        if s16 and not v.last_s8 < last <= v.last_s16:
+            raise ValueError(f"EfficientNet-{variant.title()}: the stride-16 cut must be a "
+                             f"block in {v.last_s8 + 1}..{v.last_s16}, got {last}")
         # Lite models use ReLU6 everywhere (net._swish is nn.ReLU6 for "efficientnet-lite*")
         self.stem = nn.Sequential(net._conv_stem, net._bn0, net._swish)
         self.blocks = nn.ModuleList(net._blocks[:last + 1])
-        self.channels = v.channels if s16 else v.channels[:1]
+        s16_ch = v.channels[1] if last == v.last_s16 else net._blocks[last]._bn2.num_features
+        self.channels = (v.channels[0], s16_ch) if s16 else v.channels[:1]
 
     def prefix(self, x):
         """Stem + blocks up to the last stride-8 one: the stride-8 map (40 / 48 channels)."""

@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from matcher.nets.efficientnet_lite import VARIANTS, LiteMixin, LiteTrunk
+from matcher.nets.efficientnet_lite import LiteMixin, LiteTrunk
 from matcher.nets.pointwise import PointwiseMLP
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -209,10 +209,13 @@ class Lite0Local(LiteMixin, FeatureNet):
     raw = False  # no head: the frozen stride-8 features themselves
     context = False  # head with 3x3 convolutions (lite0-ctx) instead of the 1x1 head
     variant = "lite0"  # the EfficientNet-Lite trunk (efficientnet_lite.VARIANTS)
+    last_s16: int | None = None  # an earlier cut of the stride-16 blocks (None: the stage's end)
+    unit_parts = False  # raw models: each depth's features at unit norm per cell
 
     def __init__(self, config, imagenet: bool = True):
         super().__init__(config)
-        self.trunk = LiteTrunk(s16=self.s16, imagenet=imagenet, variant=self.variant)
+        self.trunk = LiteTrunk(s16=self.s16, imagenet=imagenet, variant=self.variant,
+                               last_s16=self.last_s16)
         # The blocks end in a linear projection (signed features): no ReLU before the head.
         ch, dim = sum(self.trunk.channels), int(config["feature_dim"])
         if self.raw:
@@ -235,6 +238,8 @@ class Lite0Local(LiteMixin, FeatureNet):
         if len(maps) == 2:
             maps[1] = F.interpolate(maps[1], size=maps[0].shape[2:], mode="bilinear",
                                     align_corners=False)
+        if self.unit_parts:  # Sim*'s cosine becomes the mean of the parts' cosines
+            maps = [F.normalize(m, dim=1) for m in maps]
         return self.head(torch.cat(maps, 1) if len(maps) == 2 else maps[0])
 
 
@@ -267,6 +272,9 @@ MODELS: dict[str, type] = {
     "lite0": Lite0Local,
     "lite0-s8": _subclass(Lite0Local, "lite0-s8", "lite0", s16=False),
     "lite0-raw": _subclass(Lite0Local, "lite0-raw", "lite0", s16=False, raw=True),
+    "lite0-raw7": _subclass(Lite0Local, "lite0-raw7", "lite0", raw=True, last_s16=7),
+    "lite0-raw7n": _subclass(Lite0Local, "lite0-raw7n", "lite0", raw=True, last_s16=7,
+                             unit_parts=True),
     "lite0-ft16": _subclass(Lite0Local, "lite0-ft16", "lite0", tune_s16=True),
     "lite0-ctx": _subclass(Lite0Local, "lite0-ctx", "lite0-ctx", context=True),
     "lite0-global": Lite0Global,
@@ -286,6 +294,8 @@ MODEL_DEFAULTS: dict[str, dict] = {
     "lite0": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-s8": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-raw": {"input_size": 224, "feature_dim": 40, "lr": 1e-3},
+    "lite0-raw7": {"input_size": 224, "feature_dim": 120, "lr": 1e-3},
+    "lite0-raw7n": {"input_size": 224, "feature_dim": 120, "lr": 1e-3},
     "lite0-ft16": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-ctx": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
@@ -311,8 +321,8 @@ def model_config(name: str, **cfg) -> dict:
         raise ValueError(f"model {name!r}: input_size {out['input_size']} is too small (>= 16)")
     if out["feature_dim"] < 1:
         raise ValueError(f"model {name!r}: feature_dim must be >= 1")
-    raw_dim = VARIANTS[MODELS[name].variant].channels[0] if getattr(MODELS[name], "raw",
-                                                                      False) else None
+    raw_dim = MODEL_DEFAULTS[name]["feature_dim"] if getattr(MODELS[name], "raw",
+                                                             False) else None
     if raw_dim and out["feature_dim"] != raw_dim:
         raise ValueError(f"model {name!r}: feature_dim is the trunk's {raw_dim} channels (no "
                          f"head), got {out['feature_dim']}")

@@ -44,6 +44,7 @@ from matcher.prediction.inputs import (
     read_detections,
     read_image,
 )
+from matcher.search.similarity import check_delta
 from template_bank import Bank, BankError
 
 TOOL = "matcher.predict"
@@ -58,6 +59,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="a run directory, run/best, or pretrained[:NAME] (default: pretrained)")
     ap.add_argument("--bank", nargs="+", required=True, help="template bank(s) (HDF5)")
     ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--delta", type=float, help="Sim*'s occlusion threshold, a cosine in "
+                    "[0, 1) (default: the one the checkpoint records, else 0.2)")
     one = ap.add_argument_group("one image")
     one.add_argument("--image", help="RGB photo (PNG, JPEG)")
     one.add_argument("--K", help="intrinsics fx,fy,cx,cy in px")
@@ -125,6 +128,11 @@ def _frame(split: Path, scene_id: int, im_id: int):
 def plan(args) -> list[dict]:
     """Every image to process: path, K, scene / image ids and its detections (all checked)."""
     have = _bank_objects(args.bank)
+    if args.delta is not None:
+        try:
+            check_delta(args.delta, "--delta")
+        except ValueError as err:
+            raise PredictError(str(err)) from None
     if args.image:
         box = parse_box(args.box)
         check_box(box, image_hw(args.image), "--box")
@@ -217,7 +225,7 @@ def predict(args) -> tuple[Path, int]:
     guard.check_report_out(out, args.overwrite, TOOL)
     predictor = Predictor(args.checkpoint, args.bank, box_scale=args.box_scale,
                           cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
-                          precision=args.precision)
+                          precision=args.precision, delta=args.delta)
     tmp = guard.start_report(out, TOOL)
     rows, records, timings, meshes = [], [], [], {}
     for image in tqdm(images, desc="predict", unit="image", disable=args.quiet):
