@@ -1,11 +1,13 @@
 """Pillow augmentations of the final RGB query crop, as in the paper (T-LESS training: blur,
-contrast, brightness, colour, sharpness) plus Gaussian noise; seeded by the caller's RNG."""
+contrast, brightness, colour, sharpness) plus Gaussian noise and, on request, JPEG compression
+(``jpeg_quality``: [low, high] or [] for none); seeded by the caller's RNG."""
 
 from __future__ import annotations
 
 import numpy as np
 
-DEFAULTS = {"p": 0.8, "blur_max_px": 1.2, "enhance": 0.35, "noise_max": 6.0}
+# jpeg_quality [] (off) keeps the draws of the images made before it existed unchanged
+DEFAULTS = {"p": 0.8, "blur_max_px": 1.2, "enhance": 0.35, "noise_max": 6.0, "jpeg_quality": []}
 
 
 def augment(rgb: np.ndarray, rng: np.random.Generator, params: dict | None = None) -> np.ndarray:
@@ -32,4 +34,20 @@ def augment(rgb: np.ndarray, rng: np.random.Generator, params: dict | None = Non
     out = np.asarray(im, dtype=np.float32)
     if draws[5] < p["p"] and sigma > 0:
         out = out + np.random.default_rng(noise_seed).normal(0, sigma, out.shape)
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+    out = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+    if p["jpeg_quality"]:  # drawn after the others, so the other draws do not move
+        low, high = (int(q) for q in p["jpeg_quality"])
+        if rng.random() < p["p"]:
+            out = _jpeg(out, int(rng.integers(low, high + 1)))
+    return out
+
+
+def _jpeg(rgb: np.ndarray, quality: int) -> np.ndarray:
+    """The image through a JPEG encode / decode at ``quality`` (1-95, Pillow's scale)."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))

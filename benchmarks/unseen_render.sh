@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Render the out-of-family sets (datasets/unseen_objects.json) in both crop regimes:
+#   A "aligned": 301 LINEMOD templates per object (no in-plane angles) against virtual-box
+#     crops with no roll (the paper's protocol, as matcher.prepare's align_up gives);
+#   B "box": level-2 upper-hemisphere templates x 36 in-plane angles, box-cropped as
+#     matcher.predict does, against bounding-box crops of any camera roll.
+# Scenes are hard: visibility down to 15 %, 1-4 occluders and clutter, coloured lights, blur,
+# noise and JPEG. Every stage is skipped when its file exists, so a rerun resumes.
+#   bash benchmarks/unseen_render.sh val|test [OUT]      (default OUT: out/unseen)
+# Needs pybullet and `pip install --no-deps robosuite==1.5.2` (the meshes only).
+set -euo pipefail
+SET=${1:?usage: unseen_render.sh val|test [OUT]}
+D=${2:-out/unseen}/$SET
+IDS=$(python -c "import json,sys; print(','.join(map(str, json.load(open('datasets/unseen_objects.json'))['split'][sys.argv[1]])))" "$SET")
+M=(--models training:datasets/unseen_objects.json --obj-ids "$IDS" --size 224 --quiet)
+# the validation scenes take the validation photo pool, the test scenes the test pool
+POOL=$([ "$SET" = val ] && echo val || echo test)
+SEED=$([ "$SET" = val ] && echo 2 || echo 3)
+HARD=(--set-query photo_pool=$POOL --set-query min_visib=0.15 --set-query occluders=[1,4]
+      --set-query clutter=[1,4] --set-query light_saturation_max=0.8
+      --set-query light_energy_w=[60,700] --set-query purpose=test
+      --set-query 'augment_params={"blur_max_px":2.5,"noise_max":12,"enhance":0.5,"jpeg_quality":[30,90]}')
+N=${NUM_QUERIES:-30}
+mkdir -p "$D"
+[ -f "$D/t_lm.h5" ] || python scripts/render.py "${M[@]}" --preset lm --resume --out "$D/t_lm.h5"
+[ -f "$D/q_aligned.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
+  --scene-seed "$SEED" "${HARD[@]}" --set-query inplane_max_deg=0 --resume --out "$D/q_aligned.h5"
+[ -f "$D/q_box.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
+  --scene-seed "$((SEED + 10))" "${HARD[@]}" --set-query crop=bbox --set-query inplane_max_deg=180 \
+  --resume --out "$D/q_box.h5"
+[ -f "$D/t_l2_ip36.h5" ] || python scripts/render.py "${M[@]}" --preset custom --level 2 \
+  --hemisphere upper --inplane-steps 36 --resume --out "$D/t_l2_ip36.h5"
+[ -f "$D/t_l2_ip36.bbox.h5" ] || python -m matcher.recrop "$D/t_l2_ip36.h5" \
+  "$D/t_l2_ip36.bbox.h5" --size 224 --scale 1.0 --quiet
+echo "rendered: $D"
