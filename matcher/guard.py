@@ -18,6 +18,8 @@ import sys
 from pathlib import Path
 
 from template_bank import interrupt
+from template_bank.exceptions import BankError
+from template_bank.lock import WriterLock
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 REPORT_MARKER = "eval_report.json"
@@ -69,13 +71,46 @@ def run_report_cli(prog: str, out: Path, work, bad_input: tuple) -> int:
         drop_partial(out, prog)
         return f"nothing written to {out}"
 
+    try:
+        created, lock = _lock_report(out, prog)
+    except BankError as err:  # another run writes this --out, or its folder is not writable
+        print(f"{prog}: error: --out {err}", file=sys.stderr)
+        return EXIT_USAGE
     rc = EXIT_FAILED
     try:  # an unforeseen error (a traceback) must not leave the partial folder either
         rc = run_cli(prog, work, bad_input=bad_input, on_interrupt=interrupted)
     finally:
         if rc != EXIT_OK:
             drop_partial(out, prog)
+        lock.release()
+        _remove_if_empty(created)
     return rc
+
+
+def _lock_report(out: Path, prog: str) -> tuple[list[Path], WriterLock]:
+    """One run per ``--out`` (``OUT.lock``, as render's): a second eval to the same folder used
+    to delete the first one's live ``OUT.partial``. Taken before any input is read, so the
+    second run is refused at once, not after its compute. Missing parent folders are created
+    for the lock file (the list comes back, to be removed again if they stay empty)."""
+    created = [p for p in reversed(out.absolute().parents) if not p.exists()]
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return created, WriterLock(out, f"{prog}: writing the report").acquire()
+    except OSError as err:
+        _remove_if_empty(created)
+        raise BankError(f"{out}: cannot create its folder {out.parent} "
+                        f"({err.strerror or err})") from err
+    except BankError:
+        _remove_if_empty(created)
+        raise
+
+
+def _remove_if_empty(folders: list[Path]) -> None:
+    for folder in reversed(folders):  # deepest first
+        try:
+            folder.rmdir()
+        except OSError:
+            return  # not empty (the report is in it), or gone
 
 
 # ------------------------------------------------------------------ matcher.eval reports
@@ -99,6 +134,9 @@ def check_report_out(out: Path, overwrite: bool, tool: str = "matcher.eval") -> 
     holds only the files its marker lists. A file, a folder of other data, or a report with
     files added since (``matcher.compare`` output, notes) is refused, also with --overwrite.
     """
+    if out.is_symlink():  # the finished report replaces the folder by a rename
+        raise OutputError(f"--out {out}: is a symbolic link (to {out.readlink()}); give the "
+                          f"folder itself")
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out}: is a file, not a report folder")
     _check_partial(partial_dir(out), tool)

@@ -119,6 +119,7 @@ def _broken(row, how):
     # view_dir that the pose does not give, an object behind the camera
     ("bank", "view_dir", 1, "other"),
     ("queries", "t_m2c", 2, "behind"),
+    ("queries", "K", 3, 0.0),  # was "Singular matrix" after the search
 ])
 def test_bad_geometry_refused_naming_file_dataset_row(setup, tmp_path, capsys, which, name,
                                                       row, value):
@@ -216,3 +217,48 @@ def test_an_unforeseen_error_leaves_no_partial_report(tmp_path):
     with pytest.raises(IndexError):
         guard.run_report_cli("matcher.eval", out, work, bad_input=(ValueError,))
     assert not guard.partial_dir(out).exists() and not out.exists()
+
+
+def test_second_eval_to_the_same_out_is_refused_and_keeps_the_first_partial(setup, tmp_path,
+                                                                           capsys):
+    from matcher import guard
+    from template_bank.lock import WriterLock, lock_path
+
+    bank, q, _, run = setup
+    local = _copy(bank, tmp_path)
+    out = tmp_path / "ev"
+    first = WriterLock(out, "matcher.eval: writing the report").acquire()  # a live first run
+    try:
+        partial = guard.start_report(out)
+        (partial / "metrics.json").write_text("being written")
+        assert eval_main(_args(run, local, [q], out, "--overwrite")) == 2
+        err = capsys.readouterr().err
+        assert f"--out {out}: is being written by pid {os.getpid()}" in err, err
+        assert (partial / "metrics.json").read_text() == "being written"
+        assert _no_features(local)  # refused before any compute
+    finally:
+        first.release()
+    guard.drop_partial(out)
+    assert eval_main(_args(run, local, [q], out)) == 0 and not lock_path(out).exists()
+
+
+def test_out_that_is_a_symlink_is_refused_before_compute(setup, tmp_path, capsys):
+    bank, q, _, run = setup
+    local = _copy(bank, tmp_path)
+    report = tmp_path / "report"
+    report.mkdir()
+    (report / "keep.md").write_text("mine")
+    link = tmp_path / "ev"
+    link.symlink_to(report)
+    for extra in ([], ["--overwrite"]):
+        assert eval_main(_args(run, local, [q], link, *extra)) == 2
+        assert f"--out {link}: is a symbolic link (to {report})" in capsys.readouterr().err
+    assert link.is_symlink() and (report / "keep.md").read_text() == "mine"
+    assert _no_features(local)
+
+
+def test_missing_out_folders_are_created_and_removed_again_on_refusal(setup, tmp_path, capsys):
+    bank, q, _, run = setup
+    out = tmp_path / "a" / "b" / "ev"
+    assert eval_main(_args(run, tmp_path / "absent.h5", [q], out)) == 2
+    assert "absent.h5" in capsys.readouterr().err and not (tmp_path / "a").exists()

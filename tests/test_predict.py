@@ -273,3 +273,18 @@ def test_no_detection_left_is_an_empty_result_not_an_error(setup, tmp_path, caps
     assert json.loads((out / "poses.json").read_text()) == []
     assert json.loads((out / "timing.json").read_text())["detections"] == 0
     assert not (tmp_path / "none.partial").exists() and dets.read_bytes() == before
+
+
+def test_an_all_zero_camera_is_refused_before_any_work(setup, tmp_path, capsys):
+    import shutil
+
+    split = tmp_path / "test"
+    shutil.copytree(setup["split"], split)
+    cams = split / "000001" / "scene_camera.json"
+    cams.write_text(json.dumps({"0": {"cam_K": [0.0] * 9, "depth_scale": 1.0}}))
+    before = cams.read_bytes()
+    _bad(setup, tmp_path, capsys, lambda out: [
+        "--checkpoint", setup["run"], "--bank", setup["bank"], "--bop", str(split),
+        "--detections", str(setup["dets"]), "--out", str(out), "--quiet"],
+        f"{cams}: image 0: cam_K [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] is not a pinhole")
+    assert cams.read_bytes() == before

@@ -136,6 +136,11 @@ def read_scene_camera(path: Path) -> dict[int, FrameCamera]:
         except (KeyError, ValueError, TypeError) as err:
             raise BopFormatError(f"{path}: image {im}: bad camera entry "
                                  f"({type(err).__name__}: {err})") from None
+        # an all-zero K failed only after the work, as "Singular matrix" in the pose step
+        if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0
+                and np.allclose(K[2], [0, 0, 1])):
+            raise BopFormatError(f"{path}: image {im}: cam_K {K.ravel().tolist()} is not a "
+                                 f"pinhole camera (fx, fy > 0, last row 0 0 1)")
         out[im] = FrameCamera(K, scale)
     return out
 
