@@ -6,16 +6,25 @@
 #     matcher.predict does, against bounding-box crops of any camera roll.
 # Scenes are hard: visibility down to 15 %, 1-4 occluders and clutter, coloured lights, blur,
 # noise and JPEG. Every stage is skipped when its file exists, so a rerun resumes.
-#   bash benchmarks/unseen_render.sh val|test [OUT]      (default OUT: out/unseen)
+# "family-val" renders the shipped model's in-family validation objects (the pretrained_split
+# of datasets/training_objects.json) the same way, plus their original rolled scenes
+# (q_rolled: virtual-box crops rolled by up to 15 deg, default scene settings), for the
+# side-by-side table.
+#   bash benchmarks/unseen_render.sh val|test|family-val [OUT]   (default OUT: out/unseen)
 # Needs pybullet and `pip install --no-deps robosuite==1.5.2` (the meshes only).
 set -euo pipefail
-SET=${1:?usage: unseen_render.sh val|test [OUT]}
+SET=${1:?usage: unseen_render.sh val|test|family-val [OUT]}
 D=${2:-out/unseen}/$SET
-IDS=$(python -c "import json,sys; print(','.join(map(str, json.load(open('datasets/unseen_objects.json'))['split'][sys.argv[1]])))" "$SET")
-M=(--models training:datasets/unseen_objects.json --obj-ids "$IDS" --size 224 --quiet)
+if [ "$SET" = family-val ]; then
+  FILE=datasets/training_objects.json; KEY=pretrained_split; PART=val; MODELS=training:all
+else
+  FILE=datasets/unseen_objects.json; KEY=split; PART=$SET; MODELS=training:$FILE
+fi
+IDS=$(python -c "import json,sys; print(','.join(map(str, json.load(open(sys.argv[1]))[sys.argv[2]][sys.argv[3]])))" "$FILE" "$KEY" "$PART")
+M=(--models "$MODELS" --obj-ids "$IDS" --size 224 --quiet)
 # the validation scenes take the validation photo pool, the test scenes the test pool
-POOL=$([ "$SET" = val ] && echo val || echo test)
-SEED=$([ "$SET" = val ] && echo 2 || echo 3)
+POOL=$([ "$SET" = test ] && echo test || echo val)
+SEED=$([ "$SET" = test ] && echo 3 || echo 2)
 HARD=(--set-query photo_pool=$POOL --set-query min_visib=0.15 --set-query occluders=[1,4]
       --set-query clutter=[1,4] --set-query light_saturation_max=0.8
       --set-query light_energy_w=[60,700] --set-query purpose=test
@@ -25,6 +34,11 @@ mkdir -p "$D"
 [ -f "$D/t_lm.h5" ] || python scripts/render.py "${M[@]}" --preset lm --resume --out "$D/t_lm.h5"
 [ -f "$D/q_aligned.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
   --scene-seed "$SEED" "${HARD[@]}" --set-query inplane_max_deg=0 --resume --out "$D/q_aligned.h5"
+if [ "$SET" = family-val ]; then
+  [ -f "$D/q_rolled.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries 20 \
+    --scene-seed 2 --set-query photo_pool=val --resume --out "$D/q_rolled.h5"
+  echo "rendered: $D"; exit 0
+fi
 [ -f "$D/q_box.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
   --scene-seed "$((SEED + 10))" "${HARD[@]}" --set-query crop=bbox --set-query inplane_max_deg=180 \
   --resume --out "$D/q_box.h5"

@@ -119,6 +119,37 @@ def test_two_depth_raw_features_are_the_trunks_blocks_4_and_7():
         lite.LiteTrunk(imagenet=False, last_s16=4)
 
 
+def test_residual_head_keeps_the_raw_parts_and_mixes_cosines_by_learned_weights():
+    """lite0-res: [a n(s8), b n(b7), c n(head)] with a^2 + b^2 + c^2 = 1, so the cosine of two
+    cells is the weighted mean of the parts' cosines; the raw parts are lite0-raw7n's."""
+    import torch.nn.functional as F
+
+    res, raw = build_model("lite0-res").eval(), build_model("lite0-raw7n").eval()
+    res.freeze_backbone()
+    x = torch.rand(2, 3, 224, 224, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        res.mix_logits.copy_(torch.log(torch.tensor([0.2, 0.3, 0.5])))
+        y, r = res(x), raw(x)
+    assert y.shape == (2, 136, 28, 28)
+    torch.testing.assert_close(y.norm(dim=1), torch.ones(2, 28, 28), atol=1e-5, rtol=0)
+    w = torch.tensor([0.2, 0.3, 0.5])
+    torch.testing.assert_close(y[:, :40], w[0].sqrt() * r[:, :40], atol=1e-4, rtol=1e-3)
+    torch.testing.assert_close(y[:, 40:120], w[1].sqrt() * r[:, 40:], atol=1e-4, rtol=1e-3)
+    cos = F.cosine_similarity(y[0], y[1], dim=0)
+    parts = [(0, 40), (40, 120), (120, 136)]
+    mean = sum(wi * F.cosine_similarity(y[0, a:b], y[1, a:b], dim=0)
+               for wi, (a, b) in zip(w, parts, strict=True))
+    torch.testing.assert_close(cos, mean, atol=1e-5, rtol=1e-4)
+    # only the head and the mix learn; the mix starts with the head at a tenth
+    learn = {n for n, p in res.named_parameters() if p.requires_grad}
+    assert learn == {"mix_logits", "head.fc1.weight", "head.fc1.bias", "head.fc2.weight",
+                     "head.fc2.bias"}
+    torch.testing.assert_close(build_model("lite0-res", imagenet=False).mix(),
+                               torch.tensor([0.45, 0.45, 0.1]))
+    with pytest.raises(ValueError, match="120"):
+        build_model("lite0-res", feature_dim=100, imagenet=False)
+
+
 @pytest.mark.parametrize("name,channels", [("lite0-raw", 40), ("lite0-raw7", 120),
                                            ("lite0-raw7n", 120), ("lite2-raw", 48)])
 def test_raw_has_no_head_and_fixed_channels(name, channels):

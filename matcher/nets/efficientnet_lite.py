@@ -27,6 +27,9 @@ occlusion mask). Registered variants (``matcher.nets.models.MODELS``):
   stage 3 (40 ch) and stage 4's end (block 7, 80 ch, stride 16, upsampled to 28x28),
   concatenated (C = 120); ``-n`` scales each part to unit norm per cell first, so that Sim*'s
   cosine is the mean of the two depths' cosines instead of being dominated by the larger one.
+* ``lite0-res`` (``models.Lite0Residual``): lite0-raw7n's two unit parts kept beside a
+  trained 1x1 head on them (C = 120 + 16), mixed by learned weights: the head adds to the
+  frozen features' cosine instead of replacing it.
 * ``lite0-global`` (224 -> D): the same trunk features, global average pool, BatchNorm1d
   (centring: see ``models.Lite0Global``), FC 256, ReLU, FC D: the global baseline on the same
   backbone.

@@ -243,6 +243,40 @@ class Lite0Local(LiteMixin, FeatureNet):
         return self.head(torch.cat(maps, 1) if len(maps) == 2 else maps[0])
 
 
+class Lite0Residual(Lite0Local):
+    """The frozen two-depth features kept beside a learned head, so training cannot lose what
+    the trunk knows: per cell, ``[a n(s8), b n(b7), c n(head(s8, b7))]`` with ``n`` the unit
+    norm and ``(a, b, c)`` the square roots of learned weights summing to one, so Sim*'s cosine
+    is the weighted mean of the three parts' cosines. ``feature_dim`` = 120 + the head's C.
+    The head's share starts at ``HEAD_SHARE_0`` (a small one: close to lite0-raw7n at step 0,
+    yet with a gradient), the raw parts share the rest equally."""
+
+    name = "lite0-res"
+    last_s16 = 7
+    HEAD_SHARE_0 = 0.1
+
+    def __init__(self, config, imagenet: bool = True):
+        super().__init__(config, imagenet)
+        raw = sum(self.trunk.channels)
+        if int(config["feature_dim"]) <= raw:
+            raise ValueError(f"{self.name}: feature_dim is {raw} (the raw parts) + the head's "
+                             f"channels, got {config['feature_dim']}")
+        self.head = PointwiseMLP(raw, 256, int(config["feature_dim"]) - raw)
+        h = self.HEAD_SHARE_0
+        self.mix_logits = nn.Parameter(torch.log(torch.tensor([(1 - h) / 2, (1 - h) / 2, h])))
+
+    def mix(self) -> torch.Tensor:
+        """The parts' weights (s8, b7, head), summing to one."""
+        return torch.softmax(self.mix_logits, 0)
+
+    def features(self, x):
+        s8, b7 = self.trunk_features(x)
+        b7 = F.interpolate(b7, size=s8.shape[2:], mode="bilinear", align_corners=False)
+        parts = [s8, b7, self.head(torch.cat([s8, b7], 1))]
+        w = self.mix().sqrt().to(s8.dtype)
+        return torch.cat([w[i] * F.normalize(p, dim=1) for i, p in enumerate(parts)], 1)
+
+
 class Lite0Global(Lite0Local):
     name = "lite0-global"
     is_global = True
@@ -275,6 +309,7 @@ MODELS: dict[str, type] = {
     "lite0-raw7": _subclass(Lite0Local, "lite0-raw7", "lite0", raw=True, last_s16=7),
     "lite0-raw7n": _subclass(Lite0Local, "lite0-raw7n", "lite0", raw=True, last_s16=7,
                              unit_parts=True),
+    "lite0-res": Lite0Residual,
     "lite0-ft16": _subclass(Lite0Local, "lite0-ft16", "lite0", tune_s16=True),
     "lite0-ctx": _subclass(Lite0Local, "lite0-ctx", "lite0-ctx", context=True),
     "lite0-global": Lite0Global,
@@ -296,6 +331,7 @@ MODEL_DEFAULTS: dict[str, dict] = {
     "lite0-raw": {"input_size": 224, "feature_dim": 40, "lr": 1e-3},
     "lite0-raw7": {"input_size": 224, "feature_dim": 120, "lr": 1e-3},
     "lite0-raw7n": {"input_size": 224, "feature_dim": 120, "lr": 1e-3},
+    "lite0-res": {"input_size": 224, "feature_dim": 136, "lr": 1e-3},
     "lite0-ft16": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-ctx": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
