@@ -89,6 +89,8 @@ def _info(args) -> int:
 
 
 def _merge(args) -> int:
+    if os.path.exists(args.out) and not args.overwrite:  # the API's message names overwrite=
+        raise BankError(f"merge: {args.out}: exists; pass --overwrite to replace it")
     out = merge_banks(args.out, args.shards, overwrite=args.overwrite,
                       allow_partial=args.allow_partial)
     print(f"merged {len(args.shards)} shards into {out}")

@@ -21,6 +21,7 @@ import numpy as np
 from . import interrupt, schema
 from .exceptions import BankError
 from .h5util import first_duplicate, sha256_file
+from .inputs import refuse_input_out
 from .reader import Bank
 from .shards import check_shard_set
 from .writer import BankWriter
@@ -94,8 +95,7 @@ def merge_banks(out: str | os.PathLike, sources: list[str | os.PathLike], *,
     """Write the merged bank to ``out`` (atomically, validated); returns its path."""
     paths = [Path(p) for p in sources]
     out = Path(out)
-    if out.resolve() in [p.resolve() for p in paths]:
-        raise BankError(f"merge: output {out} is also one of the sources")
+    refuse_input_out(out, [("source", p) for p in paths], BankError, flag="merge: output")
     digests = [sha256_file(p) if p.exists() else "" for p in paths]
     for i, d in enumerate(digests):
         if d and d in digests[:i]:

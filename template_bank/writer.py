@@ -64,6 +64,9 @@ class BankWriter:
         self.path, self.partial = Path(path), partial_path(path)
         self.kind = kind
         self.height, self.width = (int(v) for v in image_size)
+        if self.height < 1 or self.width < 1:  # h5py's "chunk dimensions" message said less
+            raise ValueError(f"{self.path}: image size {self.height}x{self.width} px: both "
+                             f"sides must be at least 1")
         self.config = json.loads(json.dumps(config))  # fails early on non-JSON values
         self.fields = self._select_fields(optional_fields)
         self._gzip = int(gzip_level)

@@ -67,7 +67,7 @@ def test_merge_refuses_overlap_duplicates_and_mismatch(tmp_path):
                          producer="t")
     with pytest.raises(tb.BankError, match="object 2 differs between"):
         tb.merge_banks(tmp_path / "m.h5", [a, other])
-    with pytest.raises(tb.BankError, match="also one of the sources"):
+    with pytest.raises(tb.BankError, match="merge: output .* is an input of source"):
         tb.merge_banks(a, [a, other])
 
 

@@ -23,7 +23,10 @@ import numpy as np
 from matcher.data.crop_warp import CropSampler
 from template_bank import Bank, BankError, BankWriter
 from template_bank.crops import bbox_crop, mask_box
+from template_bank.inputs import refuse_input_out
+from template_bank.writer import partial_path
 
+MIN_SIZE = 8  # as matcher.prepare's --size
 COPY = ("R_m2c", "t_m2c", "obj_id", "view_dir", "inplane_deg", "view_id", "level")
 
 
@@ -70,8 +73,9 @@ def recrop(src, dst, size: int, scale: float = 1.0, block: int = 256,
         raise BankError(f"{src}: holds {bank.kind}, not templates")
     config = {**bank.config, "recrop": {"method": "bbox", "size_px": size, "scale": scale,
                                         **source_stamp(src)}}
-    with BankWriter(dst, "templates", (size, size), config=config,
-                    producer="matcher.recrop 1.0", overwrite=overwrite) as writer:
+    writer = BankWriter(dst, "templates", (size, size), config=config,
+                        producer="matcher.recrop 1.0", overwrite=overwrite)
+    try:  # nothing to resume: a failed recrop leaves no OUT.partial (as matcher.prepare)
         for obj in bank.objects:
             writer.add_object(obj)
         clipped = np.zeros(0, bool)
@@ -80,6 +84,11 @@ def recrop(src, dst, size: int, scale: float = 1.0, block: int = 256,
             rows, flags = recrop_rows(bank, range(s, min(len(bank), s + block)), size, scale)
             clipped = np.concatenate([clipped, flags])
             writer.append(rows)
+        writer.close()
+    except BaseException:
+        writer.abort()
+        partial_path(dst).unlink(missing_ok=True)
+        raise
     warn_clipped(src, bank.read("obj_id"), clipped)
     return writer.path
 
@@ -98,6 +107,18 @@ def warn_clipped(src, obj_ids: np.ndarray, clipped: np.ndarray) -> None:
                   f"--set box_side_mm=...)", file=sys.stderr)
 
 
+def check_args(args) -> None:
+    """The command line's own terms, before the output is touched (the writer's messages name
+    its Python arguments, and a size of 0 came back as h5py's "chunk dimensions")."""
+    if args.size < MIN_SIZE:
+        raise ValueError(f"--size {args.size}: must be at least {MIN_SIZE} px")
+    if not (np.isfinite(args.scale) and args.scale > 0):
+        raise ValueError(f"--scale {args.scale}: must be a positive number")
+    refuse_input_out(args.dst, [("the source bank", args.src)], ValueError, flag="output")
+    if Path(args.dst).exists() and not args.overwrite:
+        raise ValueError(f"{args.dst}: exists; pass --overwrite to replace it")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m matcher.recrop",
                                  description=__doc__.split("\n\n")[0])
@@ -105,10 +126,13 @@ def main(argv=None) -> int:
     ap.add_argument("dst", help="output bank (bbox crops)")
     ap.add_argument("--size", type=int, required=True, help="crop side in px")
     ap.add_argument("--scale", type=float, default=1.0, help="square side = max(w, h) * this")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing output")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
-        path = recrop(args.src, args.dst, args.size, args.scale, progress=not args.quiet)
+        check_args(args)
+        path = recrop(args.src, args.dst, args.size, args.scale, progress=not args.quiet,
+                      overwrite=args.overwrite)
     except (BankError, OSError, ValueError) as err:
         print(f"matcher.recrop: error: {err}", file=sys.stderr)
         return 2
