@@ -31,6 +31,27 @@ class OutputError(ValueError):
     """An output path the command must not write to (exit 2)."""
 
 
+def device_arg(text: str):
+    """argparse type of ``--device`` (eval, index, predict): a bad name or a CUDA device on a
+    machine without one is a usage error (exit 2) at parse time, not a traceback after the
+    inputs were read."""
+    import argparse
+
+    import torch
+
+    try:
+        device = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a device (cpu, cuda, cuda:N)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise argparse.ArgumentTypeError(f"{text}: no CUDA device is available on this machine; "
+                                         f"use --device cpu")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise argparse.ArgumentTypeError(f"{text}: this machine has "
+                                         f"{torch.cuda.device_count()} CUDA device(s)")
+    return text
+
+
 def run_cli(prog: str, work, bad_input: tuple, failed: tuple = (), on_interrupt=None) -> int:
     """Run ``work()`` under the exit-code convention; errors become one line on stderr.
 

@@ -262,3 +262,27 @@ def test_missing_out_folders_are_created_and_removed_again_on_refusal(setup, tmp
     out = tmp_path / "a" / "b" / "ev"
     assert eval_main(_args(run, tmp_path / "absent.h5", [q], out)) == 2
     assert "absent.h5" in capsys.readouterr().err and not (tmp_path / "a").exists()
+
+
+@pytest.mark.parametrize("tool", ["eval", "index", "predict"])
+@pytest.mark.parametrize("device", ["cuda", "cuda:1", "tpu"])
+def test_unusable_device_is_a_usage_error_naming_it(setup, tmp_path, capsys, monkeypatch,
+                                                    tool, device):
+    from matcher.prediction.cli import main as predict_main
+    from matcher.search.feature_store import main as index_main
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on a CPU machine
+    bank, q, _, run = setup
+    local = _copy(bank, tmp_path)
+    before = local.read_bytes()
+    argv = {"eval": _args(run, local, [q], tmp_path / "ev"),
+            "index": ["--checkpoint", run, "--bank", str(local)],
+            "predict": ["--checkpoint", run, "--bank", str(local), "--image", "x.png", "--K",
+                        "1,1,1,1", "--box", "0,0,1,1", "--out", str(tmp_path / "ev")]}[tool]
+    main = {"eval": eval_main, "index": index_main, "predict": predict_main}[tool]
+    with pytest.raises(SystemExit) as exit_:
+        main([*argv, "--device", device])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and f"--device: {device}" in err.replace("'", ""), err
+    assert "Traceback" not in err and local.read_bytes() == before
+    assert not (tmp_path / "ev").exists() and not (tmp_path / "ev.partial").exists()

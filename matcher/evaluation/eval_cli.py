@@ -82,7 +82,8 @@ def parse_args(argv=None):
     ap.add_argument("--label", help="name of the method in the tables (default: model name)")
     ap.add_argument("--reindex", action="store_true",
                     help="recompute features made by another checkpoint")
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--device", type=guard.device_arg,
+                    default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--store", default="bf16", choices=["bf16", "int8", "fp32"],
                     help="template cells of the CPU search (matcher.search.SearchIndex): bf16 "

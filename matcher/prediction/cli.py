@@ -85,7 +85,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--precision", default="float32", choices=("float32", "bfloat16"),
                     help="arithmetic of the templates' features when a bank is indexed the "
                          "first time (bfloat16: 1.7x faster on CPU; matcher.nets.inference)")
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--device", type=guard.device_arg, default="cpu")
     ap.add_argument("--overwrite", action="store_true", help="replace a previous prediction")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)

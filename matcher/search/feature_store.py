@@ -175,7 +175,8 @@ def parse_args(argv=None):
     ap.add_argument("--precision", default="float32", choices=PRECISIONS,
                     help="the network's arithmetic: float32 (default) or bfloat16 autocast "
                          "(1.4x faster on CPU, features within ~5 %%; matcher.nets.inference)")
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--device", type=guard.device_arg,
+                    default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--resize", action="store_true", help="resize bank images that are not at "
                     "the model's input size (bilinear RGB, nearest masks); else they are refused")
     return ap.parse_args(argv)
