@@ -356,9 +356,37 @@ def figure(results: list[dict], path: Path) -> None:
     img.save(path)
 
 
+def _sizes(text: str) -> list[int]:
+    """--sizes 1204,21672: positive whole numbers (``abc`` was a traceback after the set-up)."""
+    try:
+        sizes = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers, got "
+                                         f"{text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive bank sizes, got {text!r}")
+    return sizes
+
+
+def _check_eval_files(ap: argparse.ArgumentParser, args) -> None:
+    """--eval CHECKPOINT BANK... --queries FILE...: every file exists, before any work."""
+    if not args.eval:
+        return
+    if len(args.eval) < 2 or not args.queries:
+        ap.error("--eval needs CHECKPOINT TEMPLATE_BANK... and --queries QUERY_SET...")
+    checkpoint, *files = args.eval
+    if not checkpoint.startswith("pretrained") and not Path(checkpoint).is_dir():
+        ap.error(f"--eval {checkpoint}: no such checkpoint folder")
+    for path in (*files, *args.queries):
+        if not Path(path).is_file():
+            flag = "--queries" if path in args.queries else "--eval"
+            ap.error(f"{flag} {path}: no such file")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", default="1204,21672")
+    ap.add_argument("--sizes", type=_sizes, default="1204,21672",
+                    help="bank sizes, comma-separated whole numbers (default 1204,21672)")
     ap.add_argument("--stores", default=None,
                     help="cell stores (default bf16,int8,int8+rerank, and torch-cuda where "
                          "CUDA is present); int8+rerank: int8 whose best 2 are re-scored in "
@@ -376,7 +404,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="folder for search.json, table.md, cost_vs_bank.png")
     args = ap.parse_args(argv)
     cuda = torch.cuda.is_available()
+    if args.stores is not None and not [k for k in args.stores.split(",") if k.strip()]:
+        ap.error(f"--stores {args.stores!r}: no store named (e.g. --stores bf16,int8)")
     args.stores = args.stores or "bf16,int8,int8+rerank" + (",torch-cuda" if cuda else "")
+    args.stores = ",".join(k.strip() for k in args.stores.split(",") if k.strip())
+    _check_eval_files(ap, args)
     for kind in args.stores.split(","):
         if kind.removesuffix("+rerank") not in (*kernels.KINDS, *TORCH_STORES):
             ap.error(f"--stores: unknown store {kind!r} (bf16, int8, fp32, int8+rerank, "
@@ -393,7 +425,7 @@ def main(argv=None) -> int:
             (Path(args.out) / "eval_stores.json").write_text(json.dumps(res, indent=2))
         return 0
     results = []
-    for n in (int(s) for s in args.sizes.split(",")):
+    for n in args.sizes:
         r = bench_size(n, args, rng)
         results.append(r)
         print(table([r]).splitlines()[-1], flush=True)

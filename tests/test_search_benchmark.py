@@ -49,3 +49,18 @@ def test_search_benchmark_refuses_unknown_and_absent_stores():
     if not torch.cuda.is_available():
         run = bench("--stores", "torch-cuda")
         assert run.returncode == 2 and "no CUDA device" in run.stderr
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--sizes", "abc"], "--sizes: expected comma-separated whole numbers, got 'abc'"),
+    (["--sizes", "0"], "--sizes: expected positive bank sizes"),
+    (["--stores", ""], "--stores '': no store named"),
+    (["--stores", ","], "--stores ',': no store named"),
+    (["--eval", "pretrained", "absent.h5", "--queries", "q.h5"], "--eval absent.h5: no such file"),
+    (["--eval", "no_run_dir", "absent.h5", "--queries", "q.h5"],
+     "--eval no_run_dir: no such checkpoint folder"),
+])
+def test_search_benchmark_bad_arguments_are_one_line(tmp_path, args, needle):
+    run = bench(*args, "--out", str(tmp_path / "b"))
+    assert run.returncode == 2 and needle in run.stderr, run.stderr[-2000:]
+    assert "Traceback" not in run.stderr and not (tmp_path / "b").exists()
