@@ -288,3 +288,20 @@ def test_an_all_zero_camera_is_refused_before_any_work(setup, tmp_path, capsys):
         "--detections", str(setup["dets"]), "--out", str(out), "--quiet"],
         f"{cams}: image 0: cam_K [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] is not a pinhole")
     assert cams.read_bytes() == before
+
+
+def test_a_bank_smaller_than_the_model_is_refused_unless_resize(setup, tmp_path, capsys):
+    small = trainbanks.write(tmp_path / "small.h5", (2,), 16, level=1)
+    before = small.read_bytes()
+
+    def argv(out, *extra):
+        a = _single(setup, out, "--cache-dir", str(tmp_path), *extra)
+        a[a.index("--bank") + 1] = str(small)
+        return a
+
+    _bad(setup, tmp_path, capsys, argv, f"--bank {small}: images are 16x16 but the model "
+                                        f"takes 32x32")
+    assert small.read_bytes() == before and not list(tmp_path.glob("small.bbox*"))
+    assert main(argv(tmp_path / "p", "--resize")) == 0
+    assert f"warning: --bank {small}: 16 px templates enlarged to the model's 32 px" in \
+        capsys.readouterr().err

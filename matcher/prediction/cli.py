@@ -86,6 +86,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="arithmetic of the templates' features when a bank is indexed the "
                          "first time (bfloat16: 1.7x faster on CPU; matcher.nets.inference)")
     ap.add_argument("--device", type=guard.device_arg, default="cpu")
+    ap.add_argument("--resize", action="store_true",
+                    help="enlarge a bank smaller than the model's input size (refused without "
+                         "it: render banks at about twice the model's size)")
     ap.add_argument("--overwrite", action="store_true", help="replace a previous prediction")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
@@ -225,7 +228,7 @@ def predict(args) -> tuple[Path, int]:
     guard.check_report_out(out, args.overwrite, TOOL)
     predictor = Predictor(args.checkpoint, args.bank, box_scale=args.box_scale,
                           cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
-                          precision=args.precision, delta=args.delta)
+                          precision=args.precision, delta=args.delta, resize=args.resize)
     tmp = guard.start_report(out, TOOL)
     rows, records, timings, meshes = [], [], [], {}
     for image in tqdm(images, desc="predict", unit="image", disable=args.quiet):

@@ -78,15 +78,17 @@ def pose_from_template(R_tpl: np.ndarray, t_tpl: np.ndarray, K_tpl: np.ndarray, 
 class Predictor:
     def __init__(self, checkpoint, banks, *, box_scale: float = 1.0, cache_dir=None,
                  device: str = "cpu", progress: bool = True, precision: str = "float32",
-                 delta: float | None = None):
+                 delta: float | None = None, resize: bool = False):
         """Box-crops (cached) and indexes (stored in the cached bank, in ``precision``: see
         ``matcher.nets.inference``) each of ``banks``. ``delta``: Sim*'s occlusion threshold
-        (default: the checkpoint's, see ``PoseEstimator``)."""
+        (default: the checkpoint's, see ``PoseEstimator``); ``resize``: enlarge banks smaller
+        than the model's input (refused otherwise: ``matcher.prediction.templates``)."""
         self.size = int(read_config(checkpoint)["model"]["input_size"])
         self.box_scale = float(box_scale)
         if not self.box_scale > 0:
             raise ValueError(f"box_scale must be > 0, got {box_scale}")
-        self.banks = [bbox_bank(b, self.size, self.box_scale, cache_dir, progress) for b in banks]
+        self.banks = [bbox_bank(b, self.size, self.box_scale, cache_dir, progress, resize)
+                      for b in banks]
         self.est = PoseEstimator(checkpoint, self.banks, device=device, progress=progress,
                                  precision=precision, delta=delta)
         self._warm_up()
