@@ -286,3 +286,14 @@ def test_unusable_device_is_a_usage_error_naming_it(setup, tmp_path, capsys, mon
     assert exit_.value.code == 2 and f"--device: {device}" in err.replace("'", ""), err
     assert "Traceback" not in err and local.read_bytes() == before
     assert not (tmp_path / "ev").exists() and not (tmp_path / "ev.partial").exists()
+
+
+@pytest.mark.parametrize("delta", ["7", "-0.1", "1", "nan"])
+def test_delta_out_of_range_is_refused_before_compute(setup, tmp_path, capsys, delta):
+    bank, q, _, run = setup
+    local = _copy(bank, tmp_path)
+    out = tmp_path / "ev"
+    assert eval_main(_args(run, local, [q], out, "--delta", delta)) == 2
+    err = capsys.readouterr().err
+    assert f"--delta {float(delta)}: Sim*'s occlusion threshold is a cosine in [0, 1)" in err
+    assert not out.exists() and not (tmp_path / "ev.partial").exists() and _no_features(local)

@@ -276,9 +276,10 @@ def _preflight(args, out: Path):
     except ValueError as err:
         raise inputs.InputError(f"--deltas {args.deltas!r}: {err}") from None
     try:
-        for d in ([] if args.delta is None else [args.delta]) + (deltas if args.ablations
-                                                                  else []):
-            check_delta(d, "--delta" if d == args.delta else "--deltas value")
+        if args.delta is not None:  # named apart: a NaN is equal to nothing, not even itself
+            check_delta(args.delta, "--delta")
+        for d in deltas if args.ablations else []:
+            check_delta(d, "--deltas value")
     except ValueError as err:
         raise inputs.InputError(str(err)) from None
     objects = inputs.parse_objects(args.objects)
