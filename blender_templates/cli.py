@@ -18,6 +18,8 @@ import sys
 import traceback
 from pathlib import Path
 
+from template_bank.exceptions import DiskFullError
+from template_bank.inputs import unwritable
 from template_bank.sphere import HEMISPHERES
 
 from . import argcheck, interrupt
@@ -295,6 +297,8 @@ def _check_out(args) -> Path:
         except OSError as err:
             raise InputError(f"--out {out}: cannot create the output folder {out.parent} "
                              f"({err.strerror or err})") from err
+    if (folder := unwritable(out)) is not None:  # was a traceback from the lock file
+        raise InputError(f"--out {out}: the folder {folder} is not writable")
     argcheck.refuse_live_writer(out)  # before the warning below, which would be wrong then
     if Path(f"{out}.partial").exists() and not args.resume:
         print(f"warning: {out}.partial (an interrupted render) exists and will be replaced; "
@@ -350,9 +354,13 @@ def _failed(out: Path, err: Exception) -> int:
     if isinstance(err, TemplateRenderError):
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code
+    if isinstance(err, DiskFullError):  # one line; the partial is kept only if resumable
+        print(f"error: {err} ({interrupt.after_interrupt(out)})", file=sys.stderr)
+        return EXIT_RUNTIME
     traceback.print_exc()
-    print(f"error: {type(err).__name__}: {err}\n({out}.partial kept; rerun with --resume to "
-          f"continue)", file=sys.stderr)
+    kept = Path(f"{out}.partial").exists()  # said only when true
+    print(f"error: {type(err).__name__}: {err}" + (f"\n({out}.partial kept; rerun with --resume "
+          f"to continue)" if kept else ""), file=sys.stderr)
     return EXIT_RUNTIME
 
 

@@ -18,7 +18,8 @@ import sys
 from pathlib import Path
 
 from template_bank import interrupt
-from template_bank.exceptions import BankError
+from template_bank.exceptions import BankError, DiskFullError
+from template_bank.inputs import unwritable
 from template_bank.lock import WriterLock
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -68,12 +69,12 @@ def run_cli(prog: str, work, bad_input: tuple, failed: tuple = (), on_interrupt=
         except Exception as err:
             if interrupt.requested():  # the Ctrl-C surfaced as another error (h5py turns
                 return _interrupted(prog, on_interrupt)  # one in its callbacks into TypeError)
+            if isinstance(err, (*failed, DiskFullError)):  # first: a DiskFullError is a BankError
+                print(f"{prog}: failed: {err}", file=sys.stderr)
+                return EXIT_FAILED
             if isinstance(err, bad_input):
                 print(f"{prog}: error: {err}", file=sys.stderr)
                 return EXIT_USAGE
-            if isinstance(err, failed):
-                print(f"{prog}: failed: {err}", file=sys.stderr)
-                return EXIT_FAILED
             raise
     return EXIT_OK if rc is None else rc
 
@@ -241,6 +242,8 @@ def check_run_out(out: Path, resume: bool, overwrite: bool) -> None:
         raise OutputError(f"--out {out}: is a file, not a run directory")
     if resume and overwrite:
         raise OutputError("--resume and --overwrite exclude each other")
+    if (folder := unwritable(out / RUN_FILES[0])) is not None:
+        raise OutputError(f"--out {out}: the folder {folder} is not writable")
     held = [n for n in RUN_FILES if (out / n).exists()]
     if resume:
         return

@@ -19,6 +19,10 @@ class SchemaVersionError(BankError):
     """The file's schema major version is not one this library can read."""
 
 
+class DiskFullError(BankError):
+    """The output's file system has no room for the next write (a runtime failure: exit 1)."""
+
+
 class IncompleteBankError(BankError):
     """The ``complete`` flag is missing or false: the writer did not finish."""
 

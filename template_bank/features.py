@@ -20,7 +20,7 @@ import numpy as np
 
 from . import schema
 from .exceptions import BankError
-from .h5util import attr_str, open_h5
+from .h5util import attr_str, check_space, open_h5
 from .header import check_header
 from .lock import WriterLock
 
@@ -113,6 +113,7 @@ class FeatureWriter:
         if not np.isfinite(maps).all():
             raise BankError(f"{self.path}: feature maps for rows {start}.. contain NaN or inf")
         stop = start + len(maps)
+        check_space(self.path, maps.nbytes + masks.nbytes)  # the bank is written in place
         self._group["maps"][start:stop] = maps
         self._group["masks"][start:stop] = masks
         # in place: `attrs[...] = v` deletes, then recreates it (an interrupt between loses it)

@@ -10,7 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .exceptions import NotABankError
+from .exceptions import DiskFullError, NotABankError
 
 STR_DTYPE = h5py.string_dtype("utf-8")
 
@@ -90,3 +90,20 @@ def first_duplicate(keys: np.ndarray) -> tuple[int, int] | None:
         return None
     i = int(np.nonzero(same)[0][0])
     return tuple(sorted((int(order[i]), int(order[i + 1]))))
+
+
+SPACE_MARGIN = 1 << 20  # HDF5's own metadata (chunk index, attributes) beside the data
+
+
+def check_space(path: str | os.PathLike, need: int) -> None:
+    """Refuse a write of about ``need`` bytes into ``path`` that its file system cannot take.
+
+    Asked before the write: once HDF5 runs out of space mid-write its file is in a state that
+    printed a hundred lines of errors and then crashed the process (rc 139) when closed."""
+    folder = Path(path).absolute().parent
+    st = os.statvfs(folder)
+    free = st.f_bavail * st.f_frsize
+    if need + SPACE_MARGIN > free:
+        raise DiskFullError(f"{path}: disk full: the next write needs about "
+                            f"{(need + SPACE_MARGIN) / 1e6:.1f} MB, {free / 1e6:.1f} MB are "
+                            f"free in {folder}")

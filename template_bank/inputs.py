@@ -1,4 +1,4 @@
-"""An output is never one of the command's own inputs.
+"""An output is never one of the command's own inputs, and goes where it can be written.
 
 ``--overwrite --out models/models_info.json`` (or the ``--config`` file, a frame, the target
 list) would replace an input with the output, and the input is gone. Every command that takes an
@@ -54,3 +54,13 @@ def refuse_input_out(out: str | os.PathLike, inputs: Inputs, error: type[Excepti
     if where is not None:
         raise error(f"{flag} {out} is an input of {where}; write to another file (nothing "
                     f"was changed)")
+
+
+def unwritable(out: str | os.PathLike) -> Path | None:
+    """The folder that would hold ``out`` (its nearest existing ancestor) when this process
+    cannot write there (a read-only mount, permissions), else None: asked before any work, so
+    the message names the folder instead of a traceback from the first write."""
+    folder = Path(out).absolute().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return None if os.access(folder, os.W_OK) else folder

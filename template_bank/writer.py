@@ -17,6 +17,7 @@ of one output refuse each other instead of silently publishing each other's rows
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -30,8 +31,9 @@ import numpy as np
 
 from . import interrupt, schema
 from .exceptions import BankError, NotABankError, ValidationError
-from .h5util import attr_str, open_h5, read_json, write_json
+from .h5util import attr_str, check_space, open_h5, read_json, write_json
 from .header import check_header
+from .inputs import unwritable
 from .lock import WriterLock
 from .objects import ObjectInfo, object_runs, read_objects, update_ranges, write_objects
 
@@ -73,7 +75,7 @@ class BankWriter:
         self._depth_scale = float(depth_scale_mm)
         if not self.path.parent.is_dir():
             raise BankError(f"{self.path}: output folder {self.path.parent} does not exist")
-        if not os.access(self.path.parent, os.W_OK):
+        if unwritable(self.path) is not None:
             raise BankError(f"{self.path}: output folder {self.path.parent} is not writable")
         self._producer, self._versions = str(producer), dict(versions or {})
         self._h5 = None
@@ -258,6 +260,7 @@ class BankWriter:
         if n == 0:
             return
         order = self._check_contiguous(arrays["obj_id"])
+        check_space(self.partial, sum(v.nbytes for v in arrays.values()))  # (uncompressed)
         group = self._h5[self.kind]
         start = self.num_rows
         for name, values in arrays.items():
@@ -382,7 +385,8 @@ class BankWriter:
     def abort(self) -> None:
         """Close without finishing; ``OUT.partial`` stays for ``mode='resume'``."""
         if self._h5 is not None:
-            self._h5.flush()
+            with contextlib.suppress(OSError, RuntimeError):  # a full disk: close anyway
+                self._h5.flush()
             self._h5.close()
             self._h5 = None
         self._lock.release()

@@ -105,6 +105,23 @@ def test_zero_symmetry_axis_in_models_info_is_refused(tmp_path, capsys):
     assert _nothing_left(out)
 
 
+def test_full_disk_and_read_only_folder_are_one_line(tmp_path, capsys):
+    import tmpfs
+
+    with tmpfs.mounted(tmp_path / "disk", "4m") as disk:
+        tmpfs.filler(disk, 100 * 1024)
+        out = disk / "bank.h5"
+        code, text = _main(["--models", "builtin:torus", *TINY, "--out", out], capsys)
+        assert code == 1 and f"{out}.partial: disk full" in text and "MB are free" in text, text
+        assert "Traceback" not in text and "rerun with --resume" not in text
+        assert _nothing_left(out)
+    with tmpfs.mounted(tmp_path / "ro", "1m", readonly=True) as ro:
+        out = ro / "bank.h5"
+        code, text = _main(["--models", "builtin:torus", *TINY, "--out", out], capsys)
+        assert code == 2 and f"--out {out}: the folder {ro} is not writable" in text, text
+        assert "Traceback" not in text and ".partial kept" not in text
+
+
 def test_models_folder_without_models_info_warns_by_name(tmp_path, capsys):
     (tmp_path / "models").mkdir()
     write_box(tmp_path / "models" / "obj_000001.ply")

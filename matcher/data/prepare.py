@@ -91,7 +91,7 @@ from matcher.data.query_rows import CropSpec, FrameCheck, make_query_row
 from template_bank import BankWriter, ObjectInfo
 from template_bank.bop_io import BopFormatError, PlyError, read_ply
 from template_bank.dataset_defs import DatasetDef, load_dataset_def, load_definition_file
-from template_bank.exceptions import BankError
+from template_bank.exceptions import BankError, DiskFullError
 from template_bank.h5util import sha256_file
 from template_bank.inputs import refuse_input_out
 from template_bank.writer import partial_path
@@ -378,6 +378,9 @@ def main(argv: list[str] | None = None) -> int:
         refuse_input_out(args.out, plan_inputs(args, plan), PrepareError)
         path = write_plan(plan, args.out, overwrite=args.overwrite, batch=max(args.batch, 1),
                           progress=not args.quiet)
+    except DiskFullError as err:  # a runtime failure (exit 1); write_plan removed the partial
+        print(f"matcher.prepare: failed: {err}", file=sys.stderr)
+        return 1
     except (PrepareError, BopFormatError, PlyError, BankError, ValueError, KeyError) as err:
         print(f"matcher.prepare: error: {err}", file=sys.stderr)
         return 2

@@ -4,6 +4,7 @@ validation Acc15 (the one chosen on the validation objects)."""
 
 from __future__ import annotations
 
+import errno
 import functools
 import json
 import sys
@@ -14,6 +15,7 @@ import torch
 
 from matcher import guard
 from matcher.nets import checkpoint as ckpt
+from template_bank.h5util import check_space
 
 if TYPE_CHECKING:
     from matcher.training.loop import Learner
@@ -55,6 +57,23 @@ def check_resume_banks(args, record: dict) -> None:
                 f"--resume: {flag} {' '.join(given[key]) or '(none)'} are not the banks the "
                 f"run in {args.out} was trained on ({' '.join(record[key]) or 'none'}, by "
                 f"sha256); resume with those, or start a new run in another --out")
+
+
+def save_checked(out: Path, model, record: dict, state: dict | None = None) -> None:
+    """``ckpt.save`` that a full disk stops with one line (DiskFullError, exit 1), leaving no
+    ``*.tmp`` file; the previous checkpoint stays whole (its files are replaced by renames).
+    Weights, and the state's Adam moments (two more copies), are checked for room first."""
+    weights = sum(t.numel() * t.element_size() for t in model.state_dict().values())
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        check_space(out / "model.safetensors", weights * (3 if state is not None else 1))
+        ckpt.save(out, model, record, state)
+    except (OSError, RuntimeError) as err:  # torch.save reports ENOSPC as a RuntimeError
+        for tmp in out.glob("*.tmp"):
+            tmp.unlink(missing_ok=True)
+        if not (isinstance(err, OSError) and err.errno != errno.ENOSPC):
+            check_space(out / "model.safetensors", weights * 3)  # disk full: say so, by name
+        raise
 
 
 def log_line(path: Path, record: dict) -> None:
@@ -115,18 +134,18 @@ class RunDir:
         """The checkpoint chosen on the validation objects: DIR/best."""
         if self.master and self.cfg["keep_best"] and rec.get("acc15", -1.0) > self.best:
             self.best = rec["acc15"]
-            ckpt.save(self.out / "best", learner.model,
-                      {**self.record, "step": learner.step, "epoch": rec["epoch"],
-                       "val_acc15": self.best})
+            save_checked(self.out / "best", learner.model,
+                         {**self.record, "step": learner.step, "epoch": rec["epoch"],
+                          "val_acc15": self.best})
 
     def save_checkpoint(self, learner: Learner, epoch: int, batch_in_epoch: int = 0) -> None:
         if self.master:
             step = learner.step
-            ckpt.save(self.out, learner.model,
-                      {**self.record, "step": step, "epoch": epoch, "batch": batch_in_epoch},
+            save_checked(self.out, learner.model,
+                         {**self.record, "step": step, "epoch": epoch, "batch": batch_in_epoch},
                       {"optimizer": learner.opt.state_dict(),
                        "scheduler": learner.sched.state_dict(), "step": step, "epoch": epoch,
-                       "batch": batch_in_epoch, "torch_rng": torch.get_rng_state()})
+                          "batch": batch_in_epoch, "torch_rng": torch.get_rng_state()})
 
     def close(self) -> None:
         if self.writer:
