@@ -112,12 +112,12 @@ def main(argv=None) -> int:
     ap.add_argument("--inplane-steps", type=int, default=36)
     ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args(argv)
-    from matcher.nets.checkpoint import read_config
+    from matcher.nets.checkpoint import model_config
     from template_bank import Bank
 
     out, bop, py = Path(args.out), Path(args.bop), sys.executable
     out.mkdir(parents=True, exist_ok=True)
-    size = int(read_config(args.checkpoint)["model"]["input_size"])
+    size = int(model_config(args.checkpoint)["input_size"])
     bank = Path(args.bank) if args.bank else out / f"lm_bank_{size}.h5"
     if not bank.exists():
         run([py, ROOT / "scripts" / "render.py", "--models", bop / "lm" / "models", "--obj-ids",

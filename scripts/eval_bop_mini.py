@@ -27,7 +27,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from matcher.nets.checkpoint import read_config
+from matcher.nets.checkpoint import model_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,8 +61,7 @@ def main(argv=None) -> int:
     bop, out, py = Path(args.bop), Path(args.out), sys.executable
     if not (bop / "lm" / "models").is_dir():
         sys.exit(f"eval_bop_mini: {bop} is not the bop_mini folder (no lm/models)")
-    cfg = read_config(args.checkpoint)  # a run directory or pretrained[:NAME]
-    size = str(cfg["model"]["input_size"])
+    size = str(model_config(args.checkpoint)["input_size"])  # a run dir or pretrained[:NAME]
     out.mkdir(parents=True, exist_ok=True)
     models = bop / "lm" / "models"
     lm_q, lmo_q, bank = out / "lm_cat.h5", out / "lmo_can_cat.h5", out / f"lm_bank_{size}.h5"

@@ -37,7 +37,7 @@ from matcher.evaluation.evaluator import EvalError, Evaluation, Variant, ablatio
 from matcher.evaluation.metrics import summarize
 from matcher.evaluation.report import _deg
 from matcher.evaluation.seen_checks import set_warnings, trained_objects
-from matcher.nets.checkpoint import CheckpointError, read_config
+from matcher.nets.checkpoint import CheckpointError, model_config, read_config
 from matcher.nets.image_input import check_size
 from matcher.search.feature_store import RESIZE_HOW
 from matcher.search.query_rotation import parse_rotations
@@ -268,7 +268,7 @@ def _preflight(args, out: Path):
     the output folder, the checkpoint, every bank's geometry, --objects, each query set's
     objects, the --vsd meshes."""
     guard.check_report_out(out, args.overwrite)
-    size = (read_config(args.checkpoint).get("model") or {}).get("input_size")  # else: load
+    size = model_config(args.checkpoint)["input_size"]  # a config without it: refused now
     if args.batch < 1:
         raise inputs.InputError(f"--batch {args.batch}: must be >= 1")
     try:  # parsed again per query set; a bad token must fail now, not after the first set

@@ -172,9 +172,26 @@ def read_config(run_dir: str | os.PathLike) -> dict:
     if not path.is_file():
         raise CheckpointError(f"{run_dir}: no config.json (not a training run directory)")
     try:
-        return json.loads(path.read_text())
+        record = json.loads(path.read_text())
     except ValueError as err:
         raise CheckpointError(f"{path}: not valid JSON ({err})") from err
+    if not isinstance(record, dict):
+        raise CheckpointError(f"{path}: not a JSON object (not a checkpoint of matcher.train)")
+    return record
+
+
+def model_config(run_dir: str | os.PathLike) -> dict:
+    """The architecture entry of a run's ``config.json`` (name, input_size, ...): every reader
+    of a checkpoint's architecture goes through here, so a config without it is one line."""
+    cfg = read_config(run_dir).get("model")
+    path = resolve_checkpoint(run_dir) / "config.json"
+    if not isinstance(cfg, dict):
+        raise CheckpointError(f"{path}: no 'model' entry (not a checkpoint of matcher.train)")
+    missing = [k for k in ("name", "input_size") if k not in cfg]
+    if missing:
+        raise CheckpointError(f"{path}: the 'model' entry has no {', '.join(map(repr, missing))}"
+                              f" (not a checkpoint of matcher.train)")
+    return cfg
 
 
 def load_model(run_dir: str | os.PathLike, expect: str | None = None,
@@ -189,7 +206,7 @@ def load_model(run_dir: str | os.PathLike, expect: str | None = None,
     if version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
         raise CheckpointError(f"{run_dir}: checkpoint written for template_bank schema "
                               f"{version}, this code reads {SCHEMA_VERSION}")
-    cfg = dict(record["model"])
+    cfg = dict(model_config(run_dir))
     name = cfg.pop("name")
     if expect is not None and name != expect:
         raise CheckpointError(f"{run_dir}: checkpoint is a {name!r} network, expected "

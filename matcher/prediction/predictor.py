@@ -35,7 +35,7 @@ import numpy as np
 from matcher.data.crop_warp import CropSampler
 from matcher.evaluation.estimator import PoseEstimator
 from matcher.evaluation.pose import edge_box, projective_translation
-from matcher.nets.checkpoint import read_config
+from matcher.nets.checkpoint import model_config
 from matcher.prediction.templates import bbox_bank
 from template_bank.crops import bbox_crop, ray_rotation
 
@@ -83,7 +83,7 @@ class Predictor:
         ``matcher.nets.inference``) each of ``banks``. ``delta``: Sim*'s occlusion threshold
         (default: the checkpoint's, see ``PoseEstimator``); ``resize``: enlarge banks smaller
         than the model's input (refused otherwise: ``matcher.prediction.templates``)."""
-        self.size = int(read_config(checkpoint)["model"]["input_size"])
+        self.size = int(model_config(checkpoint)["input_size"])
         self.box_scale = float(box_scale)
         if not self.box_scale > 0:
             raise ValueError(f"box_scale must be > 0, got {box_scale}")

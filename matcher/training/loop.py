@@ -164,10 +164,10 @@ class Learner:
 
 def _resume(learner: Learner, cfg: dict, out: Path, lr: float) -> None:
     state = ckpt.load_state(out)
-    record = ckpt.read_config(out)
-    if record["model"]["name"] != cfg["model"]:
-        raise ckpt.CheckpointError(f"--resume: {out} holds a {record['model']['name']!r} "
-                                   f"network, the config asks for {cfg['model']!r}")
+    name = ckpt.model_config(out)["name"]
+    if name != cfg["model"]:
+        raise ckpt.CheckpointError(f"--resume: {out} holds a {name!r} network, the config "
+                                   f"asks for {cfg['model']!r}")
     opt, sched = learner.opt, learner.sched
     # the resolved config's base lr of each group (param_groups), before the saved ones
     base_lrs = [g["initial_lr"] for g in opt.param_groups]

@@ -34,6 +34,7 @@ def resolve_config(args, out: Path) -> dict:
     if args.resume:
         if not (out / "state.pt").is_file():
             raise ckpt.CheckpointError(f"--resume: {out} has no state.pt (nothing to resume)")
+        ckpt.model_config(out)  # a checkpoint of matcher.train at all, before its files' steps
         if note := ckpt.verify(out):  # weights and state of one save, or refused
             print(f"warning: {note}", file=sys.stderr)
         check_resume_banks(args, ckpt.read_config(out))

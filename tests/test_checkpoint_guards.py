@@ -1,0 +1,101 @@
+"""Checkpoints as the commands read them: a config.json without its 'model' entry is one line."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+pytest.importorskip("tqdm")
+
+import bopgen  # noqa: E402
+import trainbanks  # noqa: E402
+
+from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
+from matcher.nets import checkpoint as ckpt  # noqa: E402
+from matcher.nets.models import build_model  # noqa: E402
+from matcher.prediction.cli import main as predict_main  # noqa: E402
+from matcher.search.feature_store import main as index_main  # noqa: E402
+from matcher.training.loop import main as train_main  # noqa: E402
+from template_bank import Bank  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def banks(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckptguard")
+    t = trainbanks.write(d / "t.h5", (1, 2), 32, level=1)
+    q = trainbanks.write(d / "q.h5", (1, 2), 32, level=1, queries=True, seed=3)
+    photo = d / "photo.png"
+    bopgen.write_png(photo, np.zeros((40, 40, 3), np.uint8))
+    return str(t), str(q), photo
+
+
+def _save(run: Path, step: int, seed: int = 0) -> Path:
+    torch.manual_seed(seed)
+    where = {"step": step, "epoch": 0, "batch": step}
+    ckpt.save(run, build_model("base", input_size=32, feature_dim=8), {"banks": {}, **where},
+              where)
+    return run
+
+
+def _snapshot(folder: Path) -> dict:
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+
+
+def _local(src, tmp_path) -> Path:
+    local = tmp_path / "t.h5"
+    local.write_bytes(Path(src).read_bytes())
+    return local
+
+
+def _no_features(bank) -> bool:
+    with Bank(bank) as b:
+        return b.features is None
+
+
+def _commands(run, banks, tmp_path) -> dict:
+    """Each command that loads a checkpoint, as (main, argv); outputs under ``tmp_path``."""
+    t, q, photo = banks
+    local = _local(t, tmp_path)
+    return {
+        "index": (index_main, ["--checkpoint", str(run), "--bank", str(local)]),
+        "eval": (eval_main, ["--checkpoint", str(run), "--bank", str(local), "--queries", q,
+                             "--out", str(tmp_path / "ev"), "--no-progress", "--figures", "0"]),
+        "predict": (predict_main, ["--checkpoint", str(run), "--bank", str(local), "--image",
+                                   str(photo), "--K", "100,100,20,20", "--box", "5,5,20,20",
+                                   "--out", str(tmp_path / "pred"), "--quiet",
+                                   "--cache-dir", str(tmp_path / "cache")]),
+        "train --resume": (train_main, ["--templates", t, "--queries", q, "--out", str(run),
+                                        "input_size=32", "progress=false", "tensorboard=false",
+                                        "--resume"]),
+    }
+
+
+def _nothing_written(tmp_path) -> bool:
+    return (_no_features(tmp_path / "t.h5") and not (tmp_path / "ev").exists()
+            and not (tmp_path / "pred").exists() and not (tmp_path / "ev.partial").exists()
+            and not (tmp_path / "pred.partial").exists())
+
+
+@pytest.mark.parametrize("tool", ["index", "eval", "predict", "train --resume"])
+@pytest.mark.parametrize("model", ["absent", "a string"])
+def test_config_without_model_entry_is_one_line_naming_it(banks, tmp_path, capsys, tool,
+                                                          model):
+    run = _save(tmp_path / "run", 3)
+    config = run / "config.json"
+    record = json.loads(config.read_text())
+    if model == "absent":
+        del record["model"]
+    else:
+        record["model"] = "base"
+    config.write_text(json.dumps(record))
+    (run / ckpt.MANIFEST).unlink()  # a hand-made run folder: no manifest to compare with
+    before = _snapshot(run)
+    main, argv = _commands(run, banks, tmp_path)[tool]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{config}: no 'model' entry (not a checkpoint of matcher.train)" in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert _snapshot(run) == before and _nothing_written(tmp_path)
