@@ -1,4 +1,6 @@
-"""Checkpoints as the commands read them: a config.json without its 'model' entry is one line."""
+"""Checkpoints as the commands read them: weights corrupted under an intact header are refused
+wherever they are loaded (the manifest's sha256), a config.json without its 'model' entry is one
+line."""
 
 import json
 from pathlib import Path
@@ -12,6 +14,7 @@ pytest.importorskip("tqdm")
 
 import bopgen  # noqa: E402
 import trainbanks  # noqa: E402
+from safetensors.torch import load_file  # noqa: E402
 
 from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
@@ -20,6 +23,8 @@ from matcher.prediction.cli import main as predict_main  # noqa: E402
 from matcher.search.feature_store import main as index_main  # noqa: E402
 from matcher.training.loop import main as train_main  # noqa: E402
 from template_bank import Bank  # noqa: E402
+
+MISMATCH = "model.safetensors does not match checkpoint.json (corrupted or replaced)"
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +82,34 @@ def _nothing_written(tmp_path) -> bool:
     return (_no_features(tmp_path / "t.h5") and not (tmp_path / "ev").exists()
             and not (tmp_path / "pred").exists() and not (tmp_path / "ev.partial").exists()
             and not (tmp_path / "pred.partial").exists())
+
+
+@pytest.mark.parametrize("tool", ["index", "eval", "predict", "train --resume"])
+def test_weights_corrupted_under_an_intact_header_are_refused(banks, tmp_path, capsys, tool):
+    run = _save(tmp_path / "run", 3)
+    weights = run / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-64:] = bytes(64)  # the last tensor's bytes; the header still parses
+    weights.write_bytes(bytes(data))
+    assert load_file(str(weights))  # safetensors alone does not notice
+    before = _snapshot(run)
+    main, argv = _commands(run, banks, tmp_path)[tool]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{run}: {MISMATCH}" in err and err.count("\n") == 1, err
+    assert "older" not in err  # resume used to take it for a manifest not yet renamed
+    assert _snapshot(run) == before and _nothing_written(tmp_path)
+    with pytest.raises(ckpt.CheckpointError) as refused:
+        ckpt.load_model(run)
+    assert MISMATCH in str(refused.value)
+
+
+def test_intact_weights_load_and_key_the_features_by_their_sha256(banks, tmp_path):
+    run = _save(tmp_path / "run", 3)
+    model = ckpt.load_model(run)  # the manifest's sha256 is checked and kept with the model
+    assert model.checkpoint_sha256 == ckpt.sha256_file(run / "model.safetensors")
+    (run / ckpt.MANIFEST).unlink()  # as the shipped checkpoints: nothing to check against
+    assert ckpt.load_model(run).checkpoint_sha256 == model.checkpoint_sha256
 
 
 @pytest.mark.parametrize("tool", ["index", "eval", "predict", "train --resume"])

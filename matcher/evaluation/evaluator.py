@@ -32,7 +32,7 @@ from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.nets.checkpoint import load_model, read_config
 from matcher.nets.image_input import check_size, fit, to_tensor
 from matcher.search.coarse_fine import plan_from_poses
-from matcher.search.feature_store import RESIZE_HOW, checkpoint_sha, index_bank
+from matcher.search.feature_store import RESIZE_HOW, index_bank
 from matcher.search.query_rotation import (
     best_rotation,
     check_rotations,
@@ -140,7 +140,7 @@ class Evaluation:
         self.rotations = check_rotations(list(query_rotations), "query_rotations")
         self.resize, self.how = resize, how
         self.model = load_model(checkpoint, map_location=device).to(device)
-        self.sha = checkpoint_sha(checkpoint)
+        self.sha = self.model.checkpoint_sha256
         self.delta = checkpoint_delta(checkpoint)  # the default of every search below
         self.batch = batch
         self.progress = progress

@@ -18,7 +18,9 @@ Files are written to ``*.tmp`` and renamed, so an interrupt never leaves a half-
 ``checkpoint.json`` (step, epoch, batch and the sha256 of the three files) is written and
 renamed last, so a kill between two renames (weights of step N, state of step N - k) is detected:
 ``verify`` (called by ``--resume``) refuses such a run, naming the files. A run without the
-manifest (written before it existed) still loads, with a warning.
+manifest (written before it existed) still resumes, with a warning. ``load_model`` checks the
+weights against the manifest where there is one (a file corrupted or replaced after its save is
+refused; the shipped checkpoints have none).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import json
 import os
 import pickle
 import signal
+import sys
 import threading
 from pathlib import Path
 
@@ -125,46 +128,83 @@ def _save(out: Path, model: torch.nn.Module, record: dict, state: dict | None) -
         {**where, "sha256": files}, indent=1, sort_keys=True) + "\n"))
 
 
-def _steps_of(run_dir: Path) -> dict:
-    """(step, epoch, batch) that each file says it belongs to (None where it does not say)."""
-    def key(d):
-        return tuple(int(d.get(k, 0)) for k in ("step", "epoch", "batch")) if "step" in d else None
+WHERE = ("step", "epoch", "batch")  # a save's position, recorded by each of its files
 
-    with safe_open(str(run_dir / "model.safetensors"), "pt") as f:
-        meta = f.metadata() or {}
-    return {"model.safetensors": key(meta), "config.json": key(read_config(run_dir)),
-            "state.pt": key(load_state(run_dir))}
+
+def _where(record: dict) -> tuple | None:
+    """(step, epoch, batch) a file says it belongs to; None where it does not say."""
+    return tuple(int(record.get(k, 0)) for k in WHERE) if "step" in record else None
+
+
+def _weights_meta(run_dir: Path) -> dict:
+    path = run_dir / "model.safetensors"
+    try:
+        with safe_open(str(path), "pt") as f:
+            return f.metadata() or {}
+    except SafetensorError as err:  # a header that does not parse: one line, naming the file
+        raise CheckpointError(f"{path}: corrupted weights file ({err})") from err
+
+
+_READERS = {"model.safetensors": _weights_meta, "config.json": lambda d: read_config(d),
+            "state.pt": lambda d: load_state(d)}
+
+
+def _steps_of(run_dir: Path, names) -> dict:
+    """name -> (step, epoch, batch) that each of the files ``names`` records."""
+    return {n: _where(_READERS[n](run_dir)) for n in names if n in _READERS}
+
+
+def _told(steps: dict) -> str:
+    return ", ".join(f"{n} (step {s[0] if s else '?'})" for n, s in steps.items())
+
+
+def read_manifest(run_dir: str | os.PathLike) -> dict | None:
+    """The run's ``checkpoint.json``; None when it has none (a run saved before manifests, or a
+    shipped checkpoint)."""
+    path = Path(run_dir) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except ValueError as err:
+        raise CheckpointError(f"{path}: unreadable ({err})") from err
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("sha256", {}), dict):
+        raise CheckpointError(f"{path}: unreadable (not a checkpoint manifest)")
+    return manifest
 
 
 def verify(run_dir: str | os.PathLike) -> str | None:
     """Check that the checkpoint files of ``run_dir`` come from one save; raise
     ``CheckpointError`` naming the files that do not. Returns a warning or None."""
     run_dir = Path(run_dir)
-    try:
-        manifest = json.loads((run_dir / MANIFEST).read_text())
-    except FileNotFoundError:
+    manifest = read_manifest(run_dir)
+    if manifest is None:
         return (f"{run_dir}: no {MANIFEST} (a run saved before checkpoints had a manifest): "
                 f"cannot check that model.safetensors and state.pt are of the same step")
-    except ValueError as err:
-        raise CheckpointError(f"{run_dir / MANIFEST}: unreadable ({err})") from err
-    changed = [name for name, sha in manifest.get("sha256", {}).items()
+    listed = manifest.get("sha256", {})
+    changed = [name for name, sha in listed.items()
                if not (run_dir / name).is_file() or sha256_file(run_dir / name) != sha]
     if not changed:
         return None
-    try:
-        steps = _steps_of(run_dir)
-    except (OSError, SafetensorError, CheckpointError):
+    try:  # a file that does not parse raises here, naming itself: the most precise message
+        steps = _steps_of(run_dir, listed)
+    except OSError:
         steps = {}
-    if steps and len(set(steps.values())) == 1 and None not in steps.values():
+    agreed = set(steps.values()) if steps and None not in steps.values() else set()
+    if len(agreed) == 1 and agreed != {_where(manifest)}:
         # Killed after the files were renamed, before the manifest was: the files agree.
         return (f"{run_dir}: {MANIFEST} is older than {', '.join(changed)}, which all belong "
-                f"to step {steps['state.pt'][0]}: using them")
-    told = ", ".join(f"{n} (step {s[0] if s else '?'})" for n, s in steps.items()) or \
-        ", ".join(changed)
-    raise CheckpointError(f"{run_dir}: checkpoint files come from different saves: {told}; "
-                          f"{MANIFEST} names step {manifest.get('step')} and does not match "
-                          f"{', '.join(changed)} (interrupted while saving); resume from a copy "
-                          f"of an intact run or start again")
+                f"to step {agreed.pop()[0]}: using them")
+    if len(agreed) == 1:  # the step the manifest names, other bytes: changed after the save
+        raise CheckpointError(f"{run_dir}: {', '.join(changed)} "
+                              f"{'does' if len(changed) == 1 else 'do'} not match {MANIFEST} "
+                              f"(corrupted or replaced); restore the run from a copy or start "
+                              f"again")
+    raise CheckpointError(f"{run_dir}: checkpoint files come from different saves: "
+                          f"{_told(steps) or ', '.join(changed)}; {MANIFEST} names step "
+                          f"{manifest.get('step')} and does not match {', '.join(changed)} "
+                          f"(interrupted while saving); resume from a copy of an intact run or "
+                          f"start again")
 
 
 def read_config(run_dir: str | os.PathLike) -> dict:
@@ -215,6 +255,8 @@ def load_model(run_dir: str | os.PathLike, expect: str | None = None,
     path = Path(run_dir) / "model.safetensors"
     if not path.is_file():
         raise CheckpointError(f"{path}: missing (not a training run directory)")
+    sha = sha256_file(path)
+    _check_weights(run_dir, sha)
     try:
         weights = load_file(str(path), device=map_location)
     except SafetensorError as err:  # truncated or corrupted file: one line, not a traceback
@@ -224,7 +266,19 @@ def load_model(run_dir: str | os.PathLike, expect: str | None = None,
     except RuntimeError as err:
         raise CheckpointError(f"{run_dir}: weights do not fit a {name!r} network with "
                               f"{cfg}: {str(err).splitlines()[0]}") from err
+    model.checkpoint_sha256 = sha  # what features are keyed by: callers need not hash again
     return model.eval()
+
+
+def _check_weights(run_dir: Path, sha: str) -> None:
+    """Weights whose bytes changed after their save (a header intact over corrupted data loads
+    without a word) are refused; only the manifest knows their sha256."""
+    manifest = read_manifest(run_dir)
+    recorded = (manifest or {}).get("sha256", {}).get("model.safetensors")
+    if recorded is None or recorded == sha:
+        return
+    if note := verify(run_dir):  # raises, unless a whole save is newer than the manifest
+        print(f"warning: {note}", file=sys.stderr)
 
 
 def load_state(run_dir: str | os.PathLike) -> dict:

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from matcher import guard
-from matcher.nets.checkpoint import CheckpointError, load_model, resolve_checkpoint, sha256_file
+from matcher.nets.checkpoint import CheckpointError, load_model
 from matcher.nets.image_input import check_size, fit, to_tensor
 from matcher.nets.inference import PRECISIONS, inference_forward
 from matcher.search.similarity import grid_mask
@@ -45,13 +45,6 @@ from template_bank.lock import WriterLock
 
 MASK_RULE = ("image mask resized (nearest) to the model input, then area-pooled to the grid, "
              "cell kept when > 0 (matcher.search.similarity.grid_mask)")
-
-
-def checkpoint_sha(run_dir) -> str:
-    path = resolve_checkpoint(run_dir) / "model.safetensors"
-    if not path.is_file():
-        raise CheckpointError(f"{run_dir}: no model.safetensors (not a training run directory)")
-    return sha256_file(path)
 
 
 def template_batch(bank: Bank, rows: range, size: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -190,7 +183,7 @@ def main(argv=None) -> int:
 
     def work():
         model = load_model(args.checkpoint, map_location=args.device).to(args.device)
-        sha = checkpoint_sha(args.checkpoint)
+        sha = model.checkpoint_sha256  # of the weights just loaded and checked
         for path in args.bank:  # every bank readable and of templates before the first forward
             with Bank(path) as b:
                 if b.kind != "templates":
