@@ -1,6 +1,6 @@
 """Checkpoints as the commands read them: weights corrupted under an intact header are refused
-wherever they are loaded (the manifest's sha256), a config.json without its 'model' entry is one
-line."""
+wherever they are loaded (the manifest's sha256), a run without a manifest whose files record
+different steps is refused on resume, a config.json without its 'model' entry is one line."""
 
 import json
 from pathlib import Path
@@ -110,6 +110,25 @@ def test_intact_weights_load_and_key_the_features_by_their_sha256(banks, tmp_pat
     assert model.checkpoint_sha256 == ckpt.sha256_file(run / "model.safetensors")
     (run / ckpt.MANIFEST).unlink()  # as the shipped checkpoints: nothing to check against
     assert ckpt.load_model(run).checkpoint_sha256 == model.checkpoint_sha256
+
+
+def test_resume_without_manifest_refuses_files_of_different_steps(banks, tmp_path, capsys):
+    run = _save(tmp_path / "run", 1)
+    old_state = (run / "state.pt").read_bytes()
+    _save(run, 2, seed=1)
+    (run / "state.pt").write_bytes(old_state)  # a kill between two renames, in an old run
+    (run / ckpt.MANIFEST).unlink()
+    before = _snapshot(run)
+    main, argv = _commands(run, banks, tmp_path)["train --resume"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{run}: checkpoint files come from different saves" in err
+    for told in ("model.safetensors (step 2)", "config.json (step 2)", "state.pt (step 1)"):
+        assert told in err, err
+    assert _snapshot(run) == before
+    _save(run, 2, seed=1)  # files of one step, still no manifest: resumable, with a warning
+    (run / ckpt.MANIFEST).unlink()
+    assert f"no {ckpt.MANIFEST}" in ckpt.verify(run)
 
 
 @pytest.mark.parametrize("tool", ["index", "eval", "predict", "train --resume"])

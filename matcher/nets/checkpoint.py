@@ -18,9 +18,9 @@ Files are written to ``*.tmp`` and renamed, so an interrupt never leaves a half-
 ``checkpoint.json`` (step, epoch, batch and the sha256 of the three files) is written and
 renamed last, so a kill between two renames (weights of step N, state of step N - k) is detected:
 ``verify`` (called by ``--resume``) refuses such a run, naming the files. A run without the
-manifest (written before it existed) still resumes, with a warning. ``load_model`` checks the
-weights against the manifest where there is one (a file corrupted or replaced after its save is
-refused; the shipped checkpoints have none).
+manifest (written before it existed) still resumes, with a warning, unless the steps its files
+record disagree. ``load_model`` checks the weights against the manifest where there is one (a
+file corrupted or replaced after its save is refused; the shipped checkpoints have none).
 """
 
 from __future__ import annotations
@@ -155,7 +155,14 @@ def _steps_of(run_dir: Path, names) -> dict:
 
 
 def _told(steps: dict) -> str:
-    return ", ".join(f"{n} (step {s[0] if s else '?'})" for n, s in steps.items())
+    """``model.safetensors (step 2), state.pt (step 1)``; epoch and batch too where the steps
+    alone do not tell the files apart."""
+    known = {s for s in steps.values() if s}
+    full = len({s[0] for s in known}) < len(known)
+
+    def one(s):
+        return "?" if not s else f"{s[0]}, epoch {s[1]}, batch {s[2]}" if full else str(s[0])
+    return ", ".join(f"{n} (step {one(s)})" for n, s in steps.items())
 
 
 def read_manifest(run_dir: str | os.PathLike) -> dict | None:
@@ -179,8 +186,7 @@ def verify(run_dir: str | os.PathLike) -> str | None:
     run_dir = Path(run_dir)
     manifest = read_manifest(run_dir)
     if manifest is None:
-        return (f"{run_dir}: no {MANIFEST} (a run saved before checkpoints had a manifest): "
-                f"cannot check that model.safetensors and state.pt are of the same step")
+        return _verify_unlisted(run_dir)
     listed = manifest.get("sha256", {})
     changed = [name for name, sha in listed.items()
                if not (run_dir / name).is_file() or sha256_file(run_dir / name) != sha]
@@ -205,6 +211,19 @@ def verify(run_dir: str | os.PathLike) -> str | None:
                           f"{manifest.get('step')} and does not match {', '.join(changed)} "
                           f"(interrupted while saving); resume from a copy of an intact run or "
                           f"start again")
+
+
+def _verify_unlisted(run_dir: Path) -> str:
+    """A run without a manifest: only the steps its files record tell whether they belong
+    together (a file that records none is taken on trust)."""
+    steps = _steps_of(run_dir, [n for n in _READERS if (run_dir / n).is_file()])
+    if len({s for s in steps.values() if s is not None}) > 1:
+        raise CheckpointError(f"{run_dir}: checkpoint files come from different saves: "
+                              f"{_told(steps)} (no {MANIFEST}: a run saved before checkpoints "
+                              f"had one); resume from a copy of an intact run or start again")
+    return (f"{run_dir}: no {MANIFEST} (a run saved before checkpoints had a manifest): "
+            f"cannot check that model.safetensors and state.pt are of the same save beyond "
+            f"the steps they record")
 
 
 def read_config(run_dir: str | os.PathLike) -> dict:
