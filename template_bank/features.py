@@ -11,8 +11,10 @@ be resumed and never reads as finished.
 from __future__ import annotations
 
 import os
+import stat
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import h5py
@@ -65,6 +67,18 @@ class FeatureSet:
                             f"matcher.index`")
 
 
+def check_writable(path: str | os.PathLike) -> None:
+    """Features are written into the bank itself: a bank made read-only (no owner write bit,
+    or not writable by this process) is refused, naming it, rather than its mode changed or
+    the write failing as an unreadable file. The owner bit counts even for root, who could
+    write it: it says the bank is not to be changed."""
+    real = Path(path).resolve()
+    if os.access(real, os.W_OK) and real.stat().st_mode & stat.S_IWUSR:
+        return
+    link = f" (a link to {real})" if Path(path).is_symlink() else ""
+    raise BankError(f"{path}{link}: read-only: chmod u+w it or index a copy")
+
+
 class FeatureWriter:
     """Write ``/features`` into a finished bank, block by block, resumably."""
 
@@ -73,6 +87,7 @@ class FeatureWriter:
         if dtype not in schema.FEATURE_DTYPES:
             raise ValueError(f"feature dtype {dtype!r} is not one of {schema.FEATURE_DTYPES}")
         header = check_header(path)
+        check_writable(path)
         self.path, self.num_rows = str(path), header.num_rows
         self._lock = WriterLock(path, f"features by {extractor}").acquire()  # see lock.py
         try:

@@ -1,9 +1,11 @@
-"""matcher.index: swapping checkpoints does not grow the bank and says whose features went; a
-run killed with SIGKILL mid-way and rerun gives bit-identical features (issue 12)."""
+"""matcher.index: swapping checkpoints does not grow the bank and says whose features went, keeps
+the bank's mode and writes through a symlink, refuses a read-only bank; a run killed with
+SIGKILL mid-way and rerun gives bit-identical features (issue 12)."""
 
 import os
 import re
 import signal
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +18,7 @@ pytest.importorskip("safetensors")
 
 import trainbanks  # noqa: E402
 
+from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
 from matcher.search.feature_store import main as index_main  # noqa: E402
@@ -118,3 +121,51 @@ def test_sigint_exits_130_keeping_the_committed_rows(setup, tmp_path):
     assert not Path(f"{local}.lock").exists()  # the writer lock was given back
     with Bank(local) as b:
         assert 20 <= int(b._file()["features"].attrs["rows_committed"]) < 602
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    d = tmp_path_factory.mktemp("indexmode")
+    bank = trainbanks.write(d / "t.h5", (1, 2), 32, level=1)
+    q = trainbanks.write(d / "q.h5", (1, 2), 32, level=1, queries=True, seed=3)
+    return str(bank), str(q)
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_replaced_features_keep_the_mode_and_go_through_a_symlink(setup, small, tmp_path):
+    _, a, b = setup
+    target = _copy(small[0], tmp_path, "shared.h5")
+    target.chmod(0o640)
+    link = tmp_path / "link.h5"
+    link.symlink_to(target)
+    for run in (a, b):  # the second replaces the first's features
+        assert index_main(["--checkpoint", run, "--bank", str(link)]) == 0
+    assert link.is_symlink() and link.resolve() == target  # still a link, to the same file
+    assert _mode(target) == 0o640  # was reset to the umask's 0644
+    assert _maps(target)[2] == ckpt.sha256_file(Path(b) / "model.safetensors")
+    assert validate_bank(target) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.h5", "shared.h5"]
+
+
+def test_read_only_bank_is_refused_naming_it(setup, small, tmp_path, capsys):
+    _, a, b = setup
+    local = _copy(small[0], tmp_path, "t.h5")
+    assert index_main(["--checkpoint", a, "--bank", str(local)]) == 0
+    capsys.readouterr()
+    local.chmod(0o444)
+    before = local.read_bytes()
+    refusal = f"{local}: read-only: chmod u+w it or index a copy"
+    assert index_main(["--checkpoint", b, "--bank", str(local)]) == 2
+    err = capsys.readouterr().err
+    assert refusal in err and err.count("\n") == 1, err  # before "replacing the features"
+    out = tmp_path / "ev"
+    assert eval_main(["--checkpoint", b, "--bank", str(local), "--queries", small[1], "--out",
+                      str(out), "--no-progress", "--figures", "0", "--reindex"]) == 2
+    assert refusal in capsys.readouterr().err
+    assert local.read_bytes() == before and _mode(local) == 0o444
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.h5"]  # no copy, lock or report
+    assert eval_main(["--checkpoint", a, "--bank", str(local), "--queries", small[1], "--out",
+                      str(out), "--no-progress", "--figures", "0"]) == 0  # its features: read

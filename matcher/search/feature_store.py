@@ -8,7 +8,8 @@ Writes ``/features/maps`` (N, C, h, w) float16 (default) and ``/features/masks``
 keyed by the sha256 of ``model.safetensors``: features of another checkpoint are stale and are
 replaced (the run says whose): the bank is first copied without them and the copy renamed over
 it, because HDF5 never gives a deleted group's space back (the file grew by the size of the
-features at every swap). An interrupted run (SIGKILL included) resumes at ``rows_committed``
+features at every swap); the copy keeps the bank's mode and, for a symlinked bank, replaces the
+link's target. A read-only bank (no owner write bit) is refused, naming it: index a copy. An interrupted run (SIGKILL included) resumes at ``rows_committed``
 and gives the same features as an uninterrupted one; SIGINT exits 130. Global models store their
 descriptor as (N, D, 1, 1) with mask_rule ``"global"``. Template images are fed as RGB in
 [0, 1]; a bank whose image size differs from the model's input size is refused (exit 2,
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -40,7 +42,7 @@ from matcher.nets.image_input import check_size, fit, to_tensor
 from matcher.nets.inference import PRECISIONS, inference_forward
 from matcher.search.similarity import grid_mask
 from template_bank import Bank, BankError, FeatureSet, check_header
-from template_bank.features import FeatureWriter
+from template_bank.features import FeatureWriter, check_writable
 from template_bank.lock import WriterLock
 
 MASK_RULE = ("image mask resized (nearest) to the model input, then area-pooled to the grid, "
@@ -92,7 +94,8 @@ def index_bank(model, sha: str, bank_path, *, batch: int = 64, dtype: str = "flo
     n, size = len(bank), model.input_size
     try:
         check_size(bank, size, resize, how)
-    except ValueError:
+        check_writable(bank_path)  # before the stale features are announced as replaced
+    except (ValueError, BankError):
         bank.close()
         raise
     probe, _ = features_of(model, torch.zeros(1, 3, size, size, device=device), None)
@@ -139,18 +142,25 @@ def index_bank(model, sha: str, bank_path, *, batch: int = 64, dtype: str = "flo
 
 
 def drop_features(path) -> None:
-    """Replace ``path`` by a copy without ``/features`` (under the bank's writer lock)."""
-    tmp = Path(f"{path}.repack")
+    """Replace ``path`` by a copy without ``/features`` (under the bank's writer lock).
+
+    The copy replaces the file a symlink points to, not the link (which would become a private
+    copy, its target keeping the old features), and takes the bank's mode (a new file gets the
+    umask's)."""
+    check_writable(path)
+    real = Path(path).resolve()
+    tmp = real.with_name(f"{real.name}.repack")
     lock = WriterLock(path, "matcher.index: dropping stale features").acquire()
     try:
-        with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+        with h5py.File(real, "r") as src, h5py.File(tmp, "w") as dst:
             for name in src.attrs:  # keep each attribute's stored type (strings stay strings)
                 dst.attrs.create(name, src.attrs[name], dtype=src.attrs.get_id(name).dtype)
             for name in src:
                 if name != "features":
                     src.copy(src[name], dst, name=name)
         check_header(tmp)
-        os.replace(tmp, path)
+        shutil.copymode(real, tmp)
+        os.replace(tmp, real)
     finally:
         tmp.unlink(missing_ok=True)
         lock.release()
@@ -189,6 +199,7 @@ def main(argv=None) -> int:
                 if b.kind != "templates":
                     raise BankError(f"{path}: holds {b.kind}, not templates")
                 check_size(b, model.input_size, args.resize, RESIZE_HOW)
+            check_writable(path)
         for path in args.bank:
             fs = index_bank(model, sha, path, batch=args.batch, dtype=args.dtype,
                             device=args.device, resize=args.resize, precision=args.precision)
