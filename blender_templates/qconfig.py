@@ -48,6 +48,9 @@ QUERY_DEFAULTS: dict = {
     "distractor_kinds": DEFAULT_DISTRACTOR_KINDS,  # procedural kinds of the distractors, cycled
     # over the pool; default: every kind but "lblock" and "dumbbell", the shapes of the demo's
     # unseen test objects 1008 / 1009, so that no training scene shows a test shape
+    "distractor_meshes": False,  # True: the distractors are the job's other objects (their own
+    # meshes and materials: other objects as clutter, as in a user's scene) instead of the
+    # procedural pool; the target's own mesh is never its distractor
     "lights": [1, 4],
     "light_energy_w": [120.0, 500.0],  # at 2 m; scaled with the squared distance
     "light_distance_mm": [1000.0, 3000.0],

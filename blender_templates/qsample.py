@@ -77,12 +77,15 @@ def _random_quat(rng) -> np.ndarray:
 
 
 def sample_distractors(rng, q: dict, R, t, K, size: int, target_radius_mm: float,
-                       pool_radii: list[float]) -> list[dict]:
-    """Placements {pool, location_mm (object / world frame), quat, radius_mm}."""
+                       pool_radii: list[float], eligible: list[int] | None = None
+                       ) -> list[dict]:
+    """Placements {pool, location_mm (object / world frame), quat, radius_mm}; ``eligible``:
+    the pool entries that may be drawn (default all)."""
     n_occ = 0 if rng.random() < q["p_no_occluder"] else int(rng.integers(q["occluders"][0],
                                                                          q["occluders"][1] + 1))
     n_clut = int(rng.integers(q["clutter"][0], q["clutter"][1] + 1))
-    pool = rng.permutation(len(pool_radii))[:n_occ + n_clut]
+    pool = rng.permutation(len(pool_radii))[:n_occ + n_clut] if eligible is None else \
+        np.asarray(eligible, np.int64)[rng.permutation(len(eligible))][:n_occ + n_clut]
     d = float(t[2])
     centre = project(K, t[None])[0]
     fx = K[0, 0]

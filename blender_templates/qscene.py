@@ -17,6 +17,7 @@ import numpy as np
 from . import procedural
 from .camera import MM_TO_SCENE, apply_pose
 from .qconfig import DEFAULT_DISTRACTOR_KINDS, distractor_pool
+from .quiet import quiet_stdout
 
 TARGET_PASS_INDEX = 1  # meshes.load_object sets it; distractors get 2, 3, ...
 
@@ -64,10 +65,34 @@ class Distractor:
         self.obj.hide_render = False
 
 
+class MeshDistractor:
+    """Another object of the job as a distractor: its own mesh and materials, re-centred,
+    scaled to the placement's radius (no recolouring: it looks as it does as a target)."""
+
+    def __init__(self, scene, index: int, source, cfg: dict):
+        from . import meshes
+
+        self.kind, self.obj_id = f"mesh:{source.name}", source.obj_id
+        loaded = meshes.load_object(source, scene, cfg, recenter=True)
+        self.obj = loaded.obj
+        self.obj.pass_index = 2 + index
+        self.radius_mm = float(np.linalg.norm(loaded.vertices_mm, axis=1).max())
+        self.obj.hide_render = True
+
+    def place(self, location_mm, quat_wxyz, radius_mm: float, rng: np.random.Generator):
+        self.obj.location = [float(c) * MM_TO_SCENE for c in location_mm]
+        self.obj.rotation_mode = "QUATERNION"
+        self.obj.rotation_quaternion = mathutils.Quaternion([float(q) for q in quat_wxyz])
+        s = float(radius_mm) / self.radius_mm
+        self.obj.scale = (s, s, s)
+        self.obj.hide_render = False
+
+
 class QueryScene:
     """Scene randomization on top of a :class:`render.Renderer` (its scene, camera, object)."""
 
-    def __init__(self, renderer, pool: int | list[tuple[str, int]], max_lights: int):
+    def __init__(self, renderer, pool: int | list[tuple[str, int]], max_lights: int,
+                 mesh_sources: list | None = None):
         """``pool``: (kind, seed) of each distractor (``qconfig.distractor_pool``), or a pool
         size for the default kinds."""
         if isinstance(pool, int):
@@ -77,7 +102,12 @@ class QueryScene:
         scene = renderer.scene
         for light in renderer.lights:  # template lights (fixed to the camera) are not used
             light.hide_render = True
-        self.pool = [Distractor(scene, i, kind, seed) for i, (kind, seed) in enumerate(pool)]
+        if mesh_sources:  # other objects as clutter (query config distractor_meshes)
+            with quiet_stdout():
+                self.pool = [MeshDistractor(scene, i, src, renderer.cfg)
+                             for i, src in enumerate(mesh_sources)]
+        else:
+            self.pool = [Distractor(scene, i, kind, seed) for i, (kind, seed) in enumerate(pool)]
         self.lights = []
         for i in range(max_lights):
             data = bpy.data.lights.new(f"QueryLight{i}", type="POINT")
@@ -129,6 +159,13 @@ class QueryScene:
             node.inputs["Value"].default_value = float(p["value"])
             bsdf.inputs["Roughness"].default_value = float(np.clip(rough + p["roughness"],
                                                                    0.05, 1.0))
+
+    def eligible(self, target_obj_id: int) -> list[int] | None:
+        """Pool entries that may be drawn for this target: all, or with mesh distractors every
+        object but the target itself."""
+        if not self.pool or not isinstance(self.pool[0], MeshDistractor):
+            return None
+        return [i for i, d in enumerate(self.pool) if d.obj_id != target_obj_id]
 
     # ------------------------------------------------------------------ scene
     def set_distractors(self, placements: list[dict], rng: np.random.Generator) -> None:

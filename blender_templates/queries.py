@@ -163,7 +163,8 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
     radius = min(radius, diameter(loaded.vertices_mm) / 2.0 * 1.2)
     qs.r.set_intrinsics(K, size, size)
     placements = sample_distractors(rng, q, R, t, K, size, radius,
-                                    [d.radius_mm for d in qs.pool])
+                                    [d.radius_mm for d in qs.pool],
+                                    qs.eligible(loaded.source.obj_id))
     qs.set_distractors(placements, rng)
     qs.set_lights(sample_lights(rng, q, R, t))
     kind, background, bg_name = bgs.draw(bg_rng, size)
@@ -228,7 +229,8 @@ def query_bank_config(job: QueryJob, cfg: dict, q: dict, engine: dict,
     return {"mode": "queries", "render": cfg, "queries": q, "engine": engine,
             "backgrounds": backgrounds or {},
             "models": job.models, "obj_ids": [s.obj_id for s in job.sources],
-            "distractors": [f"proc:{kind}:{seed}" for kind, seed in distractor_pool(q)],
+            "distractors": ([f"mesh:{s.obj_id}" for s in job.sources] if q["distractor_meshes"]
+                            else [f"proc:{kind}:{seed}" for kind, seed in distractor_pool(q)]),
             "num_queries": job.num_queries, "recenter": job.recenter,
             "shard": {"num_shards": job.num_shards, "shard_index": job.shard_index}}
 
@@ -282,7 +284,8 @@ def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
     done_keys = set(zip(done["obj_id"].tolist(), done["scene_id"].tolist(), strict=True))
     result = QueryResult(job.out, len(todo_all), 0, 0.0, 0, renderer.engine_info)
     try:
-        qs = QueryScene(renderer, distractor_pool(q), q["lights"][1])
+        qs = QueryScene(renderer, distractor_pool(q), q["lights"][1],
+                        job.sources if q["distractor_meshes"] else None)
         obj_ids = [s.obj_id for s in job.sources]
         todo = [x for x in todo_all
                 if (obj_ids[x[0]], q["scene_id_offset"] + x[2]) not in done_keys]

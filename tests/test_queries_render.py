@@ -112,6 +112,34 @@ def _scene_tools(size=48, **over):
     return cfg, q, qs, loaded, _Backgrounds(q)
 
 
+def test_mesh_distractors_are_the_other_objects_never_the_target_itself(tiny):
+    """distractor_meshes: the pool holds every object of the job (its own mesh, pass index
+    2 + pool index); a target's scenes show the others only, never its own copy."""
+    from blender_templates.config import make_config
+    from blender_templates.qconfig import distractor_pool
+    from blender_templates.qscene import MeshDistractor, QueryScene
+    from blender_templates.queries import _Backgrounds, make_query_config, make_scene
+    from blender_templates.render import Renderer
+    from blender_templates.sources import discover
+
+    cfg = make_config({"size_px": 48, "samples": 4})
+    q = make_query_config({"store_index_pass": True, "backgrounds": BACKGROUNDS,
+                           "distractor_meshes": True, "occluders": [1, 1], "clutter": [1, 1],
+                           "p_no_occluder": 0.0})
+    sources = discover("training:all", [1000, 1007])
+    r = Renderer(cfg, 48, 48)
+    qs = QueryScene(r, distractor_pool(q), q["lights"][1], sources)
+    assert [type(d) for d in qs.pool] == [MeshDistractor] * 2
+    assert qs.eligible(1000) == [1] and qs.eligible(1007) == [0]
+    loaded = r.set_object(sources[0])
+    qs.prepare_target()
+    seen = set()
+    for i in range(4):
+        row, _ = make_scene(qs, _Backgrounds(q), loaded, q, cfg, 48, [0, 1000, i])
+        seen |= set(np.unique(row["_index"]).tolist())
+    assert 1 in seen and 3 in seen and 2 not in seen  # target, 1007's copy, not 1000's
+
+
 def test_visible_mask_equals_the_rendered_one(query_set):
     """mask_visib agrees with an independent object-index pass of the same render, and a
     deterministic re-render of a written scene reproduces the stored visible mask."""

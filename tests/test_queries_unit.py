@@ -259,3 +259,19 @@ def test_photo_pool_defaults_by_purpose_and_a_folder_is_used_whole(tmp_path):
                                              "photo_pool": pool})).record()
         assert rec == {"photo_pool": "folder", "photos": ["a.png", "b.jpg", "chelsea.png"],
                        "hdris": []}
+
+
+def test_distractors_are_drawn_from_the_eligible_entries_only():
+    from blender_templates.qconfig import make_query_config
+    from blender_templates.qsample import sample_distractors
+
+    q = make_query_config({"occluders": [2, 2], "clutter": [2, 2], "p_no_occluder": 0.0})
+    K = np.array([[300.0, 0, 112], [0, 300.0, 112], [0, 0, 1]])
+    R, t = np.eye(3), np.array([0.0, 0.0, 500.0])
+    for seed in range(20):
+        got = sample_distractors(np.random.default_rng(seed), q, R, t, K, 224, 60.0,
+                                 [50.0] * 6, eligible=[1, 4, 5])
+        assert len(got) == 3 and {p["pool"] for p in got} == {1, 4, 5}
+    # without eligible: the same draws as before the option existed (any of the pool)
+    a = sample_distractors(np.random.default_rng(3), q, R, t, K, 224, 60.0, [50.0] * 6)
+    assert len(a) == 4 and len({p["pool"] for p in a}) == 4
