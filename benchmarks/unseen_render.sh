@@ -4,8 +4,12 @@
 #     crops with no roll (the paper's protocol, as matcher.prepare's align_up gives);
 #   B "box": level-2 upper-hemisphere templates x 36 in-plane angles, box-cropped as
 #     matcher.predict does, against bounding-box crops of any camera roll.
-# Scenes are hard: visibility down to 15 %, 1-4 occluders and clutter, coloured lights, blur,
-# noise and JPEG. Every stage is skipped when its file exists, so a rerun resumes.
+# Scenes are hard: visibility down to 15 %, 1-4 occluders and 1-4 clutter objects that are the
+# set's other objects (distractor_meshes), coloured lights, blur, noise and JPEG. Every stage is
+# skipped when its file exists, so a rerun resumes. DIAGNOSE=1 also renders the diagnostic
+# sets of the aligned regime: q_aligned_proc (the procedural, checkered distractors of the
+# training scenes instead of the other objects) and q_plain (the training scenes' default
+# settings: visibility >= 30 %, mild light and augmentations, procedural distractors).
 # "family-val" renders the shipped model's in-family validation objects (the pretrained_split
 # of datasets/training_objects.json) the same way, plus their original rolled scenes
 # (q_rolled: virtual-box crops rolled by up to 15 deg, default scene settings), for the
@@ -29,18 +33,29 @@ HARD=(--set-query photo_pool=$POOL --set-query min_visib=0.15 --set-query occlud
       --set-query clutter=[1,4] --set-query light_saturation_max=0.8
       --set-query light_energy_w=[60,700] --set-query purpose=test
       --set-query 'augment_params={"blur_max_px":2.5,"noise_max":12,"enhance":0.5,"jpeg_quality":[30,90]}')
+CLUTTER=(--set-query distractor_meshes=true)
 N=${NUM_QUERIES:-30}
 mkdir -p "$D"
 [ -f "$D/t_lm.h5" ] || python scripts/render.py "${M[@]}" --preset lm --resume --out "$D/t_lm.h5"
 [ -f "$D/q_aligned.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
-  --scene-seed "$SEED" "${HARD[@]}" --set-query inplane_max_deg=0 --resume --out "$D/q_aligned.h5"
+  --scene-seed "$((SEED + 3))" "${HARD[@]}" "${CLUTTER[@]}" --set-query inplane_max_deg=0 --resume \
+  --out "$D/q_aligned.h5"
+if [ "${DIAGNOSE:-0}" = 1 ]; then
+  [ -f "$D/q_aligned_proc.h5" ] || python scripts/render.py "${M[@]}" --mode queries \
+    --num-queries "$N" --scene-seed "$SEED" "${HARD[@]}" --set-query inplane_max_deg=0 --resume \
+    --out "$D/q_aligned_proc.h5"
+  [ -f "$D/q_plain.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries 15 \
+    --scene-seed "$((SEED + 4))" --set-query photo_pool=$POOL --set-query purpose=test \
+    --set-query inplane_max_deg=0 --resume --out "$D/q_plain.h5"
+fi
 if [ "$SET" = family-val ]; then
   [ -f "$D/q_rolled.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries 20 \
     --scene-seed 2 --set-query photo_pool=val --resume --out "$D/q_rolled.h5"
   echo "rendered: $D"; exit 0
 fi
 [ -f "$D/q_box.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
-  --scene-seed "$((SEED + 10))" "${HARD[@]}" --set-query crop=bbox --set-query inplane_max_deg=180 \
+  --scene-seed "$((SEED + 10))" "${HARD[@]}" "${CLUTTER[@]}" --set-query crop=bbox \
+  --set-query inplane_max_deg=180 \
   --resume --out "$D/q_box.h5"
 [ -f "$D/t_l2_ip36.h5" ] || python scripts/render.py "${M[@]}" --preset custom --level 2 \
   --hemisphere upper --inplane-steps 36 --resume --out "$D/t_l2_ip36.h5"

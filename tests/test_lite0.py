@@ -318,3 +318,44 @@ def test_the_trunk_flushes_subnormals_only_while_it_runs(lite0):
             pass
         assert _flushing()
     assert not _flushing()
+
+
+def test_mix_checkpoint_is_the_heads_and_the_trunks_features_weighted(tmp_path, lite0):
+    """scripts/export_frozen.py --model lite0-mix: [a n(head), b n(s8), c n(b7)] from a lite0
+    checkpoint's weights, a^2 + b^2 + c^2 = 1; a zero weight drops its part; the head run's
+    training record (pair_objects) is kept; Sim*'s delta recorded."""
+    import subprocess
+
+    import torch.nn.functional as F
+
+    head = tmp_path / "head"
+    torch.manual_seed(0)
+    ckpt.save(head, lite0, {"banks": {}, "step": 3, "epoch": 1, "pair_objects": [1000, 1001]})
+    root = Path(__file__).resolve().parents[1]
+    for mix, dim in (("0.5,0.3,0.2", 136), ("0.6,0.4,0", 56)):
+        out = tmp_path / f"mix{dim}"
+        proc = subprocess.run([sys.executable, str(root / "scripts" / "export_frozen.py"),
+                               "--model", "lite0-mix", "--head", str(head), "--mix", mix,
+                               "--delta", "0.3", "--out", str(out)], capture_output=True,
+                              text=True)
+        assert proc.returncode == 0, proc.stderr
+        rec = json.loads((out / "config.json").read_text())
+        assert rec["pair_objects"] == [1000, 1001] and rec["search"] == {"delta": 0.3}
+        model = ckpt.load_model(out)
+        w = [float(v) for v in mix.split(",")]
+        x = torch.rand(1, 3, 224, 224, generator=torch.Generator().manual_seed(3))
+        with torch.no_grad():
+            y, h = model(x), lite0(x)
+            raw = build_model("lite0-raw7n")(x)
+        assert y.shape == (1, dim, 28, 28)
+        torch.testing.assert_close(y[:, :16], w[0] ** 0.5 * F.normalize(h, dim=1),
+                                   atol=1e-4, rtol=1e-3)
+        torch.testing.assert_close(y[:, 16:56], w[1] ** 0.5 * raw[:, :40],
+                                   atol=1e-4, rtol=1e-3)
+        if dim == 136:
+            torch.testing.assert_close(y[:, 56:], w[2] ** 0.5 * raw[:, 40:],
+                                       atol=1e-4, rtol=1e-3)
+    bad = subprocess.run([sys.executable, str(root / "scripts" / "export_frozen.py"), "--model",
+                          "lite0-mix", "--head", str(head), "--mix", "0.5,0.6,0", "--delta",
+                          "0.2", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "summing" in bad.stderr and not (tmp_path / "bad").exists()

@@ -5,7 +5,8 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("torchvision")
 
-from matcher.nets.models import IMAGENET_MEAN, IMAGENET_STD, MODELS, build_model  # noqa: E402
+from matcher.nets.feature_net import IMAGENET_MEAN, IMAGENET_STD  # noqa: E402
+from matcher.nets.models import MODELS, build_model  # noqa: E402
 from matcher.search.similarity import grid_mask  # noqa: E402
 
 torch.set_num_threads(2)

@@ -158,13 +158,17 @@ class LiteTrunk(nn.Module):
                 x = block(x)
         return x
 
-    def suffix(self, s8):
-        """The stride-16 blocks on the stride-8 map: the stride-16 map."""
+    def suffix(self, s8, tap: int | None = None):
+        """The stride-16 blocks on the stride-8 map: the stride-16 map (and, with ``tap``, the
+        output of block ``tap`` on the way: ``(tapped, last)``)."""
+        tapped = None
         with flushed_denormals():
             x = s8
-            for block in self.blocks[self.last_s8 + 1:]:
+            for i, block in enumerate(self.blocks[self.last_s8 + 1:], self.last_s8 + 1):
                 x = block(x)
-        return x
+                if i == tap:
+                    tapped = x
+        return x if tap is None else (tapped, x)
 
     def forward(self, x):
         s8 = self.prefix(x)

@@ -37,76 +37,16 @@ area-resized to it (``adaptive_avg_pool2d``). Template masks are mapped to the g
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from matcher.nets.efficientnet_lite import LiteMixin, LiteTrunk
+from matcher.nets.efficientnet_lite import LiteMixin
+from matcher.nets.feature_net import FeatureNet
+from matcher.nets.lite_models import Lite0Global, Lite0Local, Lite0Mix, Lite0Residual
 from matcher.nets.pointwise import PointwiseMLP
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-class Normalize(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1),
-                             persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1),
-                             persistent=False)
-
-    def forward(self, x):
-        return (x - self.mean) / self.std
 
 
 def _conv_out(size: int, k: int, s: int = 1, p: int = 0) -> int:
     return (size + 2 * p - k) // s + 1
-
-
-class FeatureNet(nn.Module):
-    """Common frame: normalise, trunk, head; checks the input layout."""
-
-    name = "?"
-    is_global = False
-    # channels_last: about 2x faster ResNet convolutions on CPU (oneDNN) and on CUDA; the tiny
-    # Base network is faster in the default layout (357 vs 330 pairs/s measured on 2 cores).
-    memory_format = torch.channels_last
-
-    def __init__(self, config: dict):
-        super().__init__()
-        self.config = dict(config)
-        self.input_size = int(config["input_size"])
-        self.normalize = Normalize()
-
-    def natural_grid(self) -> tuple[int, int]:
-        raise NotImplementedError
-
-    @property
-    def grid(self) -> tuple[int, int]:
-        g = self.config.get("grid")
-        return tuple(g) if g else self.natural_grid()
-
-    def check_input(self, x: torch.Tensor) -> None:
-        if x.ndim != 4 or x.shape[1] != 3:
-            raise ValueError(f"{self.name}: expected float (B, 3, H, W) RGB in [0, 1], got shape "
-                             f"{tuple(x.shape)}")
-        if not x.is_floating_point():
-            raise TypeError(f"{self.name}: expected a float tensor in [0, 1], got {x.dtype} "
-                            f"(divide uint8 images by 255)")
-        if tuple(x.shape[2:]) != (self.input_size, self.input_size):
-            raise ValueError(f"{self.name}: built for {self.input_size}x{self.input_size} inputs, "
-                             f"got {x.shape[2]}x{x.shape[3]} (set input_size or resize)")
-
-    def features(self, x):
-        raise NotImplementedError
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        self.check_input(x)
-        x = self.normalize(x).contiguous(memory_format=self.memory_format)
-        out = self.features(x)
-        if not self.is_global and self.config.get("grid"):
-            out = F.adaptive_avg_pool2d(out, self.grid)
-        return out
 
 
 def _head(in_ch: int, c: int) -> nn.Sequential:
@@ -201,97 +141,6 @@ class ResNetGlobal(ResNetLocal):
                                   nn.Linear(256, int(config["feature_dim"])))
 
 
-class Lite0Local(LiteMixin, FeatureNet):
-    """EfficientNet-Lite0 local features (see ``matcher.nets.efficientnet_lite``)."""
-
-    name = "lite0"
-    s16 = True   # concatenate the upsampled stride-16 features
-    raw = False  # no head: the frozen stride-8 features themselves
-    context = False  # head with 3x3 convolutions (lite0-ctx) instead of the 1x1 head
-    variant = "lite0"  # the EfficientNet-Lite trunk (efficientnet_lite.VARIANTS)
-    last_s16: int | None = None  # an earlier cut of the stride-16 blocks (None: the stage's end)
-    unit_parts = False  # raw models: each depth's features at unit norm per cell
-
-    def __init__(self, config, imagenet: bool = True):
-        super().__init__(config)
-        self.trunk = LiteTrunk(s16=self.s16, imagenet=imagenet, variant=self.variant,
-                               last_s16=self.last_s16)
-        # The blocks end in a linear projection (signed features): no ReLU before the head.
-        ch, dim = sum(self.trunk.channels), int(config["feature_dim"])
-        if self.raw:
-            self.head = nn.Identity()
-        elif self.context:  # each cell sees its 5x5 neighbourhood (40 px at 224)
-            self.head = nn.Sequential(nn.Conv2d(ch, 128, 3, padding=1), nn.ReLU(),
-                                      nn.Conv2d(128, 128, 3, padding=1), nn.ReLU(),
-                                      nn.Conv2d(128, dim, 1))
-        else:
-            self.head = PointwiseMLP(ch, 256, dim)
-        if self.raw:
-            self.freeze_backbone()
-
-    def natural_grid(self):
-        s = (self.input_size + 7) // 8  # TF "same" padding: ceil(size / 8)
-        return (s, s)
-
-    def features(self, x):
-        maps = self.trunk_features(x)
-        if len(maps) == 2:
-            maps[1] = F.interpolate(maps[1], size=maps[0].shape[2:], mode="bilinear",
-                                    align_corners=False)
-        if self.unit_parts:  # Sim*'s cosine becomes the mean of the parts' cosines
-            maps = [F.normalize(m, dim=1) for m in maps]
-        return self.head(torch.cat(maps, 1) if len(maps) == 2 else maps[0])
-
-
-class Lite0Residual(Lite0Local):
-    """The frozen two-depth features kept beside a learned head, so training cannot lose what
-    the trunk knows: per cell, ``[a n(s8), b n(b7), c n(head(s8, b7))]`` with ``n`` the unit
-    norm and ``(a, b, c)`` the square roots of learned weights summing to one, so Sim*'s cosine
-    is the weighted mean of the three parts' cosines. ``feature_dim`` = 120 + the head's C.
-    The head's share starts at ``HEAD_SHARE_0`` (a small one: close to lite0-raw7n at step 0,
-    yet with a gradient), the raw parts share the rest equally."""
-
-    name = "lite0-res"
-    last_s16 = 7
-    HEAD_SHARE_0 = 0.1
-
-    def __init__(self, config, imagenet: bool = True):
-        super().__init__(config, imagenet)
-        raw = sum(self.trunk.channels)
-        if int(config["feature_dim"]) <= raw:
-            raise ValueError(f"{self.name}: feature_dim is {raw} (the raw parts) + the head's "
-                             f"channels, got {config['feature_dim']}")
-        self.head = PointwiseMLP(raw, 256, int(config["feature_dim"]) - raw)
-        h = self.HEAD_SHARE_0
-        self.mix_logits = nn.Parameter(torch.log(torch.tensor([(1 - h) / 2, (1 - h) / 2, h])))
-
-    def mix(self) -> torch.Tensor:
-        """The parts' weights (s8, b7, head), summing to one."""
-        return torch.softmax(self.mix_logits, 0)
-
-    def features(self, x):
-        s8, b7 = self.trunk_features(x)
-        b7 = F.interpolate(b7, size=s8.shape[2:], mode="bilinear", align_corners=False)
-        parts = [s8, b7, self.head(torch.cat([s8, b7], 1))]
-        w = self.mix().sqrt().to(s8.dtype)
-        return torch.cat([w[i] * F.normalize(p, dim=1) for i, p in enumerate(parts)], 1)
-
-
-class Lite0Global(Lite0Local):
-    name = "lite0-global"
-    is_global = True
-
-    def __init__(self, config, imagenet: bool = True):
-        super().__init__(config, imagenet)
-        ch = sum(self.trunk.channels)
-        # BatchNorm1d centres the pooled ImageNet features: pooled over whole crops they share a
-        # large common mean, and without it the head did not learn (loss stayed at log(B - 1),
-        # validation Acc15 1 %, measured in scripts/train_pretrained.py).
-        self.head = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.BatchNorm1d(ch),
-                                  nn.Linear(ch, 256), nn.ReLU(),
-                                  nn.Linear(256, int(config["feature_dim"])))
-
-
 def _subclass(parent, name, arch, **attrs):
     return type(f"{parent.__name__}_{arch}", (parent,), {"name": name, "arch": arch, **attrs})
 
@@ -310,6 +159,7 @@ MODELS: dict[str, type] = {
     "lite0-raw7n": _subclass(Lite0Local, "lite0-raw7n", "lite0", raw=True, last_s16=7,
                              unit_parts=True),
     "lite0-res": Lite0Residual,
+    "lite0-mix": Lite0Mix,
     "lite0-ft16": _subclass(Lite0Local, "lite0-ft16", "lite0", tune_s16=True),
     "lite0-ctx": _subclass(Lite0Local, "lite0-ctx", "lite0-ctx", context=True),
     "lite0-global": Lite0Global,
@@ -332,6 +182,7 @@ MODEL_DEFAULTS: dict[str, dict] = {
     "lite0-raw7": {"input_size": 224, "feature_dim": 120, "lr": 1e-3},
     "lite0-raw7n": {"input_size": 224, "feature_dim": 120, "lr": 1e-3},
     "lite0-res": {"input_size": 224, "feature_dim": 136, "lr": 1e-3},
+    "lite0-mix": {"input_size": 224, "feature_dim": 136, "lr": 1e-3},
     "lite0-ft16": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-ctx": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
     "lite0-global": {"input_size": 224, "feature_dim": 16, "lr": 1e-3},
@@ -349,6 +200,8 @@ def model_config(name: str, **cfg) -> dict:
            "input_size": int(cfg.get("input_size") or defaults["input_size"]),
            "feature_dim": int(cfg.get("feature_dim") or defaults["feature_dim"]),
            "grid": list(cfg["grid"]) if cfg.get("grid") else None}
+    if name == "lite0-mix":  # the parts' weights (lite_models.Lite0Mix)
+        out["mix"] = [float(w) for w in cfg.get("mix") or (1 / 3, 1 / 3, 1 / 3)]
     unknown = set(cfg) - set(out)
     if unknown:
         raise ValueError(f"model {name!r}: unknown options {sorted(unknown)}; known: "
