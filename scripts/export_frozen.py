@@ -22,14 +22,11 @@ import argparse
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from matcher.nets import checkpoint  # noqa: E402
-from matcher.nets.models import MODELS, build_model  # noqa: E402
+from matcher.nets import checkpoint
+from matcher.nets.models import MODELS, build_model
+from matcher.search.similarity import check_delta
 
 MIXED = "lite0-mix"
-from matcher.search.similarity import check_delta  # noqa: E402
 
 
 def main(argv=None) -> int:
