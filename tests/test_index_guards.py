@@ -1,6 +1,6 @@
 """matcher.index: swapping checkpoints does not grow the bank and says whose features went, keeps
 the bank's mode and writes through a symlink, refuses a read-only bank; a run killed with
-SIGKILL mid-way and rerun gives bit-identical features (issue 12)."""
+SIGKILL mid-way and rerun gives bit-identical features."""
 
 import os
 import re
