@@ -139,7 +139,7 @@ def test_bad_input():
         SearchIndex(t, m, backend="faiss")
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the device tool)")
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 @pytest.mark.parametrize("flags", [dict(), dict(use_mask=False), dict(use_occlusion=False)])
 def test_cuda_search_equals_cpu_search(flags):
     """The torch backend on CUDA (the GPU path) against the exhaustive CPU search."""

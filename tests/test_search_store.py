@@ -245,7 +245,7 @@ def test_coarse_to_fine_is_reranked_too():
     assert (index.topk(qs, plan=plan).rows[:, 0] == ref).all()
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the device tool)")
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 @pytest.mark.parametrize("kind", kernels.KINDS)
 def test_cuda_search_equals_cpu_store(kind):
     """The torch search on CUDA (float16 and float32) against the exhaustive CPU search."""
