@@ -11,8 +11,8 @@ it, because HDF5 never gives a deleted group's space back (the file grew by the 
 features at every swap); the copy keeps the bank's mode and, for a symlinked bank, replaces the
 link's target. A read-only bank (no owner write bit) is refused, naming it: index a copy. An
 interrupted run (SIGKILL included) resumes at ``rows_committed`` and gives the same features as
-an uninterrupted one; SIGINT exits 130. Global models store their descriptor as (N, D, 1, 1) with mask_rule ``"global"``. Template images are fed as RGB in
-[0, 1]; a bank whose image size differs from the model's input size is refused (exit 2,
+an uninterrupted one; SIGINT exits 130. Global models store their descriptor as (N, D, 1, 1)
+with mask_rule ``"global"``. Template images are fed as RGB in [0, 1]; a bank whose image size differs from the model's input size is refused (exit 2,
 naming the file and both sizes) unless ``--resize`` (the rule: ``matcher.nets.image_input.fit``).
 
 The network runs traced and frozen on the CPU (``matcher.nets.inference``: the shipped lite0
