@@ -13,7 +13,8 @@ link's target. A read-only bank (no owner write bit) is refused, naming it: inde
 interrupted run (SIGKILL included) resumes at ``rows_committed`` and gives the same features as
 an uninterrupted one; SIGINT exits 130. Global models store their descriptor as (N, D, 1, 1)
 with mask_rule ``"global"``. Template images are fed as RGB in [0, 1]; a bank whose image size
-differs from the model's input size is refused (exit 2, naming the file and both sizes) unless ``--resize`` (the rule: ``matcher.nets.image_input.fit``).
+differs from the model's input size is refused (exit 2, naming the file and both sizes) unless
+``--resize`` (the rule: ``matcher.nets.image_input.fit``).
 
 The network runs traced and frozen on the CPU (``matcher.nets.inference``: the shipped lite0
 at 43 templates/s instead of 29 on 2 cores, same features within 1e-5); ``--precision bfloat16``
