@@ -27,6 +27,16 @@ def _mix_node(material):
     return material.node_tree.nodes.new("ShaderNodeHueSaturation")
 
 
+def _pose(d, location_mm, quat_wxyz, radius_mm: float) -> None:
+    """Move a distractor (``d.obj``, its own radius ``d.radius_mm``) to a placement: location
+    in mm, rotation as a wxyz quaternion, scaled to ``radius_mm``."""
+    d.obj.location = [float(c) * MM_TO_SCENE for c in location_mm]
+    d.obj.rotation_mode = "QUATERNION"
+    d.obj.rotation_quaternion = mathutils.Quaternion([float(q) for q in quat_wxyz])
+    s = float(radius_mm) / d.radius_mm
+    d.obj.scale = (s, s, s)
+
+
 class Distractor:
     def __init__(self, scene, index: int, kind: str, seed: int):
         self.kind = kind
@@ -50,11 +60,7 @@ class Distractor:
         self.obj.hide_render = True
 
     def place(self, location_mm, quat_wxyz, radius_mm: float, rng: np.random.Generator):
-        self.obj.location = [float(c) * MM_TO_SCENE for c in location_mm]
-        self.obj.rotation_mode = "QUATERNION"
-        self.obj.rotation_quaternion = mathutils.Quaternion([float(q) for q in quat_wxyz])
-        s = float(radius_mm) / self.radius_mm
-        self.obj.scale = (s, s, s)
+        _pose(self, location_mm, quat_wxyz, radius_mm)
         c1, c2 = rng.uniform(0.02, 0.9, 3), rng.uniform(0.02, 0.9, 3)
         self.checker.inputs["Color1"].default_value = (*c1, 1.0)
         self.checker.inputs["Color2"].default_value = (*c2, 1.0)
@@ -80,11 +86,7 @@ class MeshDistractor:
         self.obj.hide_render = True
 
     def place(self, location_mm, quat_wxyz, radius_mm: float, rng: np.random.Generator):
-        self.obj.location = [float(c) * MM_TO_SCENE for c in location_mm]
-        self.obj.rotation_mode = "QUATERNION"
-        self.obj.rotation_quaternion = mathutils.Quaternion([float(q) for q in quat_wxyz])
-        s = float(radius_mm) / self.radius_mm
-        self.obj.scale = (s, s, s)
+        _pose(self, location_mm, quat_wxyz, radius_mm)
         self.obj.hide_render = False
 
 
