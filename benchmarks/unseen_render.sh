@@ -25,7 +25,8 @@ else
   FILE=datasets/unseen_objects.json; KEY=split; PART=$SET; MODELS=training:$FILE
 fi
 IDS=$(python -c "import json,sys; print(','.join(map(str, json.load(open(sys.argv[1]))[sys.argv[2]][sys.argv[3]])))" "$FILE" "$KEY" "$PART")
-M=(--models "$MODELS" --obj-ids "$IDS" --size 224 --quiet)
+MF=(--models "$MODELS" --obj-ids "$IDS" --quiet)  # full frames: no crop size
+M=("${MF[@]}" --size 224)
 # the validation scenes take the validation photo pool, the test scenes the test pool
 POOL=$([ "$SET" = test ] && echo test || echo val)
 SEED=$([ "$SET" = test ] && echo 3 || echo 2)
@@ -40,6 +41,16 @@ mkdir -p "$D"
 [ -f "$D/q_aligned.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
   --scene-seed "$((SEED + 3))" "${HARD[@]}" "${CLUTTER[@]}" --set-query inplane_max_deg=0 --resume \
   --out "$D/q_aligned.h5"
+# the same scenes as q_aligned (same seed), rendered whole by their source camera (640 x 480,
+# LINEMOD K) into a BOP folder and cropped by matcher.prepare, as a user's photos are:
+# q_frames_aligned (virtual box, up-aligned) and q_frames_box (the ground-truth box, any roll)
+[ -f "$D/frames/test/done" ] || { python scripts/render.py "${MF[@]}" --mode queries --full-frame \
+  --num-queries "$N" --scene-seed "$((SEED + 3))" "${HARD[@]}" "${CLUTTER[@]}" --resume \
+  --out "$D/frames" && touch "$D/frames/test/done"; }
+[ -f "$D/q_frames_aligned.h5" ] || python -m matcher.prepare --dataset bop --root "$D/frames" \
+  --crop virtual --quiet --out "$D/q_frames_aligned.h5"
+[ -f "$D/q_frames_box.h5" ] || python -m matcher.prepare --dataset bop --root "$D/frames" \
+  --crop bbox --quiet --out "$D/q_frames_box.h5"
 if [ "${DIAGNOSE:-0}" = 1 ]; then
   [ -f "$D/q_aligned_proc.h5" ] || python scripts/render.py "${M[@]}" --mode queries \
     --num-queries "$N" --scene-seed "$SEED" "${HARD[@]}" --set-query inplane_max_deg=0 --resume \

@@ -99,6 +99,16 @@ def refuse_out_is_input(out: Path, sources, args) -> None:
     refuse_input_out(out, render_inputs(sources, args), InputError)
 
 
+def refuse_inputs_inside(folder: Path, sources, args) -> None:
+    """A folder output (``--full-frame`` queries): no input may lie inside it, since
+    ``--overwrite`` empties it."""
+    root = Path(folder).resolve()
+    for label, path in render_inputs(sources, args):
+        if path is not None and Path(path).exists() and root in Path(path).resolve().parents:
+            raise InputError(f"--out {folder} holds an input ({label}: {path}); write to "
+                             f"another folder (nothing was changed)")
+
+
 def refuse_live_writer(out: Path) -> None:
     """Refuse now, before Blender starts, when another writer holds ``--out`` (the writer takes
     the lock for real later; a stale lock is taken over here, with its message)."""

@@ -121,7 +121,8 @@ def _add_images_args(p: argparse.ArgumentParser) -> None:
                         "crops are")
     g.add_argument("--full-frame", action="store_true",
                    help="render whole camera images (default 640x480 LINEMOD K) instead of "
-                        "crops")
+                        "crops; with --mode queries, --out is a BOP dataset folder "
+                        "(blender_templates/qframes.py) for matcher.prepare --dataset bop")
     g.add_argument("--K", type=_float_list(4), metavar="FX,FY,CX,CY",
                    help="intrinsics (px) of --full-frame renders")
     g.add_argument("--frame-size", type=_float_list(2), metavar="WxH",
@@ -272,8 +273,6 @@ def _configs(args) -> tuple[dict, dict | None]:
         raise InputError(f"{where}{err}") from err
     argcheck.refuse_inapplicable_config(args, cfg)
     if args.mode == "queries":
-        if args.full_frame:
-            raise InputError("--full-frame does not go with --mode queries")
         from .queries import make_query_config
 
         return cfg, make_query_config(_query_overrides(args, file_queries))
@@ -316,9 +315,13 @@ def make_job(args):
     argcheck.apply_defaults(args)
     cfg, qcfg = _configs(args)
     viewpoints = _viewpoints(args) if args.mode == "templates" else None
-    out = _check_out(args)
+    frames = args.mode == "queries" and cfg["full_frame"]
+    out = args.out if frames else _check_out(args)  # a BOP folder: qframes.check_frames_out
     sources = discover(args.models, args.obj_ids, args.units)
-    argcheck.refuse_out_is_input(out, sources, args)
+    if frames:
+        argcheck.refuse_inputs_inside(out, sources, args)
+    else:
+        argcheck.refuse_out_is_input(out, sources, args)
     named = args.models.startswith(("builtin:", "training:"))
     models = args.models if named else str(Path(args.models).resolve())
     if args.mode == "queries":
@@ -374,7 +377,11 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     try:
         job, cfg = make_job(args)
-        if args.mode == "queries":
+        if args.mode == "queries" and cfg[0]["full_frame"]:
+            from .qframes import run_frame_job
+
+            result = run_frame_job(job, *cfg)
+        elif args.mode == "queries":
             from .queries import run_query_job
 
             result = run_query_job(job, *cfg)

@@ -35,6 +35,15 @@ def inplane_of(K_src, R_src, t_src, size: int) -> float:
 
 def sample_camera(rng: np.random.Generator, q: dict, size: int, vertices_mm: np.ndarray):
     """(R_m2c, t_m2c, K, inplane_deg) of the query crop camera (see module docstring)."""
+    return sample_scene_camera(rng, q, size, vertices_mm)[:4]
+
+
+def sample_scene_camera(rng: np.random.Generator, q: dict, size: int, vertices_mm: np.ndarray,
+                        K_src: np.ndarray | None = None):
+    """(R_m2c, t_m2c, K, inplane_deg, R_src, t_src): the crop camera as :func:`sample_camera`,
+    and the source camera's pose (``K_src``, default LINEMOD's) that the crop is cut from, the
+    camera of a full-frame scene. Both share one centre, so a placement made in one is seen by
+    the other."""
     if q["hemisphere"] == "upper":
         z = rng.uniform(0.0, 1.0)
     else:
@@ -46,7 +55,7 @@ def sample_camera(rng: np.random.Generator, q: dict, size: int, vertices_mm: np.
     roll = rng.uniform(-q["inplane_max_deg"], q["inplane_max_deg"])
     off = _rot(0, rng.uniform(-q["offcentre_deg"], q["offcentre_deg"])) @ \
         _rot(1, rng.uniform(-q["offcentre_deg"], q["offcentre_deg"]))
-    K_src = np.asarray(LINEMOD_K, dtype=np.float64)
+    K_src = np.asarray(LINEMOD_K if K_src is None else K_src, dtype=np.float64)
     shift = rng.uniform(-q["jitter_shift"], q["jitter_shift"], 2)
     scale = rng.uniform(1 - q["jitter_scale"], 1 + q["jitter_scale"])
     if q["crop"] == "virtual":
@@ -58,7 +67,7 @@ def sample_camera(rng: np.random.Generator, q: dict, size: int, vertices_mm: np.
         K[0, 0] *= scale
         K[1, 1] *= scale
         K[:2, 2] += shift * size
-        return R, t, K, float(roll % 360.0)
+        return R, t, K, float(roll % 360.0), R_src, t_src
     A = off @ _rot(2, -roll)
     R, t = A @ R0, A @ t0
     uv = project(K_src, transform(R, t, vertices_mm))
@@ -68,7 +77,7 @@ def sample_camera(rng: np.random.Generator, q: dict, size: int, vertices_mm: np.
     wh = wh * scale
     bbox = np.r_[centre - (wh - 1) / 2.0, wh]
     bc = bbox_crop(K_src, bbox, size, q["bbox_scale"])
-    return R, t, bc.K_crop, inplane_of(K_src, R, t, size)
+    return R, t, bc.K_crop, inplane_of(K_src, R, t, size), R, t
 
 
 def _random_quat(rng) -> np.ndarray:

@@ -63,7 +63,7 @@ from .qconfig import QUERY_DEFAULTS as QUERY_DEFAULTS  # re-exported (cli, tests
 from .qconfig import distractor_pool, photo_pool_of
 from .qconfig import make_query_config as make_query_config
 from .qsample import inplane_of as inplane_of  # re-exported (tests)
-from .qsample import sample_camera, sample_distractors, sample_lights
+from .qsample import sample_distractors, sample_lights, sample_scene_camera
 from .training import refuse_test_objects
 
 _Backgrounds = Backgrounds  # the old name (tests, benchmarks/queries.py)
@@ -139,14 +139,19 @@ def touches_border(mask: np.ndarray) -> bool:
 
 
 # ---------------------------------------------------------------------- rendering
-def _srgb_to_linear(rgb_uint8: np.ndarray) -> np.ndarray:
+def srgb_to_linear(rgb_uint8: np.ndarray) -> np.ndarray:
     x = rgb_uint8.astype(np.float32) / 255.0
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
 def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
-                 rng: np.random.Generator) -> tuple[dict | None, str]:
-    """One attempt at a scene: (row dict, "") or (None, reason to re-sample)."""
+                 rng: np.random.Generator, frame: tuple | None = None
+                 ) -> tuple[dict | None, str]:
+    """One attempt at a scene: (row dict, "") or (None, reason to re-sample).
+
+    ``frame = (K_src, width, height)`` renders the scene whole by its source camera instead of
+    the ``size`` crop camera (``qframes``: full-frame scenes); the draws are the same, so the
+    scene of a seed is the same in both."""
     from .augment import augment
     from .geometry import diameter
 
@@ -154,21 +159,27 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
     # not depend on which backgrounds are installed
     bg_rng = np.random.default_rng(rng.integers(2**63))
     aug_rng = np.random.default_rng(rng.integers(2**63))
-    R, t, K, inplane_deg = sample_camera(rng, q, size, loaded.vertices_mm)
-    uv = project(K, transform(R, t, loaded.vertices_mm))
-    inside = ((uv >= -0.5) & (uv <= size - 0.5)).all(axis=1).mean()
+    R, t, K, inplane_deg, R_src, t_src = sample_scene_camera(
+        rng, q, size, loaded.vertices_mm, None if frame is None else frame[0])
+    # the rendered camera: the crop's, or the source's for a full frame
+    R_cam, t_cam, K_cam, (w, h) = (R, t, K, (size, size)) if frame is None else \
+        (R_src, t_src, np.asarray(frame[0], np.float64), frame[1:])
+    uv = project(K_cam, transform(R_cam, t_cam, loaded.vertices_mm))
+    inside = ((uv >= -0.5) & (uv <= np.array([w, h]) - 0.5)).all(axis=1).mean()
     if inside < 0.5:
-        return None, "target mostly outside the crop"
+        return None, "target mostly outside the image"
     radius = float(np.linalg.norm(loaded.vertices_mm, axis=1).max())
     radius = min(radius, diameter(loaded.vertices_mm) / 2.0 * 1.2)
-    qs.r.set_intrinsics(K, size, size)
+    qs.r.set_intrinsics(K_cam, w, h)
     placements = sample_distractors(rng, q, R, t, K, size, radius,
                                     [d.radius_mm for d in qs.pool],
                                     qs.eligible(loaded.source.obj_id))
     qs.set_distractors(placements, rng)
     qs.set_lights(sample_lights(rng, q, R, t))
-    kind, background, bg_name = bgs.draw(bg_rng, size)
-    mean = (_srgb_to_linear(background).reshape(-1, 3).mean(0) if kind == "photo"
+    kind, background, bg_name = bgs.draw(bg_rng, max(w, h))
+    if kind == "photo":
+        background = background[:h, :w]
+    mean = (srgb_to_linear(background).reshape(-1, 3).mean(0) if kind == "photo"
             else np.full(3, 0.3))
     qs.set_world(mean, rng.uniform(*q["ambient"]), background if kind == "hdri" else None,
                  bg_rng.uniform(0, 360))
@@ -176,15 +187,18 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
                        "saturation": 1 + rng.uniform(-1, 1) * q["material_saturation"],
                        "value": 1 + rng.uniform(-1, 1) * q["material_value"],
                        "roughness": rng.uniform(-1, 1) * q["material_roughness"]})
-    ch_t = qs.render_target(R, t, q["mask_samples"])
+    ch_t = qs.render_target(R_cam, t_cam, q["mask_samples"])
     from .render import _channel
 
     rgba_t = np.stack([_channel(ch_t, "Combined", c) for c in "RGBA"], axis=-1)
     target = finalize(rgba_t, _channel(ch_t, "Depth", "Z"), cfg["mask_alpha"])
     mask = target["mask"]
-    if mask.sum() < q["min_mask_frac"] * size * size:
+    # min_mask_frac is of the crop: in a full frame, of the crop's area in source pixels
+    crop_area = size * size if frame is None else \
+        (K_cam[0, 0] * q["box_side_mm"] / float(np.linalg.norm(t_cam))) ** 2
+    if mask.sum() < q["min_mask_frac"] * crop_area:
         return None, f"target too small ({int(mask.sum())} px)"
-    ch = qs.render_full(R, t, transparent=kind != "hdri")
+    ch = qs.render_full(R_cam, t_cam, transparent=kind != "hdri")
     rgba = np.stack([_channel(ch, "Combined", c) for c in "RGBA"], axis=-1)
     depth = _channel(ch, "Depth", "Z")
     visib, fract = measure_visibility(mask, target["depth_mm"], depth, q["occlusion_eps_mm"])
@@ -192,13 +206,13 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
         return None, f"target too occluded (visib_fract {fract:.2f} < {q['min_visib']})"
     linear = rgba[..., :3]
     if kind == "photo":
-        linear = linear + (1.0 - np.clip(rgba[..., 3:], 0, 1)) * _srgb_to_linear(background)
+        linear = linear + (1.0 - np.clip(rgba[..., 3:], 0, 1)) * srgb_to_linear(background)
     rgb = srgb_uint8(linear)
     if q["augment"]:
         rgb = augment(rgb, aug_rng, q["augment_params"])
     row = {"rgb": rgb, "mask": mask, "mask_visib": visib,
            "depth_mm": scene_depth_mm(depth, visib, target["depth_mm"]),
-           "R_m2c": R, "t_m2c": t, "K": K, "view_dir": view_dir_from_pose(R, t),
+           "R_m2c": R_cam, "t_m2c": t_cam, "K": K_cam, "view_dir": view_dir_from_pose(R, t),
            "inplane_deg": np.float32(inplane_deg), "visib_fract": np.float32(fract),
            "crop_flags": np.uint8(CROP_TRUNCATED if touches_border(mask) else 0)}
     if q["store_index_pass"]:
@@ -209,12 +223,13 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
     return row, ""
 
 
-def make_scene(qs, bgs, loaded, q, cfg, size, seed_key) -> tuple[dict, int]:
+def make_scene(qs, bgs, loaded, q, cfg, size, seed_key, frame: tuple | None = None
+               ) -> tuple[dict, int]:
     """Draw attempts from ``default_rng(seed_key)`` until one is valid; (row, tries - 1)."""
     rng = np.random.default_rng(seed_key)
     reasons = []
     for _ in range(int(q["max_tries"])):
-        row, reason = render_scene(qs, bgs, loaded, q, cfg, size, rng)
+        row, reason = render_scene(qs, bgs, loaded, q, cfg, size, rng, frame)
         if row is not None:
             return row, len(reasons)
         reasons.append(reason)
@@ -235,7 +250,7 @@ def query_bank_config(job: QueryJob, cfg: dict, q: dict, engine: dict,
             "shard": {"num_shards": job.num_shards, "shard_index": job.shard_index}}
 
 
-def _resolve_query_config(job: QueryJob, q: dict) -> dict:
+def resolve_query_config(job: QueryJob, q: dict) -> dict:
     """The query config of ``job``, checked, with scene ids and the photo pool resolved."""
     if q["purpose"] not in ("training", "test"):
         raise InputError(f"query config purpose must be 'training' or 'test', not "
@@ -264,7 +279,7 @@ def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
     from .qscene import QueryScene
     from .render import Renderer
 
-    q = _resolve_query_config(job, q)
+    q = resolve_query_config(job, q)
     start = time.perf_counter()
     size = int(cfg["size_px"])
     todo_all = plan(len(job.sources), job.num_queries, job.num_shards, job.shard_index)

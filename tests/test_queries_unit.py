@@ -10,14 +10,15 @@ import json
 import numpy as np
 import pytest
 
+from blender_templates.config import LINEMOD_K
 from blender_templates.errors import InputError
 from blender_templates.mesh_source import MeshSource
+from blender_templates.qsample import sample_camera, sample_scene_camera
 from blender_templates.queries import (
     inplane_of,
     make_query_config,
     measure_visibility,
     plan,
-    sample_camera,
     touches_border,
 )
 from blender_templates.sources import discover
@@ -275,3 +276,17 @@ def test_distractors_are_drawn_from_the_eligible_entries_only():
     # without eligible: the same draws as before the option existed (any of the pool)
     a = sample_distractors(np.random.default_rng(3), q, R, t, K, 224, 60.0, [50.0] * 6)
     assert len(a) == 4 and len({p["pool"] for p in a}) == 4
+
+
+def test_source_camera_shares_the_crop_cameras_centre_and_crops_to_it():
+    """The full-frame camera of a scene (``sample_scene_camera``) sees what its crop shows:
+    same camera centre, and its virtual-box crop is the crop camera's pose (no roll, no
+    jitter)."""
+    q = make_query_config({"inplane_max_deg": 0.0, "jitter_shift": 0.0, "jitter_scale": 0.0})
+    for seed in range(5):
+        R, t, K, _, R_src, t_src = sample_scene_camera(np.random.default_rng(seed), q, 64, CUBE)
+        np.testing.assert_allclose(-R.T @ t, -R_src.T @ t_src, atol=1e-9)  # centre, mm
+        vc = virtual_box_crop(np.array(LINEMOD_K), R_src, t_src, 64, q["box_side_mm"])
+        np.testing.assert_allclose(vc.R_m2c, R, atol=1e-9)
+        np.testing.assert_allclose(vc.K_crop, K, atol=1e-9)
+        assert sample_camera(np.random.default_rng(seed), q, 64, CUBE)[0] == pytest.approx(R)

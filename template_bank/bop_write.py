@@ -1,0 +1,109 @@
+"""BOP file writers in numpy, paired with the readers of :mod:`template_bank.bop_io` and
+``matcher.data.bop``: ``models_info.json``, PLY models, and a scene folder's
+``scene_camera.json`` / ``scene_gt.json`` / ``scene_gt_info.json`` with its images.
+
+Format (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md): a
+scene folder ``SPLIT/SCENE_ID:06d/`` holds ``rgb/IM_ID:06d.png``, ``depth/IM_ID:06d.png``
+(uint16, depth in mm = value * ``depth_scale``), ``mask/IM_ID:06d_INST:06d.png`` and
+``mask_visib/...`` (0 / 255), and three JSON files keyed by image id. Rotations are row-major
+3x3 ``cam_R_m2c``, translations ``cam_t_m2c`` in mm, ``cam_K`` row-major 3x3 in px.
+
+Every file is written to a temporary name and renamed, so an interrupted writer leaves either
+the old file or the new one, never half of one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def write_json(path: Path, value) -> None:
+    """``value`` as JSON (dict keys in order, one entry per line at the top level)."""
+    if isinstance(value, dict):
+        body = ",\n".join(f"  {json.dumps(str(k))}: {json.dumps(v)}" for k, v in value.items())
+        text = "{\n" + body + "\n}\n" if value else "{}\n"
+    else:
+        text = json.dumps(value) + "\n"
+    _atomic_bytes(path, text.encode())
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """uint8 (H, W) / (H, W, 3) or uint16 (H, W) as a PNG, atomically."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG")
+    _atomic_bytes(path, buf.getvalue())
+
+
+def write_ply(path: Path, vertices_mm: np.ndarray, faces: np.ndarray | None = None) -> None:
+    """A binary little-endian PLY: float32 ``x y z`` (mm) and optional triangles (F, 3)."""
+    v = np.ascontiguousarray(vertices_mm, dtype="<f4").reshape(-1, 3)
+    f = None if faces is None or len(faces) == 0 else np.asarray(faces).reshape(-1, 3)
+    head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}",
+            "property float x", "property float y", "property float z"]
+    if f is not None:
+        head += [f"element face {len(f)}", "property list uchar int vertex_indices"]
+    body = (("\n".join(head) + "\nend_header\n").encode() + v.tobytes())
+    if f is not None:
+        rows = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        rows["n"], rows["i"] = 3, f
+        body += rows.tobytes()
+    _atomic_bytes(path, body)
+
+
+def models_info_entry(vertices_mm: np.ndarray, diameter_mm: float, symmetry: dict) -> dict:
+    """One ``models_info.json`` entry: diameter, bounding box (``min_*``, ``size_*``) in mm and
+    BOP's symmetry keys as given."""
+    v = np.asarray(vertices_mm, dtype=np.float64).reshape(-1, 3)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    entry = {"diameter": float(diameter_mm)}
+    for axis, a, s in zip("xyz", lo, hi - lo, strict=True):
+        entry[f"min_{axis}"], entry[f"size_{axis}"] = float(a), float(s)
+    entry.update(symmetry)
+    return entry
+
+
+def camera_entry(K: np.ndarray, depth_scale: float) -> dict:
+    return {"cam_K": np.asarray(K, dtype=np.float64).reshape(9).tolist(),
+            "depth_scale": float(depth_scale)}
+
+
+def gt_entry(obj_id: int, R_m2c: np.ndarray, t_m2c: np.ndarray) -> dict:
+    return {"cam_R_m2c": np.asarray(R_m2c, dtype=np.float64).reshape(9).tolist(),
+            "cam_t_m2c": np.asarray(t_m2c, dtype=np.float64).reshape(3).tolist(),
+            "obj_id": int(obj_id)}
+
+
+def _box(mask: np.ndarray) -> list[int]:
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1),
+            int(ys.max() - ys.min() + 1)]
+
+
+def gt_info_entry(mask: np.ndarray, mask_visib: np.ndarray, depth_valid: np.ndarray) -> dict:
+    """``scene_gt_info`` of one instance from its full and visible masks (BOP: ``bbox_obj`` is
+    the box of the full mask inside the image, ``px_count_valid`` the full mask's pixels with a
+    depth value)."""
+    m, mv = np.asarray(mask) > 0, np.asarray(mask_visib) > 0
+    n = int(m.sum())
+    return {"bbox_obj": _box(m), "bbox_visib": _box(mv), "px_count_all": n,
+            "px_count_valid": int((m & (np.asarray(depth_valid) > 0)).sum()),
+            "px_count_visib": int(mv.sum()),
+            "visib_fract": float(mv.sum()) / n if n else 0.0}
