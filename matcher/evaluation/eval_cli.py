@@ -25,6 +25,7 @@ Exit codes: 0 done, 2 bad input (the message names the file or argument), 1 a fa
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -35,10 +36,19 @@ from matcher import guard
 from matcher.evaluation import input_checks as inputs
 from matcher.evaluation.evaluator import EvalError, Evaluation, Variant, ablation_variants, label_of
 from matcher.evaluation.metrics import summarize
+from matcher.evaluation.refined import (
+    bop_errors,
+    load_models,
+    pose_errors,
+    pose_summary,
+    refine_predictions,
+)
 from matcher.evaluation.report import _deg
 from matcher.evaluation.seen_checks import set_warnings, trained_objects
 from matcher.nets.checkpoint import CheckpointError, model_config, read_config
 from matcher.nets.image_input import check_size
+from matcher.refine import Refiner
+from matcher.refine import make_config as make_refine_config
 from matcher.search.feature_store import RESIZE_HOW
 from matcher.search.query_rotation import parse_rotations
 from matcher.search.similarity import DEFAULT_DELTA, check_delta
@@ -78,7 +88,15 @@ def parse_args(argv=None):
     ap.add_argument("--figures", type=int, default=8, help="rows of the qualitative grid")
     ap.add_argument("--vsd", action="store_true", help="VSD error per query (T-LESS metric; "
                                                        "needs --models)")
-    ap.add_argument("--models", help="folder of obj_XXXXXX.ply meshes (for --vsd)")
+    ap.add_argument("--models", help="BOP models folder (obj_XXXXXX.ply + models_info.json): "
+                                     "--vsd, and BOP's MSSD / MSPD and average recalls (AR) "
+                                     "of every pose")
+    ap.add_argument("--refine", action="store_true",
+                    help="also refine each query's pose by PnP on local-feature matches "
+                         "(matcher.refine) and report it as the variant 'refined'")
+    ap.add_argument("--set-refine", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a key of matcher.refine.DEFAULTS (JSON value), e.g. "
+                         "--set-refine top_k=3")
     ap.add_argument("--label", help="name of the method in the tables (default: model name)")
     ap.add_argument("--reindex", action="store_true",
                     help="recompute features made by another checkpoint")
@@ -188,6 +206,47 @@ def _figures(ev: Evaluation, qbank, feats, pred, out: Path, label: str, n: int) 
     return figs
 
 
+def _refine_config(args) -> dict | None:
+    """The refinement config of ``--set-refine`` (checked before any compute)."""
+    if args.set_refine and not args.refine:
+        raise inputs.InputError("--set-refine goes with --refine")
+    if not args.refine:
+        return None
+    over = {}
+    for item in args.set_refine:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise inputs.InputError(f"--set-refine {item!r}: expected KEY=VALUE")
+        try:
+            over[key] = json.loads(value)
+        except ValueError:
+            over[key] = value
+    try:
+        return make_refine_config(over)
+    except ValueError as err:
+        raise inputs.InputError(f"--set-refine: {err}") from None
+
+
+def _pose_scores(ev, qbank, rows, pred: dict, models) -> dict:
+    """Rotation / translation errors of ``pred`` (added to it) and their medians; with
+    ``models``, MSSD / MSPD per query and the average recalls."""
+    pred.update(pose_errors(pred, qbank, rows, ev.templates.symmetry))
+    if models is not None:
+        pred.update(bop_errors(pred, qbank, rows, models))
+    return pose_summary(pred, qbank, rows, models)
+
+
+def _print_line(label: str, name: str, s: dict) -> None:
+    ar = "".join(f", {k} {s[k]:.3f}" for k in ("AR_MSSD", "AR_MSPD", "AR") if k in s)
+    extra = f", {s['refine_fallbacks']} fallbacks" if "refine_fallbacks" in s else ""
+    print(f"{label} [{name}]: Acc15 {100 * s['acc15']:.1f} +- {100 * s['acc15_se']:.1f} %, "
+          f"recognition {100 * s['recognition']['overall']:.1f} %, mean pose error "
+          f"{_deg(s['mean_pose_error_deg'])} deg, median rotation error "
+          f"{_deg(s.get('median_rotation_error_deg'))} deg, median translation error "
+          f"{_deg(s.get('median_translation_error_mm'))} mm{ar} ({s['queries']} queries, "
+          f"{s['failures']} without a prediction{extra})")
+
+
 def evaluate(args) -> Path:
     from matcher.evaluation.report import write_report
 
@@ -203,6 +262,7 @@ def evaluate(args) -> Path:
     except ValueError as err:
         raise EvalError(str(err)) from None
     objects, qbanks = _preflight(args, out)  # every argument and input file, before compute
+    refine_cfg = _refine_config(args)
     t0 = time.perf_counter()
     ev = Evaluation(args.checkpoint, args.bank, device=args.device, reindex=args.reindex,
                     progress=not args.no_progress, batch=args.batch, objects=objects,
@@ -225,6 +285,11 @@ def evaluate(args) -> Path:
                "sets": {},
                "trained_objects": trained_objects(cfg)}
     predictions, figures = {}, {}
+    refiner = Refiner(ev.model, ev.templates, refine_cfg) if args.refine else None
+    if refiner is not None:
+        results["refine"] = refiner.cfg
+    wanted = sorted(set(ev.templates.obj.tolist()) & inputs.bank_objects(qbanks))
+    models = load_models(args.models, wanted) if args.models else None
     for qbank in qbanks:
         label = label_of(qbank.path)
         rows, counts = ev.select_queries(qbank, objects)
@@ -243,15 +308,21 @@ def evaluate(args) -> Path:
                 pred["vsd_error"] = _vsd_errors(ev, qbank, pred, Path(args.models))
             s = summarize(pred, pred["obj_id"])
             s["search_ms_per_query"] = 1000 * (time.perf_counter() - ts) / max(len(rows), 1)
+            if k == 0:
+                s.update(_pose_scores(ev, qbank, rows, pred, models))
             entry["variants"][variant.name] = s
             if k == 0:
                 predictions[label] = pred
                 figures[label] = _figures(ev, qbank, feats, pred, tmp, label, args.figures)
-            print(f"{label} [{variant.name}]: Acc15 {100 * s['acc15']:.1f} +- "
-                  f"{100 * s['acc15_se']:.1f} %, recognition "
-                  f"{100 * s['recognition']['overall']:.1f} %, mean pose error "
-                  f"{_deg(s['mean_pose_error_deg'])} deg ({s['queries']} queries, "
-                  f"{s['failures']} without a prediction)")
+            _print_line(label, variant.name, s)
+            if k == 0 and refiner is not None:
+                ref = refine_predictions(ev, refiner, qbank, rows, feats, pred, variant,
+                                         args.group)
+                rs = summarize(ref, ref["obj_id"])
+                rs.update(_pose_scores(ev, qbank, rows, ref, models))
+                entry["variants"]["refined"] = rs
+                predictions[f"{label}_refined"] = ref
+                _print_line(label, "refined", rs)
         results["sets"][label] = entry
     results["seconds"] = time.perf_counter() - t0
     write_report(results, tmp, predictions, figures)
@@ -296,7 +367,7 @@ def _preflight(args, out: Path):
     for qb in qbanks:
         inputs.check_query_set(qb, have, objects)
         _check_size(qb, size, args.resize)
-    if args.vsd:
+    if args.vsd or args.models:
         want = have if objects is None else have & set(objects)
         inputs.check_meshes(args.models, inputs.bank_objects(qbanks) & want)
     return objects, qbanks

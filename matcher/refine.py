@@ -1,0 +1,231 @@
+"""Pose refinement beyond the nearest template: 2D-3D correspondences from local features, then
+PnP-RANSAC (after FoundPose's idea; no training, no rendering at run time).
+
+    from matcher.refine import Refiner
+    ref = Refiner(model, templates)                     # a FeatureNet and a TemplateTable
+    out = ref.refine(crop_rgb, K_crop, [(row, R0, t0), ...])   # the search's best templates
+    out.R_m2c, out.t_m2c, out.row, out.inliers, out.fallback
+
+For each hypothesis (a template row with a coarse pose of the query crop):
+1. The template's mask cells (``level``'s grid: stride 4 of the trunk, 56 x 56 at 224 px) with
+   a depth are lifted to 3D in the object frame with the bank's depth, the template's ``K``
+   and its pose (``X_m = R_t^T (d K_t^-1 (u, v, 1) - t_t)``, mm).
+2. Guided matching, ``radii_px`` rounds: each 3D point is projected into the query with the
+   current pose; its match is the query cell of highest cosine similarity within that radius
+   (query px), kept when no other point claims that cell with a higher similarity.
+3. ``cv2.solvePnPRansac`` (the current pose as the guess, ``reproj_px`` inlier threshold),
+   then ``cv2.solvePnPRefineLM`` on the inliers, gives the next pose.
+The hypothesis with the most inliers wins. With fewer than ``min_inliers`` in every hypothesis,
+or a refined rotation further than ``max_change_deg`` from its coarse one, the first coarse
+pose is returned and ``fallback`` is set.
+
+Features (``level``): ``"s4"``, the trunk's stride-4 map (EfficientNet-Lite block 2, 24
+channels; ImageNet weights, frozen in every shipped model), sharper than the search's stride-8
+cells; ``"s8"`` the trunk's stride-8 map; ``"head"`` the model's own output (any network).
+Inputs: ``crop_rgb`` uint8 (H, W, 3) RGB at the model's input size, ``K_crop`` (3, 3) px;
+poses ``R_m2c`` (3, 3), ``t_m2c`` (3,) mm, object to crop camera (OpenCV).
+Deviation from FoundPose: no featuremetric refinement stage and no rendering of the refined
+pose; templates stand in for renders, so the template nearest to the coarse pose gives the
+3D points.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from template_bank.config_merge import merge_config
+from template_bank.pose_error import geodesic_deg
+
+DEFAULTS: dict = {
+    "top_k": 5,  # templates refined per query: the search's best k (each a hypothesis)
+    "level": "s4",  # features matched: "s4" / "s8" (trunk strides) or "head" (model output)
+    "radii_px": [16.0, 8.0],  # guided matching rounds: search radius around each projection
+    "reproj_px": 4.0,  # RANSAC inlier threshold, query px
+    "iterations": 200,  # RANSAC iterations per round
+    "min_inliers": 12,  # fewer in every hypothesis: the coarse pose is kept (a fallback)
+    "max_change_deg": 45.0,  # a refined rotation further from its coarse one is rejected
+    "cache_templates": 256,  # template feature maps kept in memory (least recently used out)
+    "depth": "pnp",  # t_z of the refined pose: "pnp", or "box" (the coarse projective t_z,
+    # the direction of t from PnP: PnP's depth is the least constrained of its six numbers)
+}
+DEPTHS = ("pnp", "box")
+LEVELS = ("s4", "s8", "head")
+
+
+@dataclass
+class Refined:
+    R_m2c: np.ndarray  # (3, 3)
+    t_m2c: np.ndarray  # (3,) mm
+    row: int  # template row of the winning hypothesis (the first coarse one on fallback)
+    inliers: int  # PnP inliers of the winner (0 on fallback)
+    fallback: bool  # True: no hypothesis was supported, the coarse pose is returned
+
+
+def make_config(overrides: dict | None = None) -> dict:
+    cfg = merge_config(DEFAULTS, overrides, "refine config")
+    if cfg["level"] not in LEVELS:
+        raise ValueError(f"refine config level must be one of {LEVELS}, not {cfg['level']!r}")
+    if cfg["depth"] not in DEPTHS:
+        raise ValueError(f"refine config depth must be one of {DEPTHS}, not {cfg['depth']!r}")
+    if cfg["top_k"] < 1 or cfg["min_inliers"] < 4 or cfg["reproj_px"] <= 0 or \
+            not cfg["radii_px"] or min(cfg["radii_px"]) <= 0:
+        raise ValueError(f"refine config: top_k >= 1, min_inliers >= 4, reproj_px > 0 and "
+                         f"radii_px positive are required, got {cfg}")
+    return cfg
+
+
+class Refiner:
+    def __init__(self, model, templates, config: dict | None = None):
+        """``model``: the search's ``FeatureNet`` (its trunk gives the ``s4`` / ``s8`` maps);
+        ``templates``: ``matcher.data.template_table.TemplateTable`` with ``depth`` and
+        ``mask`` in its banks."""
+        self.cfg = make_config(config)
+        self.model = model
+        self.templates = templates
+        if self.cfg["level"] != "head" and not hasattr(getattr(model, "trunk", None), "blocks"):
+            raise ValueError(f"refine level {self.cfg['level']!r} needs an EfficientNet-Lite "
+                             f"trunk; {getattr(model, 'name', model)} has none: use level "
+                             f"'head'")
+        self._cache: OrderedDict[int, tuple] = OrderedDict()
+
+    # ------------------------------------------------------------------ features
+    @torch.no_grad()
+    def feature_map(self, rgb: np.ndarray) -> np.ndarray:
+        """(C, h, w) float32 unit-norm features of one crop at ``level``."""
+        from matcher.nets.image_input import to_tensor
+
+        m = self.model
+        x = to_tensor(rgb)[None]
+        if self.cfg["level"] == "head":
+            f = m(x)
+        else:
+            trunk = m.trunk
+            z = trunk.stem(m.normalize(x))
+            last = 2 if self.cfg["level"] == "s4" else trunk.last_s8
+            for block in trunk.blocks[:last + 1]:
+                z = block(z)
+            f = z
+        f = torch.nn.functional.normalize(f.float()[0], dim=0)
+        return f.numpy()
+
+    def _template(self, row: int) -> tuple:
+        """(unit features (P, C) of the lifted cells, their 3D points (P, 3) mm, stride)."""
+        if row in self._cache:
+            self._cache.move_to_end(row)
+            return self._cache[row]
+        t = self.templates
+        fmap = self.feature_map(t.image(row, "rgb"))
+        C, h, w = fmap.shape
+        size = t.image(row, "mask").shape[0]
+        stride = size // h
+        mask = t.image(row, "mask").astype(np.float32)[:h * stride, :w * stride]
+        inside = mask.reshape(h, stride, w, stride).mean(axis=(1, 3)) > 0.5
+        depth = t.image(row, "depth_mm").astype(np.float64)
+        ci, cj = np.nonzero(inside)
+        u, v = (cj + 0.5) * stride - 0.5, (ci + 0.5) * stride - 0.5  # cell centres, px
+        d = depth[np.rint(v).astype(int).clip(0, size - 1),
+                  np.rint(u).astype(int).clip(0, size - 1)]
+        ok = d > 0
+        X_c = d[ok, None] * (np.linalg.solve(t.K[row], np.stack([u[ok], v[ok],
+                                                                 np.ones(ok.sum())]))).T
+        X_m = (X_c - t.t_m2c[row]) @ t.R_m2c[row]  # R^T (X - t), row vectors
+        entry = (fmap[:, ci[ok], cj[ok]].T.copy(), X_m, stride)
+        self._cache[row] = entry
+        if len(self._cache) > self.cfg["cache_templates"]:
+            self._cache.popitem(last=False)
+        return entry
+
+    # ------------------------------------------------------------------ matching
+    @staticmethod
+    def _match(feats_t, X_m, qmap, stride, K, R, t, radius_px):
+        """Guided matches: (3D points (M, 3), query pixels (M, 2)) under the pose (R, t)."""
+        C, h, w = qmap.shape
+        P = (X_m @ R.T + t) @ K.T
+        front = P[:, 2] > 1e-6
+        uv = P[:, :2] / np.where(front, P[:, 2], 1.0)[:, None]
+        r = int(np.ceil(radius_px / stride))
+        dy, dx = np.mgrid[-r:r + 1, -r:r + 1]
+        ci = np.rint((uv[:, 1] + 0.5) / stride - 0.5).astype(int)[:, None] + dy.reshape(1, -1)
+        cj = np.rint((uv[:, 0] + 0.5) / stride - 0.5).astype(int)[:, None] + dx.reshape(1, -1)
+        cu, cv = (cj + 0.5) * stride - 0.5, (ci + 0.5) * stride - 0.5
+        valid = ((cu - uv[:, :1]) ** 2 + (cv - uv[:, 1:]) ** 2 <= radius_px ** 2) & \
+            (ci >= 0) & (ci < h) & (cj >= 0) & (cj < w) & front[:, None]
+        flat = (ci.clip(0, h - 1) * w + cj.clip(0, w - 1))
+        q = qmap.reshape(C, -1).T  # (h * w, C)
+        sim = np.einsum("pc,pkc->pk", feats_t, q[flat])
+        sim = np.where(valid, sim, -np.inf)
+        best = sim.argmax(axis=1)
+        score = sim[np.arange(len(best)), best]
+        cell = flat[np.arange(len(best)), best]
+        keep = np.isfinite(score)
+        # one point per query cell: the most similar claimant keeps it
+        order = np.lexsort((-score, cell))
+        first = np.ones(len(order), bool)
+        first[1:] = cell[order][1:] != cell[order][:-1]
+        unique = np.zeros(len(best), bool)
+        unique[order[first]] = True
+        keep &= unique
+        pix = np.stack([(cell % w + 0.5) * stride - 0.5, (cell // w + 0.5) * stride - 0.5], 1)
+        return X_m[keep], pix[keep]
+
+    def _pnp(self, X, uv, K, R, t):
+        import cv2
+
+        if len(X) < self.cfg["min_inliers"]:
+            return None
+        rvec0, _ = cv2.Rodrigues(np.asarray(R, np.float64))
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X.astype(np.float64), uv.astype(np.float64), np.asarray(K, np.float64), None,
+            rvec0.copy(), np.asarray(t, np.float64).reshape(3, 1).copy(),
+            useExtrinsicGuess=True, iterationsCount=int(self.cfg["iterations"]),
+            reprojectionError=float(self.cfg["reproj_px"]), flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < self.cfg["min_inliers"]:
+            return None
+        inl = inl[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], np.asarray(K, np.float64), None,
+                                          rvec, tvec)
+        return cv2.Rodrigues(rvec)[0], tvec[:, 0], len(inl)
+
+    def refine_one(self, qmap, K, row: int, R0, t0):
+        """(R, t, inliers) of one hypothesis, or None when PnP does not support it."""
+        feats_t, X_m, stride = self._template(int(row))
+        R, t = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
+        result = None
+        for radius in self.cfg["radii_px"]:
+            X, uv = self._match(feats_t, X_m, qmap, stride, np.asarray(K, np.float64), R, t,
+                                float(radius))
+            result = self._pnp(X, uv, K, R, t)
+            if result is None:
+                return None
+            R, t = result[0], result[1]
+        if float(geodesic_deg(R, R0)) > self.cfg["max_change_deg"]:
+            return None
+        return result
+
+    def refine(self, crop_rgb: np.ndarray, K_crop: np.ndarray, hypotheses,
+               query_map: np.ndarray | None = None) -> Refined:
+        """The refined pose of a query crop from ``hypotheses`` [(template row, R0 (3, 3),
+        t0 (3,) mm), ...] (best first; the first ``top_k`` are used)."""
+        hypotheses = list(hypotheses)[:self.cfg["top_k"]]
+        if not hypotheses:
+            raise ValueError("refine: no hypothesis given")
+        qmap = self.feature_map(crop_rgb) if query_map is None else query_map
+        best = None
+        for row, R0, t0 in hypotheses:
+            if t0 is None or not np.all(np.isfinite(t0)):
+                continue
+            out = self.refine_one(qmap, K_crop, row, R0, t0)
+            if out is not None and (best is None or out[2] > best[3]):
+                t_ref = out[1]
+                if self.cfg["depth"] == "box":  # keep PnP's direction, the box's depth
+                    t_ref = t_ref * (float(np.asarray(t0).reshape(3)[2]) / t_ref[2])
+                best = (int(row), out[0], t_ref, out[2])
+        if best is None:
+            row, R0, t0 = hypotheses[0]
+            t0 = np.full(3, np.nan) if t0 is None else np.asarray(t0, np.float64)
+            return Refined(np.asarray(R0, np.float64), t0, int(row), 0, True)
+        return Refined(best[1], best[2], best[0], best[3], False)
