@@ -14,6 +14,7 @@
 # of datasets/training_objects.json) the same way, plus their original rolled scenes
 # (q_rolled: virtual-box crops rolled by up to 15 deg, default scene settings), for the
 # side-by-side table.
+# Every scene set also comes as full frames (frames/, a BOP folder; see below).
 #   bash benchmarks/unseen_render.sh val|test|family-val [OUT]   (default OUT: out/unseen)
 # Needs pybullet and `pip install --no-deps robosuite==1.5.2` (the meshes only).
 set -euo pipefail
@@ -51,6 +52,15 @@ mkdir -p "$D"
   --crop virtual --quiet --out "$D/q_frames_aligned.h5"
 [ -f "$D/q_frames_box.h5" ] || python -m matcher.prepare --dataset bop --root "$D/frames" \
   --crop bbox --quiet --out "$D/q_frames_box.h5"
+# WORKBENCH=1: the same frames by another renderer (Blender's Workbench: studio shading, none
+# of the scene's lights), a renderer shift between the templates (Cycles) and the queries
+if [ "${WORKBENCH:-0}" = 1 ]; then
+  [ -f "$D/frames_wb/test/done" ] || { python scripts/render.py "${MF[@]}" --mode queries \
+    --full-frame --engine workbench --num-queries "$N" --scene-seed "$((SEED + 3))" "${HARD[@]}" \
+    "${CLUTTER[@]}" --resume --out "$D/frames_wb" && touch "$D/frames_wb/test/done"; }
+  [ -f "$D/q_frames_wb_aligned.h5" ] || python -m matcher.prepare --dataset bop --root \
+    "$D/frames_wb" --crop virtual --quiet --out "$D/q_frames_wb_aligned.h5"
+fi
 if [ "${DIAGNOSE:-0}" = 1 ]; then
   [ -f "$D/q_aligned_proc.h5" ] || python scripts/render.py "${M[@]}" --mode queries \
     --num-queries "$N" --scene-seed "$SEED" "${HARD[@]}" --set-query inplane_max_deg=0 --resume \

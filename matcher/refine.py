@@ -49,8 +49,11 @@ DEFAULTS: dict = {
     "min_inliers": 12,  # fewer in every hypothesis: the coarse pose is kept (a fallback)
     "max_change_deg": 45.0,  # a refined rotation further from its coarse one is rejected
     "cache_templates": 256,  # template feature maps kept in memory (least recently used out)
-    "depth": "pnp",  # t_z of the refined pose: "pnp", or "box" (the coarse projective t_z,
-    # the direction of t from PnP: PnP's depth is the least constrained of its six numbers)
+    "reseed": 1,  # rounds re-run from the template nearest the refined viewing direction
+    # (its 3D points match the query better), starting at the refined pose
+    "depth": "box",  # t_z of the refined pose: "pnp", or "box" (the coarse projective t_z,
+    # the direction of t from PnP: PnP's depth is the least constrained of its six numbers;
+    # chosen on the out-of-family validation scenes: AR_MSSD 0.456 against 0.428)
 }
 DEPTHS = ("pnp", "box")
 LEVELS = ("s4", "s8", "head")
@@ -190,7 +193,19 @@ class Refiner:
                                           rvec, tvec)
         return cv2.Rodrigues(rvec)[0], tvec[:, 0], len(inl)
 
-    def refine_one(self, qmap, K, row: int, R0, t0):
+    def nearest_template(self, row: int, R: np.ndarray, t: np.ndarray) -> int:
+        """The template of ``row``'s object nearest the pose: by rotation (in-plane included)
+        when the object has in-plane variants, else by viewing direction (features are not
+        invariant to the in-plane angle; a bank without variants has one per view)."""
+        from template_bank.pose_error import view_dir_from_pose
+
+        tt = self.templates
+        rows = np.flatnonzero(tt.obj == tt.obj[row])
+        if len(np.unique(tt.inplane_deg[rows])) > 1:  # max trace(R_t^T R): least geodesic
+            return int(rows[np.argmax(np.einsum("nij,ij->n", tt.R_m2c[rows], R))])
+        return int(rows[np.argmax(tt.view_dir[rows] @ view_dir_from_pose(R, t))])
+
+    def refine_one(self, qmap, K, row: int, R0, t0, check_change: bool = True):
         """(R, t, inliers) of one hypothesis, or None when PnP does not support it."""
         feats_t, X_m, stride = self._template(int(row))
         R, t = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
@@ -202,7 +217,7 @@ class Refiner:
             if result is None:
                 return None
             R, t = result[0], result[1]
-        if float(geodesic_deg(R, R0)) > self.cfg["max_change_deg"]:
+        if check_change and float(geodesic_deg(R, R0)) > self.cfg["max_change_deg"]:
             return None
         return result
 
@@ -224,6 +239,15 @@ class Refiner:
                 if self.cfg["depth"] == "box":  # keep PnP's direction, the box's depth
                     t_ref = t_ref * (float(np.asarray(t0).reshape(3)[2]) / t_ref[2])
                 best = (int(row), out[0], t_ref, out[2])
+        for _ in range(int(self.cfg["reseed"]) if best is not None else 0):
+            row = self.nearest_template(best[0], best[1], best[2])
+            if row == best[0]:
+                break
+            out = self.refine_one(qmap, K_crop, row, best[1], best[2], check_change=False)
+            if out is None or out[2] < best[3]:
+                break
+            best = (row, out[0], out[1] if self.cfg["depth"] == "pnp" else
+                    out[1] * (best[2][2] / out[1][2]), out[2])
         if best is None:
             row, R0, t0 = hypotheses[0]
             t0 = np.full(3, np.nan) if t0 is None else np.asarray(t0, np.float64)

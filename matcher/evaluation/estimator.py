@@ -4,6 +4,7 @@
     est = PoseEstimator("runs/base", ["bank.h5"])          # features from the banks (or computed)
     hyps = est.estimate(crop_rgb, K_crop, box_xywh, k=5)    # best first
     hyps[0].obj_id, hyps[0].R_m2c, hyps[0].t_m2c, hyps[0].score
+    best = est.refine(crop_rgb, K_crop, hyps)                # PnP refinement (matcher.refine)
 
 Input: ``crop_rgb`` uint8 (H, W, 3) RGB (or float in [0, 1]), the query crop made with the same
 geometry as the templates (``template_bank.crops``: virtual box or box crop); ``K_crop`` (3, 3)
@@ -43,6 +44,7 @@ class Hypothesis:
     t_m2c: np.ndarray | None  # (3,) mm, None without a box
     view_dir: np.ndarray  # (3,) unit, object frame
     query_rotation_deg: float = 0.0  # the query rotation the template was matched under
+    refined: bool = False  # True: R_m2c / t_m2c are the PnP refinement (PoseEstimator.refine)
 
 
 class PoseEstimator:
@@ -58,6 +60,7 @@ class PoseEstimator:
         self.delta = self._ev.delta if delta is None else check_delta(delta, "delta")
         self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
+        self._refiner = None
         self._obj_ids = sorted(int(o) for o in np.unique(self._ev.templates.obj))
 
     def features(self, crop_rgb: np.ndarray) -> np.ndarray:
@@ -84,6 +87,29 @@ class PoseEstimator:
                  box_xywh=None, k: int = 1, obj_id: int | None = None) -> list[Hypothesis]:
         """Top-``k`` pose hypotheses; ``obj_id`` restricts the search to one object."""
         return self.search(self.features(crop_rgb), K_crop, box_xywh, k, obj_id)
+
+    @property
+    def model(self):
+        """The network (``matcher.nets.feature_net.FeatureNet``)."""
+        return self._ev.model
+
+    def refine(self, crop_rgb: np.ndarray, K_crop: np.ndarray, hyps: list[Hypothesis],
+               config: dict | None = None) -> Hypothesis:
+        """The best of ``hyps`` (with translations: pass ``box_xywh`` to :meth:`estimate`)
+        refined by PnP on local-feature matches (``matcher.refine``); the first hypothesis
+        unchanged when PnP supports none (``refined`` False)."""
+        from dataclasses import replace
+
+        from matcher.refine import Refiner
+
+        if self._refiner is None or config is not None:
+            self._refiner = Refiner(self.model, self.templates, config)
+        res = self._refiner.refine(crop_rgb, K_crop, [(h.template, h.R_m2c, h.t_m2c)
+                                                     for h in hyps])
+        if res.fallback:
+            return hyps[0]
+        win = next(h for h in hyps if h.template == res.row)
+        return replace(win, R_m2c=res.R_m2c, t_m2c=res.t_m2c, refined=True)
 
     @property
     def obj_ids(self) -> list[int]:

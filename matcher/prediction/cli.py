@@ -75,6 +75,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--any-object", action="store_true",
                     help="search every object of the banks, not the detection's category")
     ap.add_argument("--topk", type=int, default=1, help="estimates per detection")
+    ap.add_argument("--no-refine", action="store_true",
+                    help="the coarse pose of the best template alone (default: refined by PnP "
+                         "on local-feature matches, matcher.refine; an unsupported refinement "
+                         "keeps the coarse pose and is counted in timing.json)")
     ap.add_argument("--box-scale", type=float, default=1.0,
                     help="crop square side = max(w, h) * this (queries and templates)")
     ap.add_argument("--models", help="folder of obj_XXXXXX.ply meshes for the overlays "
@@ -206,7 +210,8 @@ def _one_image(image: dict, predictor, args, tmp: Path, meshes: dict):
                             "det_score": d.score, "rank": rank, "obj_id": e.obj_id,
                             "score": e.score, "R_m2c": e.R_m2c, "t_m2c_mm": e.t_m2c,
                             "template_bank": e.bank, "template_row": e.bank_row,
-                            "inplane_deg": e.inplane_deg, "timing_s": pred.timing})
+                            "inplane_deg": e.inplane_deg, "refined": e.refined,
+                            "refine_inliers": e.inliers, "timing_s": pred.timing})
     if not args.no_overlays:
         d0 = image["dets"][0]
         items = [_overlay_items(p, d, predictor, meshes, args)
@@ -228,7 +233,8 @@ def predict(args) -> tuple[Path, int]:
     guard.check_report_out(out, args.overwrite, TOOL)
     predictor = Predictor(args.checkpoint, args.bank, box_scale=args.box_scale,
                           cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
-                          precision=args.precision, delta=args.delta, resize=args.resize)
+                          precision=args.precision, delta=args.delta, resize=args.resize,
+                          refine=not args.no_refine)
     tmp = guard.start_report(out, TOOL)
     rows, records, timings, meshes = [], [], [], {}
     for image in tqdm(images, desc="predict", unit="image", disable=args.quiet):
@@ -241,6 +247,9 @@ def predict(args) -> tuple[Path, int]:
     split = {k: float(np.median([t[k] for t in timings])) for k in (timings or [{}])[0]}
     (tmp / "timing.json").write_text(json.dumps(
         {"detections": len(timings), "median_s": split, "total_median_s": sum(split.values()),
+         "refined": not args.no_refine, "refine_fallbacks": sum(
+             1 for r in records if r["rank"] == 0 and not r["refined"]) if not args.no_refine
+         else 0,
          "checkpoint": str(args.checkpoint), "banks": [str(b) for b in predictor.banks]},
         indent=1) + "\n")
     return guard.finish_report(tmp, out, args.overwrite, TOOL), len(rows)

@@ -28,7 +28,7 @@ box-cropped synthetic scenes, README "Your own object").
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -37,6 +37,7 @@ from matcher.evaluation.estimator import PoseEstimator
 from matcher.evaluation.pose import edge_box, projective_translation
 from matcher.nets.checkpoint import model_config
 from matcher.prediction.templates import bbox_bank
+from matcher.refine import Refiner
 from template_bank.crops import bbox_crop, ray_rotation
 
 
@@ -52,6 +53,8 @@ class Estimate:
     bank: str  # the (box-cropped) bank file of the template
     bank_row: int
     inplane_deg: float
+    refined: bool = False  # True: the pose is the PnP refinement of this template's
+    inliers: int = 0  # PnP inliers of a refined pose
 
 
 @dataclass
@@ -78,11 +81,14 @@ def pose_from_template(R_tpl: np.ndarray, t_tpl: np.ndarray, K_tpl: np.ndarray, 
 class Predictor:
     def __init__(self, checkpoint, banks, *, box_scale: float = 1.0, cache_dir=None,
                  device: str = "cpu", progress: bool = True, precision: str = "float32",
-                 delta: float | None = None, resize: bool = False):
+                 delta: float | None = None, resize: bool = False,
+                 refine: bool | dict = True):
         """Box-crops (cached) and indexes (stored in the cached bank, in ``precision``: see
         ``matcher.nets.inference``) each of ``banks``. ``delta``: Sim*'s occlusion threshold
         (default: the checkpoint's, see ``PoseEstimator``); ``resize``: enlarge banks smaller
-        than the model's input (refused otherwise: ``matcher.prediction.templates``)."""
+        than the model's input (refused otherwise: ``matcher.prediction.templates``).
+        ``refine``: the best estimate is refined by PnP (``matcher.refine``; a dict overrides
+        its ``DEFAULTS``); False: the coarse poses of the templates alone."""
         self.size = int(model_config(checkpoint)["input_size"])
         self.box_scale = float(box_scale)
         if not self.box_scale > 0:
@@ -91,6 +97,8 @@ class Predictor:
                       for b in banks]
         self.est = PoseEstimator(checkpoint, self.banks, device=device, progress=progress,
                                  precision=precision, delta=delta)
+        self.refiner = None if refine is False else Refiner(
+            self.est.model, self.est.templates, None if refine is True else refine)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -127,9 +135,30 @@ class Predictor:
         t1 = time.perf_counter()
         feats = self.est.features(crop)
         t2 = time.perf_counter()
-        hyps = self.est.search(feats, k=k, obj_id=obj_id)
+        top_k = k if self.refiner is None else max(k, self.refiner.cfg["top_k"])
+        hyps = self.est.search(feats, k=top_k, obj_id=obj_id)
         t3 = time.perf_counter()
         estimates = [self._estimate(h, K, box) for h in hyps]
         t4 = time.perf_counter()
-        return Prediction(estimates, crop, {"crop_s": t1 - t0, "network_s": t2 - t1,
-                                            "search_s": t3 - t2, "pose_s": t4 - t3})
+        timing = {"crop_s": t1 - t0, "network_s": t2 - t1, "search_s": t3 - t2,
+                  "pose_s": t4 - t3}
+        if self.refiner is not None and estimates:
+            estimates = self._refined(estimates, crop, K, box)
+            timing["refine_s"] = time.perf_counter() - t4
+        return Prediction(estimates[:k], crop, timing)
+
+    def _refined(self, estimates: list[Estimate], crop: np.ndarray, K: np.ndarray, box
+                 ) -> list[Estimate]:
+        """The estimates with the refined pose first (the winner's template moved to the
+        front). A box crop keeps the photo camera's axes, so the crop's camera is the photo's
+        with the crop's intrinsics and a photo pose is a crop pose."""
+        K_crop = bbox_crop(K, np.asarray(box, np.float64), self.size, self.box_scale).K_crop
+        res = self.refiner.refine(crop, K_crop, [(e.template, e.R_m2c, e.t_m2c)
+                                                for e in estimates])
+        if res.fallback:
+            estimates[0].refined = False
+            return estimates
+        win = next(e for e in estimates if e.template == res.row)
+        best = replace(win, R_m2c=res.R_m2c, t_m2c=res.t_m2c, refined=True,
+                       inliers=res.inliers)
+        return [best] + [e for e in estimates if e is not win]

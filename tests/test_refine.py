@@ -1,0 +1,138 @@
+"""PnP refinement (``matcher.refine``): known answers on a real Cycles bank (a template refined
+from its neighbour's pose lands near its own pose; refined from its own pose it stays), the
+fallback, the config's refusals, and ``matcher.eval --refine --models`` end to end on full-frame
+scenes prepared from a BOP folder (the refined variant, its medians and BOP's AR in
+``metrics.json``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from test_render_util import ROOT, needs_bpy, run_render
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("cv2")
+
+from matcher.data.template_table import TemplateTable  # noqa: E402
+from matcher.evaluation.pose import bbox_of_mask, projective_translation  # noqa: E402
+from matcher.nets.checkpoint import load_model  # noqa: E402
+from matcher.refine import Refiner, make_config  # noqa: E402
+from template_bank import Bank  # noqa: E402
+from template_bank.pose_error import geodesic_deg  # noqa: E402
+
+BANK_ARGS = ["--models", "builtin:suzanne", "--preset", "custom", "--level", "2", "--hemisphere",
+             "upper", "--size", "224", "--samples", "4", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def bank(tmp_path_factory):
+    out = tmp_path_factory.mktemp("refine") / "suzanne.h5"
+    proc = run_render([*BANK_ARGS, "--out", out])
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def refiner(bank):
+    model = load_model("pretrained")
+    return Refiner(model, TemplateTable.build([Bank(bank)]))
+
+
+def _neighbour(t, j: int) -> int:
+    d = t.view_dir @ t.view_dir[j]
+    d[j] = -2
+    return int(np.argmax(d))
+
+
+def _coarse(t, i: int, j: int):
+    """Template i's pose as the coarse estimate of template j's image (projective t)."""
+    t0 = projective_translation(t.t_m2c[i], t.K[i], bbox_of_mask(t.image(i, "mask")), t.K[j],
+                                bbox_of_mask(t.image(j, "mask")))
+    return t.R_m2c[i], t0
+
+
+@needs_bpy
+def test_neighbours_pose_is_refined_to_the_templates_own(refiner):
+    t = refiner.templates
+    before, after = [], []
+    for j in (5, 20, 40, 60):
+        i = _neighbour(t, j)
+        R0, t0 = _coarse(t, i, j)
+        res = refiner.refine(t.image(j), t.K[j], [(i, R0, t0)])
+        assert not res.fallback and res.row == i and res.inliers >= 12
+        before.append(float(geodesic_deg(R0, t.R_m2c[j])))
+        after.append(float(geodesic_deg(res.R_m2c, t.R_m2c[j])))
+        assert np.linalg.norm(res.t_m2c - t.t_m2c[j]) < 0.05 * t.t_m2c[j][2]
+    # neighbours of a level-2 sphere are about 10-15 deg apart; the refinement recovers most
+    assert min(before) > 7, before
+    assert np.median(after) < 0.4 * np.median(before), (before, after)
+    assert max(after) < 6, after
+
+
+@needs_bpy
+def test_own_pose_stays_and_more_inliers_win(refiner):
+    t = refiner.templates
+    j = 30
+    i = _neighbour(t, j)
+    res = refiner.refine(t.image(j), t.K[j], [(i, *_coarse(t, i, j)), (j, t.R_m2c[j],
+                                                                        t.t_m2c[j])])
+    assert res.row == j  # the template of the query's own view matches best
+    assert float(geodesic_deg(res.R_m2c, t.R_m2c[j])) < 2.0
+
+
+@needs_bpy
+def test_no_supported_hypothesis_falls_back_to_the_first_coarse_pose(refiner):
+    t = refiner.templates
+    res = refiner.refine(t.image(3), t.K[3], [(3, t.R_m2c[3], None)])
+    assert res.fallback and res.inliers == 0 and res.row == 3
+    np.testing.assert_array_equal(res.R_m2c, t.R_m2c[3])
+    with pytest.raises(ValueError, match="no hypothesis"):
+        refiner.refine(t.image(3), t.K[3], [])
+
+
+@pytest.mark.parametrize("over, match", [({"levle": "s4"}, "levle"), ({"level": "s2"}, "level"),
+                                          ({"top_k": 0}, "top_k"), ({"radii_px": []}, "radii"),
+                                          ({"depth": "lidar"}, "depth")])
+def test_bad_configs_are_refused_by_name(over, match):
+    with pytest.raises(ValueError, match=match):
+        make_config(over)
+
+
+@needs_bpy
+def test_eval_refine_reports_the_refined_variant_with_bop_scores(bank, tmp_path):
+    frames = tmp_path / "bop"
+    proc = run_render(["--mode", "queries", "--models", "builtin:suzanne", "--samples", "4",
+                       "--quiet", "--test-set", "--backgrounds", "none", "--num-queries", "4",
+                       "--full-frame", "--set-query", "occluders=[0,1]", "--out", frames])
+    assert proc.returncode == 0, proc.stderr
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=600)
+
+    proc = run("matcher.prepare", "--dataset", "bop", "--root", str(frames), "--out",
+               str(tmp_path / "q.h5"), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "eval"
+    proc = run("matcher.eval", "--bank", str(bank), "--queries", str(tmp_path / "q.h5"),
+               "--out", str(out), "--refine", "--set-refine", "top_k=2", "--models",
+               str(frames / "models"), "--figures", "0", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    variants = json.loads((out / "metrics.json").read_text())["sets"]["q"]["variants"]
+    assert set(variants) == {"Sim* (M, O)", "refined"}
+    for v in variants.values():
+        assert 0 <= v["AR_MSSD"] <= 1 and 0 <= v["AR_MSPD"] <= 1
+        assert v["median_rotation_error_deg"] >= 0
+    ref = variants["refined"]
+    assert ref["queries"] == 4 and 0 <= ref["refine_fallbacks"] <= 4
+    # one object, mild scenes: the refined poses are at least as good by MSPD
+    assert ref["AR_MSPD"] >= variants["Sim* (M, O)"]["AR_MSPD"] - 0.1
+    proc = run("matcher.eval", "--bank", str(bank), "--queries", str(tmp_path / "q.h5"),
+               "--out", str(tmp_path / "e2"), "--refine", "--set-refine", "top_k=0")
+    assert proc.returncode == 2 and "top_k" in proc.stderr
