@@ -59,6 +59,14 @@ DEPTHS = ("pnp", "box")
 LEVELS = ("s4", "s8", "head")
 
 
+def _reprojection(X: np.ndarray, uv: np.ndarray, K: np.ndarray, R, t) -> np.ndarray:
+    """(M,) px distances between ``uv`` and the projections of ``X`` (mm) under (R, t)."""
+    P = (X @ np.asarray(R).T + np.asarray(t).reshape(3)) @ K.T
+    z = np.where(P[:, 2] > 1e-6, P[:, 2], np.nan)
+    d = np.linalg.norm(P[:, :2] / z[:, None] - uv, axis=1)
+    return np.where(np.isfinite(d), d, np.inf)
+
+
 @dataclass
 class Refined:
     R_m2c: np.ndarray  # (3, 3)
@@ -173,25 +181,35 @@ class Refiner:
         unique[order[first]] = True
         keep &= unique
         pix = np.stack([(cell % w + 0.5) * stride - 0.5, (cell // w + 0.5) * stride - 0.5], 1)
-        return X_m[keep], pix[keep]
+        return (np.ascontiguousarray(X_m[keep], np.float64),
+                np.ascontiguousarray(pix[keep], np.float64))
 
-    def _pnp(self, X, uv, K, R, t):
+    def _pnp(self, X, uv, K, R, t, ransac: bool):
+        """(R, t, inliers) from the matches, or None. ``ransac``: RANSAC from the guess (R, t),
+        then Levenberg-Marquardt on its inliers; else (a pose already supported by a previous
+        round) LM alone on the matches within ``reproj_px`` of the guess's projection."""
         import cv2
 
         if len(X) < self.cfg["min_inliers"]:
             return None
-        rvec0, _ = cv2.Rodrigues(np.asarray(R, np.float64))
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            X.astype(np.float64), uv.astype(np.float64), np.asarray(K, np.float64), None,
-            rvec0.copy(), np.asarray(t, np.float64).reshape(3, 1).copy(),
-            useExtrinsicGuess=True, iterationsCount=int(self.cfg["iterations"]),
-            reprojectionError=float(self.cfg["reproj_px"]), flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok or inl is None or len(inl) < self.cfg["min_inliers"]:
+        K = np.asarray(K, np.float64)
+        rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
+        tvec = np.asarray(t, np.float64).reshape(3, 1).copy()
+        if ransac:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(
+                X, uv, K, None, rvec.copy(), tvec, useExtrinsicGuess=True,
+                iterationsCount=int(self.cfg["iterations"]),
+                reprojectionError=float(self.cfg["reproj_px"]), flags=cv2.SOLVEPNP_ITERATIVE)
+            if not ok or inl is None:
+                return None
+            inl = inl[:, 0]
+        else:
+            inl = np.flatnonzero(_reprojection(X, uv, K, R, t) < self.cfg["reproj_px"])
+        if len(inl) < self.cfg["min_inliers"]:
             return None
-        inl = inl[:, 0]
-        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], np.asarray(K, np.float64), None,
-                                          rvec, tvec)
-        return cv2.Rodrigues(rvec)[0], tvec[:, 0], len(inl)
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], K, None, rvec, tvec)
+        R1, t1 = cv2.Rodrigues(rvec)[0], tvec[:, 0]
+        return R1, t1, int((_reprojection(X, uv, K, R1, t1) < self.cfg["reproj_px"]).sum())
 
     def nearest_template(self, row: int, R: np.ndarray, t: np.ndarray) -> int:
         """The template of ``row``'s object nearest the pose: by rotation (in-plane included)
@@ -205,15 +223,17 @@ class Refiner:
             return int(rows[np.argmax(np.einsum("nij,ij->n", tt.R_m2c[rows], R))])
         return int(rows[np.argmax(tt.view_dir[rows] @ view_dir_from_pose(R, t))])
 
-    def refine_one(self, qmap, K, row: int, R0, t0, check_change: bool = True):
-        """(R, t, inliers) of one hypothesis, or None when PnP does not support it."""
+    def refine_one(self, qmap, K, row: int, R0, t0, check_change: bool = True,
+                   ransac: bool = True):
+        """(R, t, inliers) of one hypothesis, or None when PnP does not support it: RANSAC in
+        the first round (unless ``ransac`` is False: a pose already refined), LM after."""
         feats_t, X_m, stride = self._template(int(row))
         R, t = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         result = None
-        for radius in self.cfg["radii_px"]:
+        for i, radius in enumerate(self.cfg["radii_px"]):
             X, uv = self._match(feats_t, X_m, qmap, stride, np.asarray(K, np.float64), R, t,
                                 float(radius))
-            result = self._pnp(X, uv, K, R, t)
+            result = self._pnp(X, uv, K, R, t, ransac and i == 0)
             if result is None:
                 return None
             R, t = result[0], result[1]
@@ -243,7 +263,8 @@ class Refiner:
             row = self.nearest_template(best[0], best[1], best[2])
             if row == best[0]:
                 break
-            out = self.refine_one(qmap, K_crop, row, best[1], best[2], check_change=False)
+            out = self.refine_one(qmap, K_crop, row, best[1], best[2], check_change=False,
+                                  ransac=False)
             if out is None or out[2] < best[3]:
                 break
             best = (row, out[0], out[1] if self.cfg["depth"] == "pnp" else
