@@ -39,15 +39,36 @@ def write_json(path: Path, value) -> None:
     _atomic_bytes(path, text.encode())
 
 
+def png_bytes(image: np.ndarray) -> bytes:
+    """A PNG of uint8 (H, W) grey / (H, W, 3) RGB or uint16 (H, W) grey (big-endian samples,
+    as PNG stores them), filter 0, zlib level 6; numpy and the standard library only."""
+    import struct
+    import zlib
+
+    a = np.asarray(image)
+    if a.dtype == np.uint16 and a.ndim == 2:
+        depth, colour, rows = 16, 0, a.astype(">u2")
+    elif a.dtype == np.uint8 and a.ndim in (2, 3) and (a.ndim == 2 or a.shape[2] == 3):
+        depth, colour, rows = 8, (0 if a.ndim == 2 else 2), a
+    else:
+        raise ValueError(f"png: expected uint8 (H, W) / (H, W, 3) or uint16 (H, W), got "
+                         f"{a.dtype} {a.shape}")
+    h, w = a.shape[:2]
+    raw = np.ascontiguousarray(rows).reshape(h, -1).view(np.uint8)
+    data = np.concatenate([np.zeros((h, 1), np.uint8), raw], axis=1).tobytes()
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(
+            ">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+
+    header = struct.pack(">IIBBBBB", w, h, depth, colour, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) +
+            chunk(b"IDAT", zlib.compress(data, 6)) + chunk(b"IEND", b""))
+
+
 def write_png(path: Path, image: np.ndarray) -> None:
-    """uint8 (H, W) / (H, W, 3) or uint16 (H, W) as a PNG, atomically."""
-    import io
-
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG")
-    _atomic_bytes(path, buf.getvalue())
+    """:func:`png_bytes` of ``image``, written atomically."""
+    _atomic_bytes(path, png_bytes(image))
 
 
 def write_ply(path: Path, vertices_mm: np.ndarray, faces: np.ndarray | None = None) -> None:

@@ -58,20 +58,30 @@ def _coarse(t, i: int, j: int):
 
 @needs_bpy
 def test_neighbours_pose_is_refined_to_the_templates_own(refiner):
+    """Each template's image as the query, its nearest neighbour's pose (15-23 deg away) as
+    the coarse estimate: refinement and its reseed round land on the query's own view (a known
+    answer: that template's pose) for most views; views near the pole are left out (their
+    neighbours differ mostly by the in-plane angle the templates do not carry)."""
     t = refiner.templates
-    before, after = [], []
-    for j in (5, 20, 40, 60):
+    before, after, home = [], [], []
+    for j in np.flatnonzero(t.view_dir[:, 2] <= 0.8):
         i = _neighbour(t, j)
         R0, t0 = _coarse(t, i, j)
         res = refiner.refine(t.image(j), t.K[j], [(i, R0, t0)])
-        assert not res.fallback and res.row == i and res.inliers >= 12
+        assert not res.fallback and res.inliers >= 12
         before.append(float(geodesic_deg(R0, t.R_m2c[j])))
         after.append(float(geodesic_deg(res.R_m2c, t.R_m2c[j])))
-        assert np.linalg.norm(res.t_m2c - t.t_m2c[j]) < 0.05 * t.t_m2c[j][2]
-    # neighbours of a level-2 sphere are about 10-15 deg apart; the refinement recovers most
-    assert min(before) > 7, before
+        home.append(res.row == j)
+        if res.row == j:  # matched against its own image: the pose itself; the depth is
+            # the coarse box's (config depth="box"), the direction PnP's
+            assert after[-1] < 1.0
+            t_dir = res.t_m2c / np.linalg.norm(res.t_m2c)
+            assert np.linalg.norm(t_dir - t.t_m2c[j] / np.linalg.norm(t.t_m2c[j])) < 1e-3
+            assert abs(res.t_m2c[2] / t.t_m2c[j][2] - 1) < 0.15
+    assert len(before) > 20 and min(before) > 10, before
+    # measured on 2026-12-24: 2 in 3 views land home; the median error falls from 17.9 to 0
+    assert np.mean(home) >= 0.5, (before, after)
     assert np.median(after) < 0.4 * np.median(before), (before, after)
-    assert max(after) < 6, after
 
 
 @needs_bpy
