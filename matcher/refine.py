@@ -49,6 +49,8 @@ DEFAULTS: dict = {
     "min_inliers": 12,  # fewer in every hypothesis: the coarse pose is kept (a fallback)
     "max_change_deg": 45.0,  # a refined rotation further from its coarse one is rejected
     "cache_templates": 256,  # template feature maps kept in memory (least recently used out)
+    "subpixel": True,  # a match's position refined by a parabola through the similarities of
+    # its cell's 4 neighbours (cells are 4 px apart at s4)
     "reseed": 1,  # rounds re-run from the template nearest the refined viewing direction
     # (its 3D points match the query better), starting at the refined pose
     "depth": "box",  # t_z of the refined pose: "pnp", or "box" (the coarse projective t_z,
@@ -67,13 +69,34 @@ def _reprojection(X: np.ndarray, uv: np.ndarray, K: np.ndarray, R, t) -> np.ndar
     return np.where(np.isfinite(d), d, np.inf)
 
 
+def _parabola_offsets(feats_t: np.ndarray, q: np.ndarray, cell: np.ndarray, h: int, w: int
+                      ) -> np.ndarray:
+    """(P, 2) sub-cell offsets (x, y) in cells, in [-0.5, 0.5], of the similarity peak of each
+    point at its best cell ``cell`` (flat index into the (h, w) grid ``q``: (h * w, C))."""
+    ci, cj = cell // w, cell % w
+    out = np.zeros((len(cell), 2))
+    centre = np.einsum("pc,pc->p", feats_t, q[cell])
+    for axis, (di, dj) in enumerate(((0, 1), (1, 0))):
+        lo_i, lo_j = (ci - di).clip(0, h - 1), (cj - dj).clip(0, w - 1)
+        hi_i, hi_j = (ci + di).clip(0, h - 1), (cj + dj).clip(0, w - 1)
+        lo = np.einsum("pc,pc->p", feats_t, q[lo_i * w + lo_j])
+        hi = np.einsum("pc,pc->p", feats_t, q[hi_i * w + hi_j])
+        curv = lo - 2 * centre + hi
+        inside = (lo_i * w + lo_j != cell) & (hi_i * w + hi_j != cell) & (curv < -1e-6)
+        off = np.where(inside, 0.5 * (lo - hi) / np.where(inside, curv, -1.0), 0.0)
+        out[:, axis] = np.clip(off, -0.5, 0.5)
+    return out
+
+
 @dataclass
 class Refined:
     R_m2c: np.ndarray  # (3, 3)
     t_m2c: np.ndarray  # (3,) mm
-    row: int  # template row of the winning hypothesis (the first coarse one on fallback)
+    row: int  # template row whose 3D points gave the pose (after the reseed round: the
+    # template nearest the refined pose; the first hypothesis's on fallback)
     inliers: int  # PnP inliers of the winner (0 on fallback)
     fallback: bool  # True: no hypothesis was supported, the coarse pose is returned
+    hypothesis: int = 0  # index (in the hypotheses given) of the one the winner started from
 
 
 def make_config(overrides: dict | None = None) -> dict:
@@ -152,7 +175,7 @@ class Refiner:
 
     # ------------------------------------------------------------------ matching
     @staticmethod
-    def _match(feats_t, X_m, qmap, stride, K, R, t, radius_px):
+    def _match(feats_t, X_m, qmap, stride, K, R, t, radius_px, subpixel: bool = False):
         """Guided matches: (3D points (M, 3), query pixels (M, 2)) under the pose (R, t)."""
         C, h, w = qmap.shape
         P = (X_m @ R.T + t) @ K.T
@@ -181,6 +204,8 @@ class Refiner:
         unique[order[first]] = True
         keep &= unique
         pix = np.stack([(cell % w + 0.5) * stride - 0.5, (cell // w + 0.5) * stride - 0.5], 1)
+        if subpixel:
+            pix = pix + stride * _parabola_offsets(feats_t, q, cell, h, w)
         return (np.ascontiguousarray(X_m[keep], np.float64),
                 np.ascontiguousarray(pix[keep], np.float64))
 
@@ -232,7 +257,7 @@ class Refiner:
         result = None
         for i, radius in enumerate(self.cfg["radii_px"]):
             X, uv = self._match(feats_t, X_m, qmap, stride, np.asarray(K, np.float64), R, t,
-                                float(radius))
+                                float(radius), self.cfg["subpixel"])
             result = self._pnp(X, uv, K, R, t, ransac and i == 0)
             if result is None:
                 return None
@@ -249,8 +274,8 @@ class Refiner:
         if not hypotheses:
             raise ValueError("refine: no hypothesis given")
         qmap = self.feature_map(crop_rgb) if query_map is None else query_map
-        best = None
-        for row, R0, t0 in hypotheses:
+        best, origin = None, 0
+        for index, (row, R0, t0) in enumerate(hypotheses):
             if t0 is None or not np.all(np.isfinite(t0)):
                 continue
             out = self.refine_one(qmap, K_crop, row, R0, t0)
@@ -258,7 +283,7 @@ class Refiner:
                 t_ref = out[1]
                 if self.cfg["depth"] == "box":  # keep PnP's direction, the box's depth
                     t_ref = t_ref * (float(np.asarray(t0).reshape(3)[2]) / t_ref[2])
-                best = (int(row), out[0], t_ref, out[2])
+                best, origin = (int(row), out[0], t_ref, out[2]), index
         for _ in range(int(self.cfg["reseed"]) if best is not None else 0):
             row = self.nearest_template(best[0], best[1], best[2])
             if row == best[0]:
@@ -273,4 +298,4 @@ class Refiner:
             row, R0, t0 = hypotheses[0]
             t0 = np.full(3, np.nan) if t0 is None else np.asarray(t0, np.float64)
             return Refined(np.asarray(R0, np.float64), t0, int(row), 0, True)
-        return Refined(best[1], best[2], best[0], best[3], False)
+        return Refined(best[1], best[2], best[0], best[3], False, origin)

@@ -108,7 +108,7 @@ class PoseEstimator:
                                                      for h in hyps])
         if res.fallback:
             return hyps[0]
-        win = next(h for h in hyps if h.template == res.row)
+        win = hyps[res.hypothesis]
         return replace(win, R_m2c=res.R_m2c, t_m2c=res.t_m2c, refined=True)
 
     @property

@@ -149,16 +149,17 @@ class Predictor:
 
     def _refined(self, estimates: list[Estimate], crop: np.ndarray, K: np.ndarray, box
                  ) -> list[Estimate]:
-        """The estimates with the refined pose first (the winner's template moved to the
-        front). A box crop keeps the photo camera's axes, so the crop's camera is the photo's
-        with the crop's intrinsics and a photo pose is a crop pose."""
+        """The estimates with the refined pose first (the retrieved template the winner
+        started from moved to the front). A box crop keeps the photo camera's axes, so the
+        crop's camera is the photo's with the crop's intrinsics and a photo pose is a crop
+        pose."""
         K_crop = bbox_crop(K, np.asarray(box, np.float64), self.size, self.box_scale).K_crop
         res = self.refiner.refine(crop, K_crop, [(e.template, e.R_m2c, e.t_m2c)
                                                 for e in estimates])
         if res.fallback:
             estimates[0].refined = False
             return estimates
-        win = next(e for e in estimates if e.template == res.row)
+        win = estimates[res.hypothesis]  # the retrieved template it started from
         best = replace(win, R_m2c=res.R_m2c, t_m2c=res.t_m2c, refined=True,
                        inliers=res.inliers)
         return [best] + [e for e in estimates if e is not win]
