@@ -49,8 +49,9 @@ DEFAULTS: dict = {
     "min_inliers": 12,  # fewer in every hypothesis: the coarse pose is kept (a fallback)
     "max_change_deg": 45.0,  # a refined rotation further from its coarse one is rejected
     "cache_templates": 256,  # template feature maps kept in memory (least recently used out)
-    "subpixel": True,  # a match's position refined by a parabola through the similarities of
-    # its cell's 4 neighbours (cells are 4 px apart at s4)
+    "subpixel": False,  # True: each match's position refined by a parabola through the
+    # similarities of its cell's 4 neighbours (no gain on the validation scenes: 48.9 % Acc15
+    # with, 49.6 % without)
     "reseed": 1,  # rounds re-run from the template nearest the refined viewing direction
     # (its 3D points match the query better), starting at the refined pose
     "depth": "box",  # t_z of the refined pose: "pnp", or "box" (the coarse projective t_z,

@@ -69,6 +69,7 @@ def test_neighbours_pose_is_refined_to_the_templates_own(refiner):
         R0, t0 = _coarse(t, i, j)
         res = refiner.refine(t.image(j), t.K[j], [(i, R0, t0)])
         assert not res.fallback and res.inliers >= 12
+        assert res.hypothesis == 0  # the one given, whichever template the reseed ended on
         before.append(float(geodesic_deg(R0, t.R_m2c[j])))
         after.append(float(geodesic_deg(res.R_m2c, t.R_m2c[j])))
         home.append(res.row == j)
