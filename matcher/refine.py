@@ -19,7 +19,8 @@ The hypothesis with the most inliers wins. With fewer than ``min_inliers`` in ev
 or a refined rotation further than ``max_change_deg`` from its coarse one, the first coarse
 pose is returned and ``fallback`` is set.
 
-Features (``level``): ``"s4"``, the trunk's stride-4 map (EfficientNet-Lite block 2, 24
+Features (``level``; ``"auto"``: s4 with an EfficientNet-Lite trunk, else head): ``"s4"``,
+the trunk's stride-4 map (EfficientNet-Lite block 2, 24
 channels; ImageNet weights, frozen in every shipped model), sharper than the search's stride-8
 cells; ``"s8"`` the trunk's stride-8 map; ``"head"`` the model's own output (any network).
 Inputs: ``crop_rgb`` uint8 (H, W, 3) RGB at the model's input size, ``K_crop`` (3, 3) px;
@@ -42,7 +43,8 @@ from template_bank.pose_error import geodesic_deg
 
 DEFAULTS: dict = {
     "top_k": 5,  # templates refined per query: the search's best k (each a hypothesis)
-    "level": "s4",  # features matched: "s4" / "s8" (trunk strides) or "head" (model output)
+    "level": "auto",  # features matched: "s4" / "s8" (trunk strides), "head" (the model's
+    # output), "auto": s4 for an EfficientNet-Lite trunk (every shipped model), else head
     "radii_px": [16.0, 8.0],  # guided matching rounds: search radius around each projection
     "reproj_px": 4.0,  # RANSAC inlier threshold, query px
     "iterations": 200,  # RANSAC iterations per round
@@ -59,7 +61,7 @@ DEFAULTS: dict = {
     # chosen on the out-of-family validation scenes: AR_MSSD 0.456 against 0.428)
 }
 DEPTHS = ("pnp", "box")
-LEVELS = ("s4", "s8", "head")
+LEVELS = ("auto", "s4", "s8", "head")
 
 
 def _reprojection(X: np.ndarray, uv: np.ndarray, K: np.ndarray, R, t) -> np.ndarray:
@@ -121,7 +123,10 @@ class Refiner:
         self.cfg = make_config(config)
         self.model = model
         self.templates = templates
-        if self.cfg["level"] != "head" and not hasattr(getattr(model, "trunk", None), "blocks"):
+        lite = hasattr(getattr(model, "trunk", None), "blocks")
+        if self.cfg["level"] == "auto":
+            self.cfg["level"] = "s4" if lite else "head"
+        if self.cfg["level"] != "head" and not lite:
             raise ValueError(f"refine level {self.cfg['level']!r} needs an EfficientNet-Lite "
                              f"trunk; {getattr(model, 'name', model)} has none: use level "
                              f"'head'")

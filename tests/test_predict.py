@@ -171,7 +171,8 @@ def _single(s, out, *extra):
 
 def test_one_image_finds_the_pasted_template_and_its_pose(setup, tmp_path):
     out = tmp_path / "pred"
-    assert main(_single(setup, out, "--topk", "3", "--cache-dir", str(tmp_path))) == 0
+    assert main(_single(setup, out, "--topk", "3", "--cache-dir", str(tmp_path),
+                        "--no-refine")) == 0  # the coarse pose: the template's, exactly
     poses = json.loads((out / "poses.json").read_text())
     assert len(poses) == 3 and [p["rank"] for p in poses] == [0, 1, 2]
     top = poses[0]
@@ -187,6 +188,19 @@ def test_one_image_finds_the_pasted_template_and_its_pose(setup, tmp_path):
     assert size == (160 + 256, 128)  # photo + 2 tiles; one detection: one tile row
     assert sorted(p.name for p in tmp_path.glob("*.h5")) == ["t.bbox32s1.h5"]  # the cache
     assert not (tmp_path / "pred.partial").exists()
+
+
+def test_refined_by_default_and_said_so(setup, tmp_path):
+    out = tmp_path / "pred"
+    assert main(_single(setup, out, "--cache-dir", str(tmp_path), "--no-overlays")) == 0
+    top = json.loads((out / "poses.json").read_text())[0]
+    assert set(top["timing_s"]) == {"crop_s", "network_s", "search_s", "pose_s", "refine_s"}
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["refined"] is True
+    assert timing["refine_fallbacks"] == (0 if top["refined"] else 1)
+    if top["refined"]:  # PnP from the pasted template's own 3D points: near its pose
+        assert top["refine_inliers"] >= 12 and _angle_deg(np.array(top["R_m2c"]),
+                                                          setup["R"]) < 10
 
 
 def test_bop_folder_and_detections_write_bop_results(setup, tmp_path):

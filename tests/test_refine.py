@@ -131,8 +131,9 @@ def test_eval_refine_reports_the_refined_variant_with_bop_scores(bank, tmp_path)
                str(tmp_path / "q.h5"), "--quiet")
     assert proc.returncode == 0, proc.stderr
     out = tmp_path / "eval"
-    proc = run("matcher.eval", "--bank", str(bank), "--queries", str(tmp_path / "q.h5"),
-               "--out", str(out), "--refine", "--set-refine", "top_k=2", "--models",
+    proc = run("matcher.eval", "--checkpoint", "pretrained", "--bank", str(bank), "--queries",
+               str(tmp_path / "q.h5"), "--out", str(out), "--refine", "--set-refine", "top_k=2",
+               "--models",
                str(frames / "models"), "--figures", "0", "--no-progress")
     assert proc.returncode == 0, proc.stderr
     variants = json.loads((out / "metrics.json").read_text())["sets"]["q"]["variants"]
@@ -144,6 +145,7 @@ def test_eval_refine_reports_the_refined_variant_with_bop_scores(bank, tmp_path)
     assert ref["queries"] == 4 and 0 <= ref["refine_fallbacks"] <= 4
     # one object, mild scenes: the refined poses are at least as good by MSPD
     assert ref["AR_MSPD"] >= variants["Sim* (M, O)"]["AR_MSPD"] - 0.1
-    proc = run("matcher.eval", "--bank", str(bank), "--queries", str(tmp_path / "q.h5"),
-               "--out", str(tmp_path / "e2"), "--refine", "--set-refine", "top_k=0")
+    proc = run("matcher.eval", "--checkpoint", "pretrained", "--bank", str(bank), "--queries",
+               str(tmp_path / "q.h5"), "--out", str(tmp_path / "e2"), "--refine",
+               "--set-refine", "top_k=0")
     assert proc.returncode == 2 and "top_k" in proc.stderr

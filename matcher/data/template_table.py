@@ -28,12 +28,13 @@ class TemplateTable:
     inplane_deg: np.ndarray
     symmetry: dict = field(default_factory=dict)
     names: dict = field(default_factory=dict)
+    diameter_mm: dict = field(default_factory=dict)  # obj id -> the objects table's diameter
 
     @classmethod
     def build(cls, banks: list[Bank]) -> TemplateTable:
         cols = {k: [] for k in ("bank", "row", "obj", "view_dir", "R_m2c", "t_m2c", "K",
                                 "inplane_deg")}
-        symmetry, names = {}, {}
+        symmetry, names, diameter = {}, {}, {}
         for b, bank in enumerate(banks):
             n = len(bank)
             cols["bank"].append(np.full(n, b, np.int64))
@@ -45,12 +46,13 @@ class TemplateTable:
             for o in bank.objects:
                 symmetry.setdefault(o.obj_id, o.symmetry)
                 names.setdefault(o.obj_id, o.name)
+                diameter.setdefault(o.obj_id, o.diameter_mm)
         shapes = {"view_dir": (0, 3), "R_m2c": (0, 3, 3), "t_m2c": (0, 3), "K": (0, 3, 3)}
         cat = {k: np.concatenate(v) if v else np.zeros(shapes.get(k, (0,)))
                for k, v in cols.items()}
         for k in ("bank", "row", "obj"):
             cat[k] = cat[k].astype(np.int64)
-        return cls(list(banks), symmetry=symmetry, names=names, **cat)
+        return cls(list(banks), symmetry=symmetry, names=names, diameter_mm=diameter, **cat)
 
     def __len__(self) -> int:
         return len(self.row)

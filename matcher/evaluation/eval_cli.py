@@ -289,7 +289,10 @@ def evaluate(args) -> Path:
     if refiner is not None:
         results["refine"] = refiner.cfg
     wanted = sorted(set(ev.templates.obj.tolist()) & inputs.bank_objects(qbanks))
-    models = load_models(args.models, wanted) if args.models else None
+    t = ev.templates  # diameters and symmetries: the banks' objects tables
+    models = load_models(args.models, wanted, {o: {"diameter": t.diameter_mm[o],
+                                                   **t.symmetry.get(o, {})} for o in wanted}
+                         ) if args.models else None
     for qbank in qbanks:
         label = label_of(qbank.path)
         rows, counts = ev.select_queries(qbank, objects)

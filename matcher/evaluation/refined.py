@@ -138,18 +138,21 @@ def pose_summary(pred: dict, qbank, rows, models: dict | None) -> dict:
     return out
 
 
-def load_models(models_dir, obj_ids) -> dict:
-    """obj id -> (vertices (N, 3) mm, models_info entry) from a BOP models folder."""
+def load_models(models_dir, obj_ids, info: dict | None = None) -> dict:
+    """obj id -> (vertices (N, 3) mm, models_info-style entry) from a BOP models folder; the
+    entries (``diameter`` and the symmetry keys) from ``info`` when given (e.g. the banks'
+    objects tables), else from the folder's ``models_info.json``."""
     from pathlib import Path
 
     from matcher.data.bop import model_path
     from template_bank.bop_io import read_models_info, read_ply
 
-    info = read_models_info(Path(models_dir) / "models_info.json")
+    where = Path(models_dir) / "models_info.json"
+    info = read_models_info(where) if info is None else info
     out = {}
     for obj in obj_ids:
         obj = int(obj)
         if obj not in info:
-            raise ValueError(f"{Path(models_dir) / 'models_info.json'}: no object {obj}")
+            raise ValueError(f"{where}: no object {obj}")
         out[obj] = (read_ply(model_path(Path(models_dir), obj)).vertices_mm, info[obj])
     return out
