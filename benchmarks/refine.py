@@ -1,0 +1,111 @@
+"""Coarse against refined poses (``matcher.refine``), same model and banks, in one table.
+
+    python benchmarks/refine.py --out out/refine_bench [--checkpoint pretrained] \\
+        [--sets lm,val] [--bop ../shared/data/bop_mini]
+
+Sets (each rendered when missing; finished evaluations are kept, so a rerun resumes):
+
+- ``lm``: LINEMOD-protocol synthetic scenes of the bop_mini can and cat (100 occluded scenes per
+  object, scene seed 3, ``--test-set``; 301 templates per object; search over both objects,
+  ``--query-rotations=-5,0,5`` as the shipped model's table) with BOP's AR from the LINEMOD
+  models: the README's set (c).
+- ``val``: the out-of-family validation scenes of ``benchmarks/unseen_render.sh val`` (run it
+  first): aligned crops, 270 hard scenes, AR from the models its full frames wrote.
+
+Per set: Acc15, recognition, median rotation error (right object), median translation error,
+AR_MSSD and AR_MSPD for the coarse and the refined poses, the refinement's fallbacks and its
+median time per query. The real bop_mini photographs are ``benchmarks/predict.py``'s (it
+scores the coarse and the refined poses of ``matcher.predict``). Output: ``OUT/refine.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BOP = ROOT.parent / "shared" / "data" / "bop_mini"
+KEYS = (("acc15", "Acc15", 100, "%"), ("median_rotation_error_deg", "median rot.", 1, "deg"),
+        ("median_translation_error_mm", "median transl.", 1, "mm"), ("AR_MSSD", "AR_MSSD", 1, ""),
+        ("AR_MSPD", "AR_MSPD", 1, ""))
+
+
+def run(cmd) -> None:
+    print("$", " ".join(str(c) for c in cmd).replace(sys.executable, "python"), flush=True)
+    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True)
+
+
+def lm_set(out: Path, bop: Path) -> dict:
+    models = bop / "lm" / "models"
+    common = ["--models", models, "--obj-ids", "5,6", "--size", "224", "--quiet", "--resume"]
+    bank, queries = out / "templates_lm.h5", out / "queries_lm.h5"
+    if not bank.exists():
+        run([sys.executable, ROOT / "scripts" / "render.py", *common, "--preset", "lm",
+             "--out", bank])
+    if not queries.exists():
+        run([sys.executable, ROOT / "scripts" / "render.py", *common, "--mode", "queries",
+             "--num-queries", "100", "--scene-seed", "3", "--test-set", "--out", queries])
+    return {"bank": bank, "queries": queries, "models": models,
+            "extra": ["--query-rotations=-5,0,5"], "label": "(c) LINEMOD-protocol scenes, "
+                                                            "can + cat, 200 queries"}
+
+
+def val_set(out: Path, bop: Path) -> dict:
+    d = ROOT / "out" / "unseen" / "val"
+    if not (d / "q_aligned.h5").exists():
+        sys.exit(f"refine benchmark: {d} is missing; run bash benchmarks/unseen_render.sh val")
+    return {"bank": d / "t_lm.h5", "queries": d / "q_aligned.h5", "models": d / "frames" /
+            "models", "extra": [], "label": "out-of-family validation, aligned, 270 queries"}
+
+
+def evaluate(name: str, s: dict, out: Path, checkpoint: str) -> dict:
+    rep = out / f"eval_{name}"
+    if not (rep / "metrics.json").exists():
+        run([sys.executable, "-m", "matcher.eval", "--checkpoint", checkpoint, "--bank",
+             s["bank"], "--queries", s["queries"], "--out", rep, "--overwrite", "--refine",
+             "--models", s["models"], "--figures", "0", "--reindex", "--no-progress",
+             *s["extra"]])
+    m = json.loads((rep / "metrics.json").read_text())
+    return next(iter(m["sets"].values()))["variants"]
+
+
+def row(label: str, pose: str, v: dict) -> str:
+    cells = [f"{v[k] * f:.1f} {u}".strip() if "AR" not in k else f"{v[k]:.3f}"
+             for k, _, f, u in KEYS]
+    extra = (f"{v['refine_fallbacks']} / {v['refine_ms_per_query']:.0f} ms"
+             if "refine_fallbacks" in v else "-")
+    return f"| {label} | {pose} | " + " | ".join(cells) + \
+        f" | {100 * v['recognition']['overall']:.1f} % | {extra} |"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "refine_bench")
+    ap.add_argument("--checkpoint", default="pretrained")
+    ap.add_argument("--sets", default="lm,val")
+    ap.add_argument("--bop", type=Path, default=BOP)
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    makers = {"lm": lm_set, "val": val_set}
+    lines = [f"# Coarse against refined poses ({args.checkpoint})", "",
+             "| set | pose | " + " | ".join(k[1] for k in KEYS) +
+             " | recognition | fallbacks / refine time |",
+             "|---|---|" + "---|" * (len(KEYS) + 2)]
+    for name in [s for s in args.sets.split(",") if s]:
+        if name not in makers:
+            sys.exit(f"refine benchmark: unknown set {name!r}; known: {sorted(makers)}")
+        s = makers[name](args.out, args.bop)
+        variants = evaluate(name, s, args.out, args.checkpoint)
+        coarse = next(v for k, v in variants.items() if k != "refined")
+        lines += [row(s["label"], "coarse", coarse), row(s["label"], "refined",
+                                                          variants["refined"])]
+    (args.out / "refine.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
