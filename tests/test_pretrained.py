@@ -65,3 +65,20 @@ def test_index_and_estimator_take_pretrained(bank224):
         hyp = est.estimate(bank.read("rgb", row), k=1)[0]
         assert hyp.template == row and hyp.obj_id == int(bank.read("obj_id")[row])
         assert np.isfinite(hyp.score)
+
+
+def test_the_mixed_variant_is_shipped_by_name_and_holds_the_default_heads_features():
+    """``pretrained:lite0-mix``: 56 channels per cell, of which the first 16 are the default
+    model's head features (each cell's part at its own scale: cosine 1 per cell)."""
+    import torch
+
+    from matcher.nets.checkpoint import load_model, shipped_checkpoints
+
+    assert {"lite0-mix", "lite0-occlusion"} <= set(shipped_checkpoints())
+    mix, head = load_model("pretrained:lite0-mix"), load_model("pretrained:lite0-occlusion")
+    x = torch.rand(1, 3, 224, 224, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        a, b = mix(x), head(x)
+    assert a.shape == (1, 56, 28, 28) and mix.config["mix"] == [0.5, 0.5, 0.0]
+    cos = torch.nn.functional.cosine_similarity(a[:, :16], b, dim=1)
+    assert torch.allclose(cos, torch.ones_like(cos), atol=1e-4)
