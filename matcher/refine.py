@@ -47,8 +47,9 @@ DEFAULTS: dict = {
     # output), "auto": s4 for an EfficientNet-Lite trunk (every shipped model), else head
     "radii_px": [16.0, 8.0],  # guided matching rounds: search radius around each projection
     "reproj_px": 4.0,  # RANSAC inlier threshold, query px
-    "iterations": 100,  # RANSAC iterations (first round); 200 gave the same on the
-    # validation scenes (49.6 against 51.1 % Acc15) for 1.3x the time
+    "iterations": 200,  # RANSAC iterations (first round); on the validation scenes 100 gave
+    # 51.1 against 49.6 % Acc15 but lower AR_MSSD / AR_MSPD (0.470 / 0.280 against 0.475 /
+    # 0.292) for 0.75x the time
     "ransac_solver": "iterative",  # minimal solver of RANSAC: "iterative" (from the guess),
     # "epnp", "ap3p" (faster, worse on the validation scenes: 48.1 % Acc15)
     "min_inliers": 12,  # fewer in every hypothesis: the coarse pose is kept (a fallback)
