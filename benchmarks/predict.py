@@ -70,7 +70,7 @@ def score(poses: list[dict], dets: list[dict], sym: dict, models: dict, K: dict)
                      "t_err_mm": float(np.linalg.norm(t - t_gt)), "depth_gt_mm": float(t_gt[2]),
                      "mspd_px": float(mspd(R, t, R_gt, t_gt, K[(p["scene_id"], p["im_id"])],
                                            models[d["category_id"]][0],
-                                           bop_symmetries(models[d["category_id"]][1])))})
+                                           bop_symmetries(models[d["category_id"]][2])))})
     return rows
 
 

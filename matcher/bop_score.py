@@ -158,8 +158,7 @@ def score(args) -> dict:
     scenes = {sid: BopScene(split, sid) for sid in list_scene_ids(split)}
     targets = _targets(args, scenes)
     models_dir = args.models or args.root / "models"
-    models = {o: (pts, _faces(models_dir, o), info) for o, (pts, info) in
-              load_models(models_dir, sorted({k[2] for k in targets})).items()}
+    models = load_models(models_dir, sorted({k[2] for k in targets}))
     errs = _Errors(args, models, scenes)
     by_key: dict = defaultdict(list)
     for r in results:
@@ -181,13 +180,6 @@ def score(args) -> dict:
             hits[obj][name].append([[min(_match(e, c, th, len(gts)), count) for th in ths]
                                     for c in cs])
     return _summary(hits, n_targets, len(results), [c[2] for c in cols])
-
-
-def _faces(models_dir: Path, obj: int):
-    from matcher.data.bop import model_path
-    from template_bank.bop_io import read_ply
-
-    return read_ply(model_path(models_dir, obj)).faces
 
 
 def _summary(hits, n_targets, n_results: int, names: list[str]) -> dict:

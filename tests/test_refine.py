@@ -138,8 +138,9 @@ def test_eval_refine_reports_the_refined_variant_with_bop_scores(bank, tmp_path)
     assert proc.returncode == 0, proc.stderr
     variants = json.loads((out / "metrics.json").read_text())["sets"]["q"]["variants"]
     assert set(variants) == {"Sim* (M, O)", "refined"}
-    for v in variants.values():
-        assert 0 <= v["AR_MSSD"] <= 1 and 0 <= v["AR_MSPD"] <= 1
+    for v in variants.values():  # prepared real-style frames: depth shows the scene
+        assert 0 <= v["AR_MSSD"] <= 1 and 0 <= v["AR_MSPD"] <= 1 and 0 <= v["AR_VSD"] <= 1
+        assert v["AR"] == pytest.approx(np.mean([v["AR_VSD"], v["AR_MSSD"], v["AR_MSPD"]]))
         assert v["median_rotation_error_deg"] >= 0
     ref = variants["refined"]
     assert ref["queries"] == 4 and 0 <= ref["refine_fallbacks"] <= 4

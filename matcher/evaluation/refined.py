@@ -17,7 +17,14 @@ import time
 
 import numpy as np
 
-from matcher.evaluation.bop_metrics import average_recalls, bop_symmetries, mspd, mssd
+from matcher.evaluation.bop_metrics import (
+    VSD_DELTA_MM,
+    VSD_TAUS,
+    average_recalls,
+    bop_symmetries,
+    mspd,
+    mssd,
+)
 from matcher.evaluation.metrics import query_errors
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.search.query_rotation import unrotate
@@ -102,6 +109,8 @@ def bop_errors(pred: dict, qbank, rows, models: dict) -> dict:
     models_info entry)."""
     n = len(rows)
     e_sd, e_pd = np.full(n, np.nan), np.full(n, np.nan)
+    with_vsd = "depth" in qbank.fields and _scene_depth(qbank)
+    e_vsd = np.full((n, len(VSD_TAUS)), np.nan)
     syms = {}
     for i, r in enumerate(rows):
         obj = int(pred["obj_id"][i])
@@ -109,25 +118,51 @@ def bop_errors(pred: dict, qbank, rows, models: dict) -> dict:
         if int(pred["pred_obj"][i]) != obj or not (np.isfinite(R).all() and
                                                   np.isfinite(t).all()):
             continue
-        pts, info = models[obj]
+        pts, faces, info = models[obj]
         if obj not in syms:
             syms[obj] = bop_symmetries(info)
         row = qbank.row(int(r))
         e_sd[i] = mssd(R, t, row["R_m2c"], row["t_m2c"], pts, syms[obj])
         e_pd[i] = mspd(R, t, row["R_m2c"], row["t_m2c"], row["K"], pts, syms[obj])
-    return {"mssd_mm": e_sd, "mspd_px": e_pd}
+        if with_vsd:
+            e_vsd[i] = _vsd_taus(pts, faces, row, R, t, qbank.read("depth_mm", int(r)),
+                                 float(info["diameter"]))
+    out = {"mssd_mm": e_sd, "mspd_px": e_pd}
+    if with_vsd:
+        out["vsd_errors_taus"] = e_vsd
+    return out
+
+
+def _scene_depth(qbank) -> bool:
+    """True when the query set's depth shows the scene (real frames, or synthetic scenes that
+    stored it: ``queries.depth = "scene"``), as VSD's visibility test needs."""
+    cfg = qbank.config if isinstance(qbank.config, dict) else {}
+    return cfg.get("mode") != "queries" or (cfg.get("queries") or {}).get("depth") == "scene"
+
+
+def _vsd_taus(pts, faces, row, R, t, depth_mm, diameter_mm: float) -> np.ndarray:
+    """BOP'19's VSD of one pose at every tau (fractions of the diameter), delta 15 mm."""
+    from matcher.data.raster import render_depth_mm
+    from matcher.evaluation.vsd import vsd_error
+
+    hw = row["mask"].shape
+    d_est = render_depth_mm(pts, faces, row["K"], R, t, hw)
+    d_gt = render_depth_mm(pts, faces, row["K"], row["R_m2c"], row["t_m2c"], hw)
+    return np.array([vsd_error(d_est, d_gt, depth_mm, VSD_DELTA_MM, tau * diameter_mm,
+                               K=row["K"]) for tau in VSD_TAUS])
 
 
 def pose_summary(pred: dict, qbank, rows, models: dict | None) -> dict:
     """Medians of the rotation / translation errors over recognised queries, and (with
-    ``models``) AR_MSSD, AR_MSPD (and AR_VSD and AR when ``pred`` has ``vsd_errors_taus``)."""
+    ``models``) AR_MSSD, AR_MSPD (and AR_VSD and AR when ``pred`` has ``vsd_errors_taus``: a
+    query set whose depth shows the scene)."""
     ok = pred["obj_ok"]
     out = {}
     for key in ("rotation_error_deg", "translation_error_mm"):
         v = pred[key][ok & np.isfinite(pred[key])]
         out[f"median_{key}"] = float(np.median(v)) if len(v) else float("nan")
     if models is not None:
-        diam = np.array([float(models[int(o)][1]["diameter"]) for o in pred["obj_id"]])
+        diam = np.array([float(models[int(o)][2]["diameter"]) for o in pred["obj_id"]])
         width = np.array([qbank.read("rgb", int(r)).shape[1] for r in rows[:1]] * len(rows))
         out.update(average_recalls(pred["mssd_mm"], pred["mspd_px"], diam, width,
                                    pred.get("vsd_errors_taus")))
@@ -139,7 +174,8 @@ def pose_summary(pred: dict, qbank, rows, models: dict | None) -> dict:
 
 
 def load_models(models_dir, obj_ids, info: dict | None = None) -> dict:
-    """obj id -> (vertices (N, 3) mm, models_info-style entry) from a BOP models folder; the
+    """obj id -> (vertices (N, 3) mm, faces (F, 3), models_info-style entry) from a BOP models
+    folder; the
     entries (``diameter`` and the symmetry keys) from ``info`` when given (e.g. the banks'
     objects tables), else from the folder's ``models_info.json``."""
     from pathlib import Path
@@ -154,5 +190,6 @@ def load_models(models_dir, obj_ids, info: dict | None = None) -> dict:
         obj = int(obj)
         if obj not in info:
             raise ValueError(f"{where}: no object {obj}")
-        out[obj] = (read_ply(model_path(Path(models_dir), obj)).vertices_mm, info[obj])
+        mesh = read_ply(model_path(Path(models_dir), obj))
+        out[obj] = (mesh.vertices_mm, mesh.faces, info[obj])
     return out
