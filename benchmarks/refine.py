@@ -13,7 +13,8 @@ Sets (each rendered when missing; finished evaluations are kept, so a rerun resu
   first): aligned crops, 270 hard scenes, AR from the models its full frames wrote.
 
 Per set: Acc15, recognition, median rotation error (right object), median translation error,
-AR_MSSD and AR_MSPD for the coarse and the refined poses, the refinement's fallbacks and its
+AR_MSSD, AR_MSPD, AR_VSD and AR (VSD where the query set's depth shows the scene) for the
+coarse and the refined poses, the refinement's fallbacks and its
 median time per query. The real bop_mini photographs are ``benchmarks/predict.py``'s (it
 scores the coarse and the refined poses of ``matcher.predict``). Output: ``OUT/refine.md``.
 """
@@ -30,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BOP = ROOT.parent / "shared" / "data" / "bop_mini"
 KEYS = (("acc15", "Acc15", 100, "%"), ("median_rotation_error_deg", "median rot.", 1, "deg"),
         ("median_translation_error_mm", "median transl.", 1, "mm"), ("AR_MSSD", "AR_MSSD", 1, ""),
-        ("AR_MSPD", "AR_MSPD", 1, ""))
+        ("AR_MSPD", "AR_MSPD", 1, ""), ("AR_VSD", "AR_VSD", 1, ""), ("AR", "AR", 1, ""))
 
 
 def run(cmd) -> None:
@@ -73,8 +74,8 @@ def evaluate(name: str, s: dict, out: Path, checkpoint: str) -> dict:
 
 
 def row(label: str, pose: str, v: dict) -> str:
-    cells = [f"{v[k] * f:.1f} {u}".strip() if "AR" not in k else f"{v[k]:.3f}"
-             for k, _, f, u in KEYS]
+    cells = ["-" if k not in v else f"{v[k] * f:.1f} {u}".strip() if "AR" not in k
+             else f"{v[k]:.3f}" for k, _, f, u in KEYS]
     extra = (f"{v['refine_fallbacks']} / {v['refine_ms_per_query']:.0f} ms"
              if "refine_fallbacks" in v else "-")
     return f"| {label} | {pose} | " + " | ".join(cells) + \
