@@ -1,7 +1,7 @@
 """Coarse against refined poses (``matcher.refine``), same model and banks, in one table.
 
     python benchmarks/refine.py --out out/refine_bench [--checkpoint pretrained] \\
-        [--sets lm,val] [--bop ../shared/data/bop_mini]
+        [--sets lm,demo,val] [--bop ../shared/data/bop_mini]
 
 Sets (each rendered when missing; finished evaluations are kept, so a rerun resumes):
 
@@ -9,6 +9,8 @@ Sets (each rendered when missing; finished evaluations are kept, so a rerun resu
   object, scene seed 3, ``--test-set``; 301 templates per object; search over both objects,
   ``--query-rotations=-5,0,5`` as the shipped model's table) with BOP's AR from the LINEMOD
   models: the README's set (c).
+- ``demo``: the demo's unseen objects 1008, 1009, 1201 (40 occluded scenes each, scene seed
+  1, 301 templates each, query rotations): the README's set (a).
 - ``val``: the out-of-family validation scenes of ``benchmarks/unseen_render.sh val`` (run it
   first): aligned crops, 270 hard scenes, AR from the models its full frames wrote.
 
@@ -54,6 +56,26 @@ def lm_set(out: Path, bop: Path) -> dict:
                                                             "can + cat, 200 queries"}
 
 
+def demo_set(out: Path, bop: Path) -> dict:
+    """The README's set (a): the demo's unseen objects, 40 occluded scenes each (scene seed 1),
+    301 templates each; their meshes for BOP's scores come from a one-frame full-frame render,
+    which writes the rendered meshes as a BOP models folder."""
+    common = ["--models", "training:all", "--obj-ids", "1008,1009,1201", "--quiet", "--resume"]
+    bank, queries, frames = out / "templates_test.h5", out / "queries_test.h5", out / "meshes"
+    render = [sys.executable, ROOT / "scripts" / "render.py", *common]
+    if not bank.exists():
+        run([*render, "--size", "224", "--preset", "lm", "--out", bank])
+    if not queries.exists():
+        run([*render, "--size", "224", "--mode", "queries", "--num-queries", "40",
+             "--scene-seed", "1", "--test-set", "--out", queries])
+    if not (frames / "models" / "models_info.json").exists():
+        run([*render, "--mode", "queries", "--full-frame", "--num-queries", "1", "--test-set",
+             "--out", frames])
+    return {"bank": bank, "queries": queries, "models": frames / "models",
+            "extra": ["--query-rotations=-5,0,5"], "label": "(a) the demo's unseen objects, "
+                                                            "120 queries"}
+
+
 def val_set(out: Path, bop: Path) -> dict:
     d = ROOT / "out" / "unseen" / "val"
     if not (d / "q_aligned.h5").exists():
@@ -86,11 +108,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "refine_bench")
     ap.add_argument("--checkpoint", default="pretrained")
-    ap.add_argument("--sets", default="lm,val")
+    ap.add_argument("--sets", default="lm,demo,val")
     ap.add_argument("--bop", type=Path, default=BOP)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    makers = {"lm": lm_set, "val": val_set}
+    makers = {"lm": lm_set, "demo": demo_set, "val": val_set}
     lines = [f"# Coarse against refined poses ({args.checkpoint})", "",
              "| set | pose | " + " | ".join(k[1] for k in KEYS) +
              " | recognition | fallbacks / refine time |",
