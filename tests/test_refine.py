@@ -142,6 +142,8 @@ def test_eval_refine_reports_the_refined_variant_with_bop_scores(bank, tmp_path)
         assert 0 <= v["AR_MSSD"] <= 1 and 0 <= v["AR_MSPD"] <= 1 and 0 <= v["AR_VSD"] <= 1
         assert v["AR"] == pytest.approx(np.mean([v["AR_VSD"], v["AR_MSSD"], v["AR_MSPD"]]))
         assert v["median_rotation_error_deg"] >= 0
+    report = (out / "report.md").read_text()
+    assert "### Pose accuracy" in report and "| refined |" in report
     ref = variants["refined"]
     assert ref["queries"] == 4 and 0 <= ref["refine_fallbacks"] <= 4
     # one object, mild scenes: the refined poses are at least as good by MSPD

@@ -72,6 +72,26 @@ def _per_object_table(summary: dict, names: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+POSE_KEYS = ("median_rotation_error_deg", "median_translation_error_mm", "AR_VSD", "AR_MSSD",
+             "AR_MSPD", "AR")
+
+
+def pose_table(entry: dict) -> str:
+    """The variants that report pose errors (the default one, ``refined``): Acc15, the
+    median rotation / translation errors and BOP's average recalls (``--models``)."""
+    rows = [(v, s) for v, s in entry["variants"].items() if "median_rotation_error_deg" in s]
+    if not rows:
+        return ""
+    lines = ["| variant | Acc15 (%) | median rotation error (deg) | median translation error "
+             "(mm) | AR_VSD | AR_MSSD | AR_MSPD | AR |", "|---|---|---|---|---|---|---|---|"]
+    for v, s in rows:
+        ar = [f"{s[k]:.3f}" if k in s else "-" for k in POSE_KEYS[2:]]
+        lines.append(f"| {v} | {_pm(s['acc15'], s['queries'])} | "
+                     f"{_deg(s['median_rotation_error_deg'])} | "
+                     f"{_deg(s['median_translation_error_mm'])} | " + " | ".join(ar) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _csv_rows(results: dict):
     for qs, entry in results["sets"].items():
         for v, s in entry["variants"].items():
@@ -83,7 +103,8 @@ def _csv_rows(results: dict):
                        "acc15_se": x.get("acc15_se"), "recognition": rec,
                        "mean_pose_error_deg": x.get("mean_pose_error_deg"),
                        "median_pose_error_deg": x.get("median_pose_error_deg"),
-                       "vsd_recall": x.get("vsd_recall")}
+                       "vsd_recall": x.get("vsd_recall"),
+                       **{k: (x.get(k) if obj == "all" else None) for k in POSE_KEYS}}
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
@@ -170,6 +191,9 @@ def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> 
                    "template (nearest view of the right object), retrieved template (green "
                    "frame: Acc15 correct), per-cell similarity of the retrieved template "
                    "(darkened: outside its mask).", ""]
+        if pose := pose_table(entry):
+            md += ["### Pose accuracy (rotation, translation, BOP's average recalls)", "",
+                   pose, ""]
         md += ["### Per object (default variant: Sim*, delta = 0.2)", "",
                _per_object_table(main_s, names), ""]
         if fig.get("bars"):
