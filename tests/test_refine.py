@@ -116,6 +116,10 @@ def test_bad_configs_are_refused_by_name(over, match):
 
 @needs_bpy
 def test_eval_refine_reports_the_refined_variant_with_bop_scores(bank, tmp_path):
+    import shutil
+
+    # a copy: the module's refiner holds the fixture's bank open, and eval writes features
+    bank = shutil.copy(bank, tmp_path / "bank.h5")
     frames = tmp_path / "bop"
     proc = run_render(["--mode", "queries", "--models", "builtin:suzanne", "--samples", "4",
                        "--quiet", "--test-set", "--backgrounds", "none", "--num-queries", "4",
