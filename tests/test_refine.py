@@ -152,6 +152,13 @@ def test_eval_refine_reports_the_refined_variant_with_bop_scores(bank, tmp_path)
     assert ref["queries"] == 4 and 0 <= ref["refine_fallbacks"] <= 4
     # one object, mild scenes: the refined poses are at least as good by MSPD
     assert ref["AR_MSPD"] >= variants["Sim* (M, O)"]["AR_MSPD"] - 0.1
+    # known object: the refined hypotheses come from the query's own object only
+    proc = run("matcher.eval", "--checkpoint", "pretrained", "--bank", str(bank), "--queries",
+               str(tmp_path / "q.h5"), "--out", str(tmp_path / "known"), "--refine",
+               "--known-object", "--set-refine", "top_k=2", "--figures", "0", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    known = json.loads((tmp_path / "known" / "metrics.json").read_text())
+    assert known["sets"]["q"]["variants"]["refined"]["recognition"]["overall"] == 1.0
     proc = run("matcher.eval", "--checkpoint", "pretrained", "--bank", str(bank), "--queries",
                str(tmp_path / "q.h5"), "--out", str(tmp_path / "e2"), "--refine",
                "--set-refine", "top_k=0")

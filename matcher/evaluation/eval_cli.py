@@ -320,7 +320,7 @@ def evaluate(args) -> Path:
             _print_line(label, variant.name, s)
             if k == 0 and refiner is not None:
                 ref = refine_predictions(ev, refiner, qbank, rows, feats, pred, variant,
-                                         args.group)
+                                         args.group, protocol == "known-object")
                 rs = summarize(ref, ref["obj_id"])
                 rs.update(_pose_scores(ev, qbank, rows, ref, models))
                 entry["variants"]["refined"] = rs

@@ -46,8 +46,25 @@ def _hypotheses(ev, qbank, r: int, rows_k: np.ndarray, rot_deg: float, bb_q) -> 
     return out
 
 
+def _topk_rows(ev, f, q_obj, k: int, variant, group: str, known_object: bool) -> np.ndarray:
+    """(N, k) template rows of the best k per query: over the searched group, or (known
+    object) within the query's own object, -1 where there are fewer."""
+    if not known_object:
+        return ev.index.topk(f, k, rows=ev.group_rows(q_obj, group), plan=ev.plan,
+                             **variant.kwargs()).rows
+    out = np.full((len(f), k), -1, np.int64)
+    have = set(ev.templates.obj.tolist())
+    for obj in np.unique(q_obj):
+        sel = np.flatnonzero(q_obj == obj)
+        if int(obj) in have:
+            r = ev.index.topk(f[sel], k, rows=ev.index.rows_of([obj]), plan=ev.plan,
+                              **variant.kwargs()).rows
+            out[sel, :r.shape[1]] = r
+    return out
+
+
 def refine_predictions(ev, refiner, qbank, rows, feats, pred: dict, variant,
-                       group: str = "queries") -> dict:
+                       group: str = "queries", known_object: bool = False) -> dict:
     """The refined twin of ``pred`` (``Evaluation.run``'s output for ``variant``): same keys,
     refined ``pred_R_m2c`` / ``pred_t_m2c`` / ``pred_obj`` / errors, plus ``refine_inliers``,
     ``refine_fallback`` and ``refine_ms``."""
@@ -55,8 +72,7 @@ def refine_predictions(ev, refiner, qbank, rows, feats, pred: dict, variant,
     q_obj = pred["obj_id"]
     n = len(rows)
     f = feats if feats.ndim == 4 else feats[np.arange(n), pred["rotation_index"]]
-    search_rows = ev.group_rows(q_obj, group)
-    hits = ev.index.topk(f, k, rows=search_rows, plan=ev.plan, **variant.kwargs())
+    best_rows = _topk_rows(ev, f, q_obj, k, variant, group, known_object)
     t = ev.templates
     R_out = np.full((n, 3, 3), np.nan)
     t_out = np.full((n, 3), np.nan)
@@ -68,8 +84,8 @@ def refine_predictions(ev, refiner, qbank, rows, feats, pred: dict, variant,
             bb_q = bbox_of_mask(qbank.read("mask", int(r)))
         except ValueError:
             bb_q = None
-        hyps = _hypotheses(ev, qbank, int(r), hits.rows[i], float(pred["query_rotation_deg"][i]),
-                           bb_q)
+        hyps = _hypotheses(ev, qbank, int(r), best_rows[i],
+                           float(pred["query_rotation_deg"][i]), bb_q)
         if not hyps:
             continue
         res = refiner.refine(qbank.read("rgb", int(r)), qbank.read("K", int(r)), hyps)
