@@ -41,6 +41,7 @@ from matcher.evaluation.bop_metrics import (
     mspd,
     mssd,
 )
+from matcher.evaluation.vsd import pose_vsd_taus
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 
@@ -121,18 +122,11 @@ class _Errors:
                  mspd(est.R_m2c, est.t_m2c, g.R_m2c, g.t_m2c, K, pts, self.syms[est.obj_id])
                  * REFERENCE_WIDTH_PX / hw[1]]
             if depth is not None:
-                e += _vsd_taus(pts, faces, K, est, g, depth, hw, d)
+                e += list(pose_vsd_taus(pts, faces, K, est.R_m2c, est.t_m2c, g.R_m2c,
+                                        g.t_m2c, depth, hw, np.asarray(VSD_TAUS) * d,
+                                        VSD_DELTA_MM))
             rows.append(e)
         return np.asarray(rows, np.float64).reshape(len(gts), -1)
-
-
-def _vsd_taus(pts, faces, K, est, g, depth, hw, diameter) -> list[float]:
-    from matcher.data.raster import render_depth_mm
-    from matcher.evaluation.vsd import vsd_error
-
-    d_est = render_depth_mm(pts, faces, K, est.R_m2c, est.t_m2c, hw)
-    d_gt = render_depth_mm(pts, faces, K, g.R_m2c, g.t_m2c, hw)
-    return [vsd_error(d_est, d_gt, depth, VSD_DELTA_MM, tau * diameter, K=K) for tau in VSD_TAUS]
 
 
 def _match(errors: list[np.ndarray], column: int, threshold: float, n_gt: int) -> int:

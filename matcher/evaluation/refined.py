@@ -27,6 +27,7 @@ from matcher.evaluation.bop_metrics import (
 )
 from matcher.evaluation.metrics import query_errors
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
+from matcher.evaluation.vsd import pose_vsd_taus
 from matcher.search.query_rotation import unrotate
 from template_bank.pose_error import rotation_error_sym_deg, view_dir_from_pose
 
@@ -141,8 +142,10 @@ def bop_errors(pred: dict, qbank, rows, models: dict) -> dict:
         e_sd[i] = mssd(R, t, row["R_m2c"], row["t_m2c"], pts, syms[obj])
         e_pd[i] = mspd(R, t, row["R_m2c"], row["t_m2c"], row["K"], pts, syms[obj])
         if with_vsd:
-            e_vsd[i] = _vsd_taus(pts, faces, row, R, t, qbank.read("depth_mm", int(r)),
-                                 float(info["diameter"]))
+            e_vsd[i] = pose_vsd_taus(pts, faces, row["K"], R, t, row["R_m2c"], row["t_m2c"],
+                                     qbank.read("depth_mm", int(r)), row["mask"].shape,
+                                     np.asarray(VSD_TAUS) * float(info["diameter"]),
+                                     VSD_DELTA_MM)
     out = {"mssd_mm": e_sd, "mspd_px": e_pd}
     if with_vsd:
         out["vsd_errors_taus"] = e_vsd
@@ -154,18 +157,6 @@ def _scene_depth(qbank) -> bool:
     stored it: ``queries.depth = "scene"``), as VSD's visibility test needs."""
     cfg = qbank.config if isinstance(qbank.config, dict) else {}
     return cfg.get("mode") != "queries" or (cfg.get("queries") or {}).get("depth") == "scene"
-
-
-def _vsd_taus(pts, faces, row, R, t, depth_mm, diameter_mm: float) -> np.ndarray:
-    """BOP'19's VSD of one pose at every tau (fractions of the diameter), delta 15 mm."""
-    from matcher.data.raster import render_depth_mm
-    from matcher.evaluation.vsd import vsd_error
-
-    hw = row["mask"].shape
-    d_est = render_depth_mm(pts, faces, row["K"], R, t, hw)
-    d_gt = render_depth_mm(pts, faces, row["K"], row["R_m2c"], row["t_m2c"], hw)
-    return np.array([vsd_error(d_est, d_gt, depth_mm, VSD_DELTA_MM, tau * diameter_mm,
-                               K=row["K"]) for tau in VSD_TAUS])
 
 
 def pose_summary(pred: dict, qbank, rows, models: dict | None) -> dict:

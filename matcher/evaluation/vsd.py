@@ -113,6 +113,19 @@ def pose_vsd(mesh_vertices_mm: np.ndarray, faces: np.ndarray, K: np.ndarray,
     depth_test = np.asarray(depth_test, dtype=np.float64)
     if depth_test.shape != hw:
         raise ValueError(f"depth_test: expected shape {hw} (image_hw), got {depth_test.shape}")
+    return float(pose_vsd_taus(mesh_vertices_mm, faces, K, R_est, t_est, R_gt, t_gt,
+                               depth_test, hw, [tau_mm], delta_mm)[0])
+
+
+def pose_vsd_taus(mesh_vertices_mm: np.ndarray, faces: np.ndarray, K: np.ndarray,
+                  R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
+                  depth_test: np.ndarray, image_hw: tuple[int, int], taus_mm,
+                  delta_mm: float = 15.0) -> np.ndarray:
+    """:func:`pose_vsd` at several tolerances ``taus_mm`` (BOP'19: 0.05-0.5 of the diameter),
+    rendering the two depth images once; (len(taus_mm),) float64."""
+    hw = tuple(int(v) for v in image_hw)
     d_est = render_depth_mm(mesh_vertices_mm, faces, K, R_est, t_est, hw)
     d_gt = render_depth_mm(mesh_vertices_mm, faces, K, R_gt, t_gt, hw)
-    return vsd_error(d_est, d_gt, depth_test, delta_mm, tau_mm, K=K)
+    depth = np.asarray(depth_test, dtype=np.float64)
+    return np.array([vsd_error(d_est, d_gt, depth, delta_mm, float(tau), K=K)
+                     for tau in taus_mm])
