@@ -3,7 +3,6 @@ the bank's mode and writes through a symlink, refuses a read-only bank; a run ki
 SIGKILL mid-way and rerun gives bit-identical features."""
 
 import os
-import re
 import signal
 import stat
 import subprocess
@@ -72,25 +71,39 @@ def test_swapping_checkpoints_reclaims_the_space_and_names_the_replaced(setup, t
     assert _maps(local)[2] == ckpt.sha256_file(Path(b) / "model.safetensors")
 
 
+# The child signals itself once ``after`` rows are committed: the parent watching the progress
+# bar raced the index (on an idle machine it finished all 602 rows before the signal came).
+_SELF_SIGNAL = """
+import os, signal, sys
+from template_bank.features import FeatureWriter
+from matcher.search.feature_store import main
+sig, after = getattr(signal, sys.argv[1]), int(sys.argv[2])
+write = FeatureWriter.write
+def write_then_signal(self, start, maps, masks):
+    write(self, start, maps, masks)
+    if self.rows_committed >= after:
+        os.kill(os.getpid(), sig)
+FeatureWriter.write = write_then_signal
+raise SystemExit(main(sys.argv[3:]))
+"""
+
+
+def _index_signalled(sig: str, after: int, run, bank, batch: int):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-c", _SELF_SIGNAL, sig, str(after), "--checkpoint",
+                           run, "--bank", str(bank), "--batch", str(batch)], cwd=ROOT, env=env,
+                          capture_output=True, timeout=300)
+
+
 def test_killed_mid_way_and_rerun_gives_bit_identical_features(setup, tmp_path, capsys):
     bank, a, _ = setup
     whole, killed = _copy(bank, tmp_path, "whole.h5"), _copy(bank, tmp_path, "killed.h5")
     assert index_main(["--checkpoint", a, "--bank", str(whole), "--batch", "4"]) == 0
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "TQDM_MININTERVAL": "0"}
-    proc = subprocess.Popen([sys.executable, "-m", "matcher.index", "--checkpoint", a, "--bank",
-                             str(killed), "--batch", "4"], cwd=ROOT, env=env,
-                            stderr=subprocess.PIPE)
-    text = b""
-    while proc.poll() is None:  # the progress bar counts committed rows: kill after 40
-        text += proc.stderr.read(1)
-        if (m := re.findall(rb"(\d+)/602", text)) and int(m[-1]) >= 40:
-            proc.send_signal(signal.SIGKILL)
-            break
-    proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL, text[-400:]
+    proc = _index_signalled("SIGKILL", 40, a, killed, 4)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-400:]
     with Bank(killed) as kb:
         done = int(kb._file()["features"].attrs["rows_committed"])
-        assert 40 <= done < 602 and not kb.features.complete
+        assert done == 40 and not kb.features.complete
     capsys.readouterr()
     assert index_main(["--checkpoint", a, "--bank", str(killed), "--batch", "4"]) == 0
     assert f"at row {done}" in capsys.readouterr().err  # resumed, not recomputed
@@ -101,26 +114,16 @@ def test_killed_mid_way_and_rerun_gives_bit_identical_features(setup, tmp_path, 
 def test_sigint_exits_130_keeping_the_committed_rows(setup, tmp_path):
     bank, a, _ = setup
     local = _copy(bank, tmp_path, "t.h5")
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "TQDM_MININTERVAL": "0"}
-    proc = subprocess.Popen([sys.executable, "-m", "matcher.index", "--checkpoint", a, "--bank",
-                             str(local), "--batch", "1"], cwd=ROOT, env=env,
-                            stderr=subprocess.PIPE)
-    text = b""
-    while proc.poll() is None:
-        text += proc.stderr.read(1)
-        # the tail only: a search of the whole text per byte read was slower than the index
-        # (it finished all 602 rows before the signal, on an idle machine)
-        if (m := re.findall(rb"(\d+)/602", text[-40:])) and int(m[-1]) >= 20:
-            proc.send_signal(signal.SIGINT)
-            break
-    text += proc.communicate(timeout=60)[1]
+    proc = _index_signalled("SIGINT", 20, a, local, 1)
+    text = proc.stderr
     assert proc.returncode == 130, text[-400:]
     lines = [x for x in text.decode().splitlines() if x.startswith("matcher.index")]
     assert lines == ["matcher.index: interrupted: the rows written so far are kept; rerun to "
                      "resume"] and b"Traceback" not in text
     assert not Path(f"{local}.lock").exists()  # the writer lock was given back
     with Bank(local) as b:
-        assert 20 <= int(b._file()["features"].attrs["rows_committed"]) < 602
+        # the signal lands right after row 20's commit, at most one more row (batch 1) follows
+        assert 20 <= int(b._file()["features"].attrs["rows_committed"]) <= 21
 
 
 @pytest.fixture(scope="module")
