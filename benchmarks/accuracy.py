@@ -2,7 +2,7 @@
 
     python benchmarks/accuracy.py --out out/acc [--tless] [--bop ../shared/data/bop_mini]
 
-1. ``scripts/demo.py --out OUT/demo``: three disjoint object sets; every choice (learning rate,
+1. ``scripts/training_comparison.py --out OUT/demo``: three disjoint object sets; every choice (learning rate,
    checkpoint) on the validation objects; the test objects scored once (``OUT/demo/summary.md``);
 2. ``scripts/eval_bop_mini.py --demo OUT/demo``: the real photographs of bop_mini (LINEMOD cat
    frames 0, 32, 500 and the LM-O can + cat) with the checkpoints chosen in 1, never used for a
@@ -59,8 +59,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tless", action="store_true", help="also the synthetic T-LESS protocol")
     args = ap.parse_args(argv)
     out, py = Path(args.out), sys.executable
-    run([py, ROOT / "scripts" / "demo.py", "--out", out / "demo"])
-    parts = ["# Accuracy", "", "## Synthetic objects (scripts/demo.py)", "",
+    run([py, ROOT / "scripts" / "training_comparison.py", "--out", out / "demo"])
+    parts = ["# Accuracy", "", "## Synthetic objects (scripts/training_comparison.py)", "",
              (out / "demo" / "summary.md").read_text()]
     if (Path(args.bop) / "lm" / "models").is_dir():
         run([py, ROOT / "scripts" / "eval_bop_mini.py", "--demo", out / "demo", "--bop",

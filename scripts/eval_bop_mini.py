@@ -3,12 +3,12 @@
     python scripts/eval_bop_mini.py --demo out/demo --out out/real [--bop ../shared/data/bop_mini]
     python scripts/eval_bop_mini.py --checkpoint RUN --out out/real [--global-checkpoint RUN2]
 
-``--demo DIR``: the local and global checkpoints that ``scripts/demo.py`` chose on its
+``--demo DIR``: the local and global checkpoints that ``scripts/training_comparison.py`` chose on its
 validation objects (``DIR/selection.json``). The real photographs are never used for a choice.
 
 The LINEMOD cat (obj 6, 3 frames) and the Occlusion-LINEMOD can and cat (obj 5, 6, one frame) of
 the small BOP sample are unseen objects for a network trained on the synthetic training set only
-(``scripts/demo.py``). The script crops the real frames as the protocol does (LINEMOD virtual
+(``scripts/training_comparison.py``). The script crops the real frames as the protocol does (LINEMOD virtual
 box, ``python -m matcher.prepare``), renders 301 templates per object at the network's input size
 (``scripts/render.py``), and evaluates with ``python -m matcher.eval`` (search over the
 templates of both objects: recognition is part of the task). Report: ``OUT/report/report.md``.
@@ -42,7 +42,7 @@ def run(cmd) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bop", default=str(ROOT.parent / "shared" / "data" / "bop_mini"))
-    ap.add_argument("--demo", help="a scripts/demo.py folder: its chosen checkpoints")
+    ap.add_argument("--demo", help="a scripts/training_comparison.py folder: its chosen checkpoints")
     ap.add_argument("--checkpoint", help="local-feature checkpoint (run or run/best)")
     ap.add_argument("--global-checkpoint", help="also evaluate this (global) checkpoint")
     ap.add_argument("--out", default="out/real")

@@ -1,6 +1,7 @@
-"""The whole system on an embedded default, in one command (about 15 minutes on 2 CPU cores).
+"""The full training comparison: local, global and untrained networks, two learning rates, every
+choice on validation objects, test objects scored once (about 35 minutes on 2 CPU cores).
 
-    python scripts/demo.py --out out/demo
+    python scripts/training_comparison.py --out out/compare
 
 Nothing is downloaded: the objects are the project's own (``datasets/training_objects.json``:
 procedural textured shapes, Blender's Suzanne and meshes inside the pybullet wheel), in three
@@ -17,7 +18,7 @@ training / validation / test scenes take their backgrounds from disjoint photo p
 (``--lrs``) instead of the paper's fixed 1e-2 for Base (chosen on the validation objects).
 
 Stages (each a command a user can run alone; printed as it starts; a finished stage is skipped
-when the demo is run again, so an interrupted demo resumes):
+when the comparison is run again, so an interrupted one resumes):
 
 1. template banks of the three sets (Cycles, 64 px, the LINEMOD set of 301 views per object);
 2. occluded query scenes of the three sets (training data, validation scenes, the test set);
@@ -37,10 +38,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from matcher.stages import Stages
 
 ROOT = Path(__file__).resolve().parents[1]
 SPLIT = json.loads((ROOT / "datasets" / "training_objects.json").read_text())["demo_split"]
@@ -52,24 +54,9 @@ def ids(objs) -> str:
     return ",".join(str(o) for o in objs)
 
 
-def stage(title: str, cmd: list, done: Path, log: list) -> None:
-    shown = " ".join(str(c) for c in cmd).replace(sys.executable, "python")
-    if done.exists():
-        print(f"\n== {title}: done already ({done})", flush=True)
-        log.append({"stage": title, "command": shown, "seconds": 0.0, "skipped": True})
-        return
-    print(f"\n== {title}\n$ {shown}", flush=True)
-    t0 = time.perf_counter()
-    rc = subprocess.call([str(c) for c in cmd], cwd=ROOT)
-    if rc != 0:
-        me = Path(sys.argv[0]).name
-        sys.exit(f"{me}: stage '{title}' failed (exit {rc}); rerun {me} to resume")
-    log.append({"stage": title, "command": shown, "seconds": round(time.perf_counter() - t0, 1)})
-
-
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default="out/demo", help="working and report folder")
+    ap.add_argument("--out", default="out/compare", help="working and report folder")
     ap.add_argument("--train-queries", type=int, default=50, help="scenes per training object")
     ap.add_argument("--val-queries", type=int, default=40, help="scenes per validation object")
     ap.add_argument("--test-queries", type=int, default=40, help="scenes per test object")
@@ -90,7 +77,7 @@ def parse_args(argv=None):
     return args
 
 
-def render_stages(args, out: Path, log: list) -> dict:
+def render_stages(args, out: Path, jobs: Stages) -> dict:
     py, render = sys.executable, ROOT / "scripts" / "render.py"
     common = ["--models", "training:all", "--size", SIZE]
     views = (["--preset", "lm"] if args.level is None else
@@ -99,23 +86,23 @@ def render_stages(args, out: Path, log: list) -> dict:
     for name, objs in (("train", args.train_objects), ("val", args.val_objects),
                        ("test", args.test_objects)):
         f[f"t_{name}"] = out / f"templates_{name}.h5"
-        stage(f"templates of the {name} objects", [py, render, *common, "--obj-ids", objs,
+        jobs.run(f"templates of the {name} objects", [py, render, *common, "--obj-ids", objs,
                                                    *views, "--out", f[f"t_{name}"]],
-              f[f"t_{name}"], log)
+              f[f"t_{name}"])
     scenes = (("train", args.train_objects, args.train_queries, "0", []),
               ("val", args.val_objects, args.val_queries, "2",
                ["--set-query", "photo_pool=val"]),
               ("test", args.test_objects, args.test_queries, "1", ["--test-set"]))
     for name, objs, n, seed, extra in scenes:
         f[f"q_{name}"] = out / f"queries_{name}.h5"
-        stage(f"{name} query scenes (occluded)", [py, render, *common, "--mode", "queries",
+        jobs.run(f"{name} query scenes (occluded)", [py, render, *common, "--mode", "queries",
                                                   "--obj-ids", objs, "--num-queries", n,
                                                   "--scene-seed", seed, *extra, "--out",
-                                                  f[f"q_{name}"]], f[f"q_{name}"], log)
+                                                  f[f"q_{name}"]], f[f"q_{name}"])
     return f
 
 
-def train_stages(args, out: Path, f: dict, log: list) -> dict:
+def train_stages(args, out: Path, f: dict, jobs: Stages) -> dict:
     """Every (network, lr) run, plus the untrained network (epochs=0: its DIR/best is the
     validation of the random weights). Returns name -> run folders."""
     py = sys.executable
@@ -126,14 +113,13 @@ def train_stages(args, out: Path, f: dict, log: list) -> dict:
     for name, model in NETWORKS:
         for lr in args.lrs.split(","):
             run = out / f"run_{name}_lr{lr}"
-            stage(f"train {model} ({name} features), lr {lr}",
+            jobs.run(f"train {model} ({name} features), lr {lr}",
                   [*train, "--out", run, f"model={model}", f"epochs={args.epochs}", f"lr={lr}",
-                   *fit], run / "model.safetensors", log)
+                   *fit], run / "model.safetensors")
             runs.setdefault(name, []).append(run)
     run = out / "run_untrained"
-    stage("untrained base network (validation floor)",
-          [*train, "--out", run, "model=base", "epochs=0", *fit], run / "best" / "config.json",
-          log)
+    jobs.run("untrained base network (validation floor)",
+          [*train, "--out", run, "model=base", "epochs=0", *fit], run / "best" / "config.json")
     runs["untrained"] = [run]
     return runs
 
@@ -153,25 +139,25 @@ def select(runs: dict, out: Path) -> dict:
     return chosen
 
 
-def eval_stages(args, out: Path, f: dict, chosen: dict, log: list) -> None:
+def eval_stages(args, out: Path, f: dict, chosen: dict, jobs: Stages) -> None:
     py = sys.executable
     # --reindex: every checkpoint evaluates the same bank, whose /features hold one at a time
     ev = [py, "-m", "matcher.eval", "--bank", f["t_test"], "--queries", f["q_test"], "--objects",
           args.test_objects, "--reindex"]
-    jobs = (("global", "global (base-global)", [], out / "report_global"),
+    runs = (("global", "global (base-global)", [], out / "report_global"),
             ("untrained", "untrained (base)", [], out / "report_untrained"),
             ("local", "local (base)", ["--ablations"], out / "report"))
-    for name, label, extra, rep in jobs:
-        stage(f"test: evaluate {label}", [*ev, "--checkpoint", chosen[name]["checkpoint"],
+    for name, label, extra, rep in runs:
+        jobs.run(f"test: evaluate {label}", [*ev, "--checkpoint", chosen[name]["checkpoint"],
                                           "--label", label, *extra, "--out", rep],
-              rep / "metrics.json", log)
-    stage("local vs global comparison", [py, "-m", "matcher.compare", out / "report" /
+              rep / "metrics.json")
+    jobs.run("local vs global comparison", [py, "-m", "matcher.compare", out / "report" /
                                          "metrics.json", out / "report_global" / "metrics.json",
                                          "--append-to", out / "report" / "report.md"],
-          out / "report" / "comparison.md", log)
+          out / "report" / "comparison.md")
 
 
-def pretrained_stages(args, out: Path, log: list) -> bool:
+def pretrained_stages(args, out: Path, jobs: Stages) -> bool:
     """Stage 6: the test objects at 224 px and the shipped model's evaluation on them."""
     from matcher.nets.checkpoint import DEFAULT_PRETRAINED, shipped_checkpoints
 
@@ -182,16 +168,17 @@ def pretrained_stages(args, out: Path, log: list) -> bool:
     bank, queries = out / "templates_test_224.h5", out / "queries_test_224.h5"
     views = (["--preset", "lm"] if args.level is None else
              ["--preset", "custom", "--level", str(args.level), "--hemisphere", "upper"])
-    stage("templates of the test objects, 224 px", [py, render, *common, *views, "--out", bank],
-          bank, log)
-    stage("test query scenes, 224 px (occluded)",
+    jobs.run("templates of the test objects, 224 px",
+             [py, render, *common, *views, "--out", bank],
+          bank)
+    jobs.run("test query scenes, 224 px (occluded)",
           [py, render, *common, "--mode", "queries", "--num-queries", args.test_queries,
-           "--scene-seed", "1", "--test-set", "--out", queries], queries, log)
+           "--scene-seed", "1", "--test-set", "--out", queries], queries)
     rep = out / "report_pretrained"
-    stage("test: evaluate the shipped model (pretrained)",
+    jobs.run("test: evaluate the shipped model (pretrained)",
           [py, "-m", "matcher.eval", "--bank", bank, "--queries", queries, "--objects",
            args.test_objects, "--checkpoint", "pretrained", "--label", "shipped (lite0)",
-           "--out", rep], rep / "metrics.json", log)
+           "--out", rep], rep / "metrics.json")
     return True
 
 
@@ -229,16 +216,18 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    log: list = []
+    jobs = Stages(ROOT)
     t0 = time.perf_counter()
-    f = render_stages(args, out, log)
-    chosen = select(train_stages(args, out, f, log), out)
-    eval_stages(args, out, f, chosen, log)
-    pretrained_stages(args, out, log)
+    f = render_stages(args, out)
+    chosen = select(train_stages(args, out, f), out)
+    eval_stages(args, out, f, chosen)
+    pretrained_stages(args, out)
     print("\n" + summary(out, chosen, args))
     total = time.perf_counter() - t0
-    (out / "demo_log.json").write_text(json.dumps({"stages": log, "seconds": total}, indent=1))
-    print(f"demo finished in {total / 60:.1f} min; report: {out / 'report' / 'report.md'}")
+    (out / "comparison_log.json").write_text(json.dumps({"stages": jobs.log, "seconds": total},
+                                                         indent=1))
+    print(f"training comparison finished in {total / 60:.1f} min; report: "
+          f"{out / 'report' / 'report.md'}")
     return 0
 
 

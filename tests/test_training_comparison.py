@@ -1,4 +1,4 @@
-"""The one-command demo, reduced (4 training and 2 test objects, few scenes): real Blender renders,
+"""The training comparison, reduced (4 training and 2 test objects, few scenes): real Blender renders,
 real training, evaluation and the report; and training on those rendered scenes raises Acc15."""
 
 import json
@@ -24,7 +24,7 @@ SMALL = ["--train-objects", "1000,1002,1005,1100", "--val-objects", "1300,1301",
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    cmd = [sys.executable, "scripts/demo.py", "--out", str(out), *SMALL,
+    cmd = [sys.executable, "scripts/training_comparison.py", "--out", str(out), *SMALL,
            "--train-queries", "40", "--val-queries", "20", "--test-queries", "8", "--epochs", "2"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -51,12 +51,12 @@ def test_demo_writes_a_complete_report(demo):
         assert im.width > 400 and np.asarray(im).std() > 20  # real pictures, not blank
     summary = (out / "summary.md").read_text()
     assert "| local (base) (Sim* (M, O)) |" in summary and "untrained" in summary
-    stages = json.loads((out / "demo_log.json").read_text())["stages"]
+    stages = json.loads((out / "comparison_log.json").read_text())["stages"]
     assert [s["stage"] for s in stages][:3] == ["templates of the train objects",
                                                 "templates of the val objects",
                                                 "templates of the test objects"]
     # a second run resumes: every stage is skipped
-    again = subprocess.run([sys.executable, "scripts/demo.py", "--out", str(out), *SMALL],
+    again = subprocess.run([sys.executable, "scripts/training_comparison.py", "--out", str(out), *SMALL],
                            cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and again.stdout.count("done already") == len(stages)
 
