@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from matcher.evaluation.instances import gt_detections, scene_K, score_instances
+
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES = {"lm": (6, [0, 32, 500]), "lmo": (2, [3])}  # split: (scene, images)
 OBJECTS = (5, 6)  # can, cat: the bop_mini objects with CAD models
@@ -34,44 +36,12 @@ OBJECTS = (5, 6)  # can, cat: the bop_mini objects with CAD models
 
 def detections(bop: Path, split: str) -> list[dict]:
     scene, images = FRAMES[split]
-    folder = bop / split / "test" / f"{scene:06d}"
-    gt = json.loads((folder / "scene_gt.json").read_text())
-    info = json.loads((folder / "scene_gt_info.json").read_text())
-    dets = []
-    for im in images:
-        for g, i in zip(gt[str(im)], info[str(im)], strict=True):
-            if g["obj_id"] in OBJECTS:
-                dets.append({"scene_id": scene, "image_id": im, "category_id": g["obj_id"],
-                             "bbox": i.get("bbox_visib", i["bbox_obj"]), "score": 1.0,
-                             "time": 0.0, "gt_R": g["cam_R_m2c"], "gt_t": g["cam_t_m2c"]})
-    return dets
+    return gt_detections(bop / split / "test" / f"{scene:06d}", images, OBJECTS)
 
 
 def run(cmd) -> None:
     print("$", " ".join(str(c) for c in cmd).replace(sys.executable, "python"), flush=True)
     subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True)
-
-
-def score(poses: list[dict], dets: list[dict], sym: dict, models: dict, K: dict) -> list[dict]:
-    from matcher.evaluation.bop_metrics import bop_symmetries, mspd
-    from template_bank.pose_error import geodesic_deg, viewpoint_error_deg
-
-    rows = []
-    for p in (p for p in poses if p["rank"] == 0):
-        d = next(d for d in dets if (d["scene_id"], d["image_id"], d["category_id"]) ==
-                 (p["scene_id"], p["im_id"], p["det_obj_id"]))
-        R, t = np.array(p["R_m2c"]), np.array(p["t_m2c_mm"])
-        R_gt, t_gt = np.array(d["gt_R"]).reshape(3, 3), np.array(d["gt_t"])
-        rows.append({"scene_id": p["scene_id"], "im_id": p["im_id"], "obj_id": d["category_id"],
-                     "found_obj": p["obj_id"], "score": p["score"],
-                     "view_err_deg": float(viewpoint_error_deg(R, t, R_gt, t_gt,
-                                                               sym.get(d["category_id"]))),
-                     "rot_err_deg": float(geodesic_deg(R, R_gt)),
-                     "t_err_mm": float(np.linalg.norm(t - t_gt)), "depth_gt_mm": float(t_gt[2]),
-                     "mspd_px": float(mspd(R, t, R_gt, t_gt, K[(p["scene_id"], p["im_id"])],
-                                           models[d["category_id"]][0],
-                                           bop_symmetries(models[d["category_id"]][2])))})
-    return rows
 
 
 def timing(args, bank: Path, bop: Path) -> dict:
@@ -110,8 +80,8 @@ def table(rows: list[dict]) -> list[str]:
 
 def frame_K(bop: Path, split: str) -> dict:
     scene, _ = FRAMES[split]
-    cam = json.loads((bop / split / "test" / f"{scene:06d}" / "scene_camera.json").read_text())
-    return {(scene, int(k)): np.array(v["cam_K"]).reshape(3, 3) for k, v in cam.items()}
+    return {(scene, im): K for im, K in
+            scene_K(bop / split / "test" / f"{scene:06d}").items()}
 
 
 def main(argv=None) -> int:
@@ -153,8 +123,8 @@ def main(argv=None) -> int:
                      bank, "--bop", bop / split / "test", "--detections",
                      out / f"dets_{split}.json", "--out", dest, "--overwrite", "--topk", "5",
                      "--quiet", *flag, *(["--any-object", "--no-overlays"] if any_obj else [])])
-                found[any_obj] = score(json.loads((dest / "poses.json").read_text()), dets, sym,
-                                       models, frame_K(bop, split))
+                poses = json.loads((dest / "poses.json").read_text())
+                found[any_obj] = score_instances(poses, dets, sym, models, frame_K(bop, split))
             for r, a in zip(found[False], found[True], strict=True):
                 rows.append({**r, "split": split, "pose": pose,
                              "any_object": a["found_obj"] == a["obj_id"]})

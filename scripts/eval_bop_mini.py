@@ -3,15 +3,17 @@
     python scripts/eval_bop_mini.py --demo out/demo --out out/real [--bop ../shared/data/bop_mini]
     python scripts/eval_bop_mini.py --checkpoint RUN --out out/real [--global-checkpoint RUN2]
 
-``--demo DIR``: the local and global checkpoints that ``scripts/training_comparison.py`` chose on its
-validation objects (``DIR/selection.json``). The real photographs are never used for a choice.
+``--demo DIR``: the local and global checkpoints that ``scripts/training_comparison.py`` chose
+on its validation objects (``DIR/selection.json``). The real photographs are never used for a
+choice.
 
 The LINEMOD cat (obj 6, 3 frames) and the Occlusion-LINEMOD can and cat (obj 5, 6, one frame) of
 the small BOP sample are unseen objects for a network trained on the synthetic training set only
-(``scripts/training_comparison.py``). The script crops the real frames as the protocol does (LINEMOD virtual
-box, ``python -m matcher.prepare``), renders 301 templates per object at the network's input size
-(``scripts/render.py``), and evaluates with ``python -m matcher.eval`` (search over the
-templates of both objects: recognition is part of the task). Report: ``OUT/report/report.md``.
+(``scripts/training_comparison.py``). The script crops the real frames as the protocol does
+(LINEMOD virtual box, ``python -m matcher.prepare``), renders 301 templates per object at the
+network's input size (``scripts/render.py``), and evaluates with ``python -m matcher.eval``
+(search over the templates of both objects: recognition is part of the task). Report:
+``OUT/report/report.md``.
 
 ``--tless``: the T-LESS protocol (602 x 36 templates per object, box crops, search within the
 known object, VSD recall with the projective-distance translation) on synthetic scenes of the two
@@ -42,7 +44,8 @@ def run(cmd) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bop", default=str(ROOT.parent / "shared" / "data" / "bop_mini"))
-    ap.add_argument("--demo", help="a scripts/training_comparison.py folder: its chosen checkpoints")
+    ap.add_argument("--demo", help="a scripts/training_comparison.py folder: its chosen "
+                                   "checkpoints")
     ap.add_argument("--checkpoint", help="local-feature checkpoint (run or run/best)")
     ap.add_argument("--global-checkpoint", help="also evaluate this (global) checkpoint")
     ap.add_argument("--out", default="out/real")
