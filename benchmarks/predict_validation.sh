@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Validation of the prediction path (issue 15) on the shipped model's 11 validation objects:
+# Validation of the prediction path on the shipped model's 11 validation objects:
 # templates shaped like a user's bank (level 2, upper hemisphere, 36 in-plane angles) box-cropped
 # as matcher.predict does, and 220 box-cropped scenes with any camera roll. Evaluates Sim* with
 # the ablations (delta sweep) and with query rotations -5 / 0 / 5 deg.

@@ -1,4 +1,4 @@
-"""Checks of the render command line that need no Blender (issue 12: nothing silently wrong).
+"""Checks of the render command line that need no Blender (nothing silently wrong).
 
 An option that does not apply used to be ignored without a word (``--full-frame --box-side-mm
 150`` rendered the 640x480 frame; ``--mode queries --preset tless`` rendered query scenes that

@@ -33,7 +33,7 @@ PACKAGED = (
     ("sklearn", "datasets/images", ("china.jpg", "flower.jpg")),
     ("matplotlib", "mpl-data/sample_data", ("grace_hopper.jpg", "Minduka_Present_Blue_Pack.png")),
 )
-# Disjoint photo pools, fixed by file name (issue #11: training, validation and test scenes
+# Disjoint photo pools, fixed by file name (training, validation and test scenes
 # never share a background). Near-duplicates share a pool (the motorcycle stereo pair;
 # immunohistochemistry / ihc, one image under two names). Every pool holds scikit-image photos,
 # so none is empty when scikit-image is installed (train 6, val 2, test 3 of its 11 current

@@ -1,7 +1,7 @@
 """The query-scene configuration (``--set-query KEY=VALUE``): a commented default dict, its
 checks, and the distractor pool it specifies (numpy only, no bpy).
 
-Held-out content (issue #11): the demo's unseen test objects include the procedural L-block
+Held-out content: the demo's unseen test objects include the procedural L-block
 (1008, ``proc:lblock:0``) and dumbbell (1009, ``proc:dumbbell:0``), so by default no distractor
 is an L-block or a dumbbell (``RESERVED_TEST_KINDS``): training scenes never show a test shape.
 Background photos are split into disjoint pools by name (``backgrounds.PHOTO_POOLS``); the pool

@@ -1,4 +1,4 @@
-"""Write the pybullet ``random_urdfs`` entries of ``training_objects.json`` (issue 14).
+"""Write the pybullet ``random_urdfs`` entries of ``training_objects.json``.
 
     python datasets/random_urdfs.py            # rewrites the entries with ids 2000-2999
 

@@ -1,4 +1,4 @@
-"""Train the shipped model (issue 14): ImageNet EfficientNet-Lite0 features + a trained head.
+"""Train the shipped model: ImageNet EfficientNet-Lite0 features + a trained head.
 
     python scripts/train_pretrained.py --out out/pretrained            # render, train, choose
     python scripts/train_pretrained.py --out out/pretrained --export   # + matcher/pretrained/

@@ -1,4 +1,4 @@
-"""One writer per output (issue 12, items 3, 10, 11): the lock file beside OUT, stale locks,
+"""One writer per output: the lock file beside OUT, stale locks,
 a replaced OUT.partial, an empty writer, and messages about files a live writer holds. Real
 writer processes, real HDF5 files."""
 

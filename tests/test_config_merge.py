@@ -1,4 +1,4 @@
-"""template_bank.config_merge: the one config merger of the renderer and of training (issue 13)."""
+"""template_bank.config_merge: the one config merger of the renderer and of training."""
 
 import pytest
 

@@ -1,6 +1,6 @@
 """matcher.eval refuses, before any compute, what would lose data or give silently wrong numbers:
 an --out it did not write, bad bank geometry, unknown --objects, a query set without objects in
-common; it cleans up after SIGINT (issue 12)."""
+common; it cleans up after SIGINT."""
 
 import json
 import os

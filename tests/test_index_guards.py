@@ -62,7 +62,7 @@ def test_swapping_checkpoints_reclaims_the_space_and_names_the_replaced(setup, t
         sizes.append(local.stat().st_size)
     assert f"replacing the features of checkpoint {sha_a[:12]}" in capsys.readouterr().err
     # The same features take the same space again: nothing of the replaced ones is left (the
-    # in-place delete left +1.6 % per swap on this bank, 14.8 -> 50.8 MB on the one).
+    # in-place delete left +1.6 % per swap on this bank, 14.8 -> 50.8 MB on a larger one).
     for before, after in ((sizes[0], sizes[2]), (sizes[1], sizes[3])):
         assert abs(after - before) < 0.002 * before, sizes
     assert validate_bank(local) == []  # the copy is a whole bank: templates, attributes, all

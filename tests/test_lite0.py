@@ -1,4 +1,4 @@
-"""EfficientNet-Lite0 models (issue 14), and the Lite2 variants where the lite2 extra is
+"""EfficientNet-Lite0 models, and the Lite2 variants where the lite2 extra is
 installed: ImageNet trunk, shapes, freezing, the trunk cache, checkpoints without the weights
 package, training that leaves the trunk untouched."""
 

@@ -1,4 +1,4 @@
-"""matcher.predict: poses from 2D boxes (issue 15). Geometry against known answers (rasterised
+"""matcher.predict: poses from 2D boxes. Geometry against known answers (rasterised
 silhouettes of a mesh seen off-axis), the command on real HDF5 banks and a real (untrained)
 network, the BOP results format read back by an independent parser, and the bad inputs."""
 

@@ -1,4 +1,4 @@
-"""matcher.predict on real photographs from their 2D boxes alone (issue 15): a Blender bank of
+"""matcher.predict on real photographs from their 2D boxes alone: a Blender bank of
 the bop_mini cat, the shipped model, the three LINEMOD cat frames through ``--bop`` with BOP
 detections made of the frames' ``bbox_obj``; the results read back and scored against the GT."""
 

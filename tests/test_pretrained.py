@@ -1,4 +1,4 @@
-"""The shipped checkpoint (issue 14): package data, model card, ``--checkpoint pretrained`` in
+"""The shipped checkpoint: package data, model card, ``--checkpoint pretrained`` in
 matcher.index and PoseEstimator, loadable without the ImageNet weights package."""
 
 import json

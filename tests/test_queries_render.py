@@ -77,7 +77,7 @@ def test_query_set_validates_with_all_fields(query_set):
         rgb = bank.read("rgb")
         outside = rgb[mask == 0]
         assert outside.mean() > 10  # a photo behind the object, not black
-        # held-out content and the depth marker are recorded (issue #11)
+        # held-out content and the depth marker are recorded
         cfg = bank.config
         assert cfg["queries"]["photo_pool"] == "train" and cfg["queries"]["depth"] == "scene"
         assert cfg["backgrounds"] == {"photo_pool": "folder", "hdris": [],

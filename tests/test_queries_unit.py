@@ -186,7 +186,7 @@ def test_unreadable_backgrounds_are_named(tmp_path, capsys):
         load_photos(folder_images(tmp_path))
 
 
-# ---------------------------------------------------------------- held-out content (issue #11)
+# ---------------------------------------------------------------- held-out content
 def test_training_distractor_pool_has_no_test_shape(capsys):
     """The demo's unseen test objects 1008 (proc:lblock:0) and 1009 (proc:dumbbell:0): no
     distractor of a training (or test) scene set is an L-block or a dumbbell by default."""

@@ -1,4 +1,4 @@
-"""Issue 12 on the render command line: one writer per --out, options that do not apply, inputs
+"""Guards of the render command line: one writer per --out, options that do not apply, inputs
 that must not be overwritten, bad PLY headers and config files as one-line messages, and
 Ctrl-C (exit 130). Real Blender renders, kept tiny (16-32 px, builtin:torus, few samples)."""
 
@@ -206,7 +206,7 @@ def test_second_render_to_the_same_out_is_refused(tmp_path):
     nolock = {"HDF5_USE_FILE_LOCKING": "FALSE"}  # as on cluster file systems
     first = _start([*SLOW, "--out", out], nolock)
     # the bank writer's lock, not the brief one of the --out check before it (argcheck): a
-    # SIGSTOP between the two left no lock, and the second render ran (CI under load, session 9)
+    # SIGSTOP between the two left no lock, and the second render ran (seen in CI under load)
     _wait_for(lambda: _bank_writer_holds(out), first)
     first.send_signal(signal.SIGSTOP)  # keep the first one mid-render, however fast it is
     try:

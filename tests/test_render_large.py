@@ -1,4 +1,4 @@
-"""Issue 15 item 2: objects larger than the virtual box (LINEMOD iron 278 mm, lamp 283 mm at the
+"""Objects larger than the virtual box (LINEMOD iron 278 mm, lamp 283 mm at the
 200 mm box) are rendered clipped, like their query crops, and recorded in the bank; only real
 mistakes are refused, each with its own message; a refusal after committed rows keeps
 OUT.partial for --resume. Checks of fit.py without bpy, then tiny real Cycles renders (32-64 px,

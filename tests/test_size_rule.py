@@ -1,4 +1,4 @@
-"""One rule for an image-size mismatch (issue 13): matcher.index, matcher.eval and PoseEstimator
+"""One rule for an image-size mismatch: matcher.index, matcher.eval and PoseEstimator
 refuse a bank (templates or queries) whose images are not at the model's input size, naming the
 file and both sizes (exit 2), unless resizing is asked for; then the features are those of the
 resize rule (bilinear RGB, nearest masks: matcher.nets.image_input.fit)."""
@@ -52,7 +52,7 @@ def test_index_refuses_another_size_unless_resize(sizes, tmp_path, capsys):
     assert index_main(["--checkpoint", sizes["run"], "--bank", str(bank), "--resize",
                        "--dtype", "float32"]) == 0
     model = ckpt.load_model(sizes["run"])
-    with Bank(bank) as b, torch.no_grad():  # what the implicit resize computed before issue 13
+    with Bank(bank) as b, torch.no_grad():  # what the former implicit resize computed
         rgb = torch.from_numpy(b.read("rgb")).permute(0, 3, 1, 2).float() / 255
         x = F.interpolate(rgb, size=(32, 32), mode="bilinear", align_corners=False,
                           antialias=True)

@@ -300,7 +300,7 @@ def test_resume_mid_epoch_equals_uninterrupted(tmp_path, tiny):
 def test_swallowed_ctrl_c_stops_training_at_the_next_step(tmp_path, tiny, monkeypatch, capsys):
     """A SIGINT whose KeyboardInterrupt a weakref callback swallowed (h5py, torch: Python prints
     "Exception ignored" and goes on) was still recorded by the handler: the loop checks it
-    every step and exits 130 keeping the last checkpoint (a session-9 run went on after Ctrl-C);
+    every step and exits 130 keeping the last checkpoint (a run once went on after Ctrl-C);
     the resumed run equals an uninterrupted one."""
     import signal
 

@@ -1,6 +1,6 @@
 """matcher.train and checkpoints: a trained run is never silently replaced, bad config values are
 refused naming the key, a checkpoint whose files come from different saves is refused on
-resume, corrupted weights are one line, SIGINT exits 130 keeping the checkpoint (issue 12)."""
+resume, corrupted weights are one line, SIGINT exits 130 keeping the checkpoint."""
 
 import json
 import os

@@ -1,5 +1,5 @@
 """Training validation searches with the evaluation's SearchIndex (float32 torch backend): the
-same top-1 templates as the training scores' own Sim / Sim* / cosine (issue 13)."""
+same top-1 templates as the training scores' own Sim / Sim* / cosine."""
 
 import pytest
 

@@ -11,7 +11,7 @@ float32 and summed in float32, so a cosine moves by at most ~4e-3 more than with
 kernel (the tests bound both against the float32 search).
 
 Measured on 21,672 synthetic templates (2 cores, one process, kernels timed alternately, a
-scratch comparison with the first hardware layout, 256-bit "pairs" of session 8, which is no
+scratch comparison with the first hardware layout, 256-bit "pairs" tried first, which is no
 longer in the code): the single query takes 0.77x its time, 1.2x the read floor against 1.5x;
 with the templates in L1 (the compute alone) 0.6x. Four accumulators instead of one, or
 prefetching 1 or 4 KB ahead instead of 2, measured alike. The reproducible figures are

@@ -168,7 +168,7 @@ if HAVE_NUMBA:
         return kernel
 
     # numba's cache keys on this file: after changing bf16_dot's code generation, touch it
-    # (bf16_dot: 512-bit "quads", session 9)
+    # (bf16_dot: the 512-bit "quads" layout)
     @functools.cache
     def _quads_kernel(channels: int):
         """The bf16 kernel of the "quads" layout: hardware bfloat16 dot products
