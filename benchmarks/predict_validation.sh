@@ -5,7 +5,7 @@
 # the ablations (delta sweep) and with query rotations -5 / 0 / 5 deg.
 #   bash benchmarks/predict_validation.sh [OUT]     (default out/predict_validation)
 # 2 CPU cores: about 30 min (rendering 7 min, scenes 2 min, box crops 1 min, features 12 min).
-# Measured 2026-12-15 (README "Your own object"): Acc15 65.0 +- 3.2 % without rotations,
+# Measured 2026-12-15 (docs/prediction.md): Acc15 65.0 +- 3.2 % without rotations,
 # 67.3 +- 3.2 % with them (12 queries gained, 7 lost).
 set -euo pipefail
 D=${1:-out/predict_validation}

@@ -101,7 +101,8 @@ def _run_worker(kind: str, spec: dict) -> dict:
     worker = ["--worker", kind, json.dumps(spec)]
     if BLENDER:
         cmd = [BLENDER, "--background", "--factory-startup", "--python", __file__, "--", *worker]
-        env = {**os.environ, "PATH": f"/usr/bin:{os.environ.get('PATH', '')}"}  # see README
+        # Debian's Blender takes the first python3.11 on PATH (docs/rendering.md)
+        env = {**os.environ, "PATH": f"/usr/bin:{os.environ.get('PATH', '')}"}
     else:
         cmd, env = [sys.executable, __file__, *worker], None
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)

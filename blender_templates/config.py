@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from template_bank.config_merge import merge_config
 
-# LINEMOD camera (FACTS.md, "Rendering"), used by full-frame renders unless K is given.
+# LINEMOD camera (BOP lm), used by full-frame renders unless K is given.
 LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
 
 DEFAULT_CONFIG: dict = {

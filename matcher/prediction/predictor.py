@@ -22,7 +22,7 @@ off by the ray's angle (a few degrees near the image border). Templates need the
 rotations the photos can show (render with ``--inplane-steps``): a box crop keeps the object's
 in-plane angle. ``box_scale`` 1.0 (the square of the box's longer side) was chosen on the
 shipped model's validation objects: Acc15 89.1 % at 1.0, 87.3 % at 1.2, 80.9 % at 1.4 (110
-box-cropped synthetic scenes, README "Your own object").
+box-cropped synthetic scenes, docs/prediction.md).
 """
 
 from __future__ import annotations

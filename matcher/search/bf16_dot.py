@@ -15,7 +15,7 @@ scratch comparison with the first hardware layout, 256-bit "pairs" tried first, 
 longer in the code): the single query takes 0.77x its time, 1.2x the read floor against 1.5x;
 with the templates in L1 (the compute alone) 0.6x. Four accumulators instead of one, or
 prefetching 1 or 4 KB ahead instead of 2, measured alike. The reproducible figures are
-``benchmarks/search.py``'s (README).
+``benchmarks/search.py``'s (docs/search.md).
 
 Layout ("quads"): channels in groups of 4 per cell. Chunk t holds ``G = C / 4`` vectors of 32
 values; vector g is ``[c = 4g .. 4g + 3 of cell 0, of cell 1, ..., of cell 7]``:
