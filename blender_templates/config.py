@@ -18,7 +18,7 @@ LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 
 DEFAULT_CONFIG: dict = {
     # ---- what is rendered
     "size_px": 224,  # side of the square template crop (px); 64 for the Base network
-    "box_side_mm": 200.0,  # virtual square around the object that spans the crop (FACTS: 0.2 m)
+    "box_side_mm": 200.0,  # virtual square around the object that spans the crop (0.2 m)
     "full_frame": False,  # True: render the whole camera image (full_frame_K) instead of crops
     "full_frame_K": LINEMOD_K,  # 3x3 intrinsics (px) of full-frame renders
     "full_frame_size": [640, 480],  # (width, height) px of full-frame renders
@@ -36,16 +36,16 @@ DEFAULT_CONFIG: dict = {
     "denoise": "auto",  # "auto": OIDN where it helps (>= 128 px) and exists; "on"; "off"
     "denoise_quality": "FAST",  # OIDN quality (Blender >= 4.1): "HIGH", "BALANCED", "FAST"
     "render_region": True,  # render only the object's projected bounding box (+3 px); exact
-    "max_bounces": 3,  # total light-path bounces (BlenderProc default, FACTS)
+    "max_bounces": 3,  # total light-path bounces (BlenderProc default)
     "diffuse_bounces": 3,
-    "glossy_bounces": 0,  # FACTS: glossy bounces 0
+    "glossy_bounces": 0,  # the reference's: no glossy bounces
     "transmission_bounces": 3,
     "transparent_bounces": 3,
     "pixel_filter_px": 1.5,  # Blackman-Harris filter width (Cycles default)
     "threads": 0,  # CPU threads for Cycles; 0 = all cores
     "seed": 0,  # Cycles sampling seed (renders are deterministic for a given seed)
     "workbench_aa": "8",  # Workbench anti-aliasing: "OFF", "FXAA", "5", "8", "11", "16", "32"
-    # ---- look (BlenderProc-style scene of the reference, FACTS "Rendering")
+    # ---- look (BlenderProc-style scene of the reference)
     "world_grey": 0.05,  # world background colour (linear grey), lights the object only
     # Three point lights fixed in the camera frame (OpenCV axes: x right, y down, z forward; mm)
     # of each view's in-plane-0 camera, so shading is camera-relative and in-plane variants are
@@ -57,7 +57,7 @@ DEFAULT_CONFIG: dict = {
         {"position_mm": [0.0, 2000.0, -300.0], "energy_w": 20.0},  # weak light from below
     ],
     "light_radius_mm": 50.0,  # radius of the point lights (soft shadows); 0 = hard
-    "grey": 0.4,  # base colour of meshes without vertex colours or texture (T-LESS, FACTS)
+    "grey": 0.4,  # base colour of meshes without vertex colours or texture (T-LESS)
     "roughness": 0.5,  # principled BSDF roughness of every material
     # ---- outputs
     "mask_alpha": 0.5,  # a pixel is in the mask when its coverage (alpha) >= this

@@ -31,7 +31,7 @@ QUERY_DEFAULTS: dict = {
     "scene_id_offset": -1,  # scene_id = offset + global query index; -1: 100000 * seed, so
     # sets made with different seeds merge too
     "crop": "virtual",  # "virtual": LINEMOD virtual-box crop; "bbox": T-LESS bounding-box crop
-    "box_side_mm": 200.0,  # virtual box side (FACTS: 0.2 m)
+    "box_side_mm": 200.0,  # virtual box side (0.2 m)
     "bbox_scale": 1.0,  # bbox crop: square side = max(w, h) * this
     "hemisphere": "upper",  # "upper" (z >= 0 view directions, as the lm banks) or "full"
     "distance_mm": [350.0, 650.0],  # target distance from the camera

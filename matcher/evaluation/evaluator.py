@@ -5,7 +5,7 @@ by ``matcher.index`` when absent), then ``run(query_bank, variant)`` retrieves t
 of every query and returns per-query predictions and errors. Used by ``python -m matcher.eval``
 (``matcher/evaluation/eval_cli.py``), which writes the reports.
 
-Search protocol (FACTS / paper Sec. 4): over the templates of all objects of the test group, so
+Search protocol (paper Sec. 4): over the templates of all objects of the test group, so
 recognition is part of the task; the group is, by default, the objects of the query set (a
 protocol's test set holds every object of its group), or every object of the banks
 (``group="banks"``), or ``objects``; ``known_object=True`` restricts the

@@ -1,4 +1,4 @@
-"""The paper's metrics per query and their summaries (Sec. 4.1; FACTS "Search and evaluation").
+"""The paper's metrics per query and their summaries (Sec. 4.1).
 
 * pose error: the angle (deg) between the predicted and ground-truth viewing directions on the
   sphere, in-plane rotation removed, minimised over the GT object's symmetries
