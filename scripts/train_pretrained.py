@@ -42,7 +42,9 @@ import sys
 import time
 from pathlib import Path
 
-from demo import ids, select, stage  # scripts/ is on sys.path when this file runs
+from training_comparison import ids, select  # scripts/ is on sys.path when run
+
+from matcher.stages import Stages
 
 ROOT = Path(__file__).resolve().parents[1]
 SPLIT = json.loads((ROOT / "datasets" / "training_objects.json").read_text())["pretrained_split"]
@@ -63,7 +65,7 @@ LOCAL = {"lite0": ("lite0", []),
          "lite0-ft16-grouped": ("lite0-ft16", ["batch_objects=8", "epochs=6"])}
 
 
-def render_stages(args, out: Path, log: list) -> dict:
+def render_stages(args, out: Path, jobs: Stages) -> dict:
     py, render = sys.executable, ROOT / "scripts" / "render.py"
     common = ["--models", "training:all", "--size", SIZE, "--quiet"]
     names = ("templates_val", "queries_val", "templates_train", "queries_train",
@@ -74,30 +76,30 @@ def render_stages(args, out: Path, log: list) -> dict:
     added = ids(o for o in SPLIT["train"] if o >= ADDED_FROM)
     level2 = ["--preset", "custom", "--level", "2", "--hemisphere", "upper"]
     scenes = ["--mode", "queries", "--num-queries"]
-    stage("templates of the validation objects (301 views)",
+    jobs.run("templates of the validation objects (301 views)",
           [py, render, *common, "--obj-ids", val, "--preset", "lm", "--resume", "--out",
-           f["templates_val"]], f["templates_val"], log)
-    stage("validation scenes (occluded)",
+           f["templates_val"]], f["templates_val"])
+    jobs.run("validation scenes (occluded)",
           [py, render, *common, "--obj-ids", val, *scenes, args.val_queries, "--scene-seed",
            "2", "--set-query", "photo_pool=val", "--resume", "--out", f["queries_val"]],
-          f["queries_val"], log)
+          f["queries_val"])
     for key, objs, title in (("templates_train", first, "the first training objects"),
                              ("templates_train_added", added, "the added training objects")):
         if key in DATA[args.data]:
-            stage(f"templates of {title} (level 2, 71 views)",
+            jobs.run(f"templates of {title} (level 2, 71 views)",
                   [py, render, *common, "--obj-ids", objs, *level2, "--resume", "--out",
-                   f[key]], f[key], log)
+                   f[key]], f[key])
     for key, objs, n, seed in (("queries_train", first, args.train_queries, "10"),
                                ("queries_train_added", added, args.added_queries, "10"),
                                ("queries_train_more", first, args.train_queries, "11")):
         if key in DATA[args.data]:
-            stage(f"training scenes ({key}, occluded)",
+            jobs.run(f"training scenes ({key}, occluded)",
                   [py, render, *common, "--obj-ids", objs, *scenes, n, "--scene-seed", seed,
-                   "--resume", "--out", f[key]], f[key], log)
+                   "--resume", "--out", f[key]], f[key])
     return f
 
 
-def train_stages(args, out: Path, f: dict, log: list) -> dict:
+def train_stages(args, out: Path, f: dict, jobs: Stages) -> dict:
     """The local variants and the global network (lite0-global) for every lr; the frozen
     features (lite0-raw) and the untrained head as the floors. Returns name -> run folders."""
     used = DATA[args.data]
@@ -117,15 +119,15 @@ def train_stages(args, out: Path, f: dict, log: list) -> dict:
     runs: dict = {}
     for kind, name, model, extra, lr in jobs:
         run = out / f"run_{name}_lr{lr}"
-        stage(f"train {name} ({model}), lr {lr}",
+        jobs.run(f"train {name} ({model}), lr {lr}",
               [*train, "--out", run, f"model={model}", f"epochs={args.epochs}", f"lr={lr}",
-               *fit, *extra, cache[model]], run / "model.safetensors", log)
+               *fit, *extra, cache[model]], run / "model.safetensors")
         runs.setdefault(kind, []).append(run)
     for name, model in (("raw", "lite0-raw"), ("untrained", "lite0")):
         run = out / f"run_{name}"
-        stage(f"{model} untrained (validation floor)",
+        jobs.run(f"{model} untrained (validation floor)",
               [*train, "--out", run, f"model={model}", "epochs=0", *fit, cache[model]],
-              run / "best" / "config.json", log)
+              run / "best" / "config.json")
         runs[name] = [run]
     return runs
 
@@ -159,17 +161,17 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    log: list = []
+    jobs = Stages(ROOT)
     t0 = time.perf_counter()
-    f = render_stages(args, out, log)
-    chosen = select(train_stages(args, out, f, log), out)
+    f = render_stages(args, out)
+    chosen = select(train_stages(args, out, f), out)
     for name, c in chosen.items():
         print(f"{name}: {c['checkpoint']} (lr {c['lr']}, epoch {c['epoch']}, validation Acc15 "
               f"{100 * c['val_acc15']:.1f} %)")
     if args.export:
         print(f"exported: {export(chosen, args.export)}")
     total = time.perf_counter() - t0
-    (out / "pipeline_log.json").write_text(json.dumps({"stages": log, "seconds": total},
+    (out / "pipeline_log.json").write_text(json.dumps({"stages": jobs.log, "seconds": total},
                                                       indent=1) + "\n")
     print(f"finished in {total / 60:.1f} min; choices: {out / 'selection.json'}")
     return 0

@@ -27,7 +27,8 @@ when the comparison is run again, so an interrupted one resumes):
    untrained network's validation as the floor;
 4. choose each network's run and checkpoint on the validation objects (``selection.json``);
 5. evaluate the chosen networks and the untrained one on the test objects, once; write the
-   report ``OUT/report/report.md`` and the summary ``OUT/summary.md`` (the README's table);
+   report ``OUT/report/report.md`` and the summary ``OUT/summary.md`` (docs/training.md's
+   table);
 6. the shipped model (``--checkpoint pretrained``: ImageNet EfficientNet-Lite0 + a head trained
    on 120 objects, ``matcher/pretrained/``) on the same test objects, rendered at its 224 px
    (``OUT/report_pretrained``), beside the quick training in the summary (``--no-pretrained``
@@ -183,7 +184,8 @@ def pretrained_stages(args, out: Path, jobs: Stages) -> bool:
 
 
 def summary(out: Path, chosen: dict, args) -> str:
-    """The README's table: test numbers with their standard errors, validation beside them."""
+    """The summary table (docs/training.md): test numbers with their standard errors,
+    validation beside them."""
     lines = ["| network (variant) | chosen on validation | validation Acc15 | test Acc15 | "
              "test recognition | test queries |", "|---|---|---|---|---|---|"]
     chosen = {**chosen, "pretrained": {"val_acc15": None}}

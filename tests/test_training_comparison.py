@@ -1,5 +1,6 @@
-"""The training comparison, reduced (4 training and 2 test objects, few scenes): real Blender renders,
-real training, evaluation and the report; and training on those rendered scenes raises Acc15."""
+"""The training comparison, reduced (4 training and 2 test objects, few scenes): real Blender
+renders, real training, evaluation and the report; and training on those rendered scenes raises
+Acc15."""
 
 import json
 import subprocess
@@ -56,8 +57,8 @@ def test_demo_writes_a_complete_report(demo):
                                                 "templates of the val objects",
                                                 "templates of the test objects"]
     # a second run resumes: every stage is skipped
-    again = subprocess.run([sys.executable, "scripts/training_comparison.py", "--out", str(out), *SMALL],
-                           cwd=ROOT, capture_output=True, text=True, timeout=600)
+    again = subprocess.run([sys.executable, "scripts/training_comparison.py", "--out", str(out),
+                            *SMALL], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and again.stdout.count("done already") == len(stages)
 
 

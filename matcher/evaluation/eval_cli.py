@@ -102,7 +102,8 @@ def parse_args(argv=None):
                     help="recompute features made by another checkpoint")
     ap.add_argument("--device", type=guard.device_arg,
                     default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--batch", type=int, help="query crops per forward (default: "
+                                               "matcher.nets.inference.forward_batch)")
     ap.add_argument("--store", default="bf16", choices=["bf16", "int8", "fp32"],
                     help="template cells of the CPU search (matcher.search.SearchIndex): bf16 "
                          "(default), int8 (40 %% less memory; its best 2 re-scored exactly "
@@ -343,7 +344,7 @@ def _preflight(args, out: Path):
     objects, the --vsd meshes."""
     guard.check_report_out(out, args.overwrite)
     size = model_config(args.checkpoint)["input_size"]  # a config without it: refused now
-    if args.batch < 1:
+    if args.batch is not None and args.batch < 1:
         raise inputs.InputError(f"--batch {args.batch}: must be >= 1")
     try:  # parsed again per query set; a bad token must fail now, not after the first set
         deltas = [float(x) for x in args.deltas.split(",") if x.strip()]

@@ -31,6 +31,7 @@ from matcher.evaluation.metrics import query_errors
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.nets.checkpoint import load_model, read_config
 from matcher.nets.image_input import check_size, fit, to_tensor
+from matcher.nets.inference import forward_batch
 from matcher.search.coarse_fine import plan_from_poses
 from matcher.search.feature_store import RESIZE_HOW, index_bank
 from matcher.search.query_rotation import (
@@ -125,7 +126,7 @@ def feature_reader(fsets):
 
 class Evaluation:
     def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
-                 progress: bool = True, batch: int = 64, objects=None,
+                 progress: bool = True, batch: int | None = None, objects=None,
                  unmasked: bool = False, resize: bool = False, how: str = RESIZE_HOW,
                  precision: str = "float32", store: str = "bf16",
                  coarse_to_fine: bool = False, query_rotations=(0.0,)):
@@ -142,7 +143,7 @@ class Evaluation:
         self.model = load_model(checkpoint, map_location=device).to(device)
         self.sha = self.model.checkpoint_sha256
         self.delta = checkpoint_delta(checkpoint)  # the default of every search below
-        self.batch = batch
+        self.batch = batch or forward_batch(self.model.input_size, device)  # query crops
         self.progress = progress
         maps, masks, banks, fsets = [], [], [], []
         for path in bank_paths:

@@ -4,7 +4,8 @@ On the CPU the model is traced and frozen with TorchScript (``torch.jit.trace`` 
 ``torch.jit.freeze``): batch norms fold into the convolutions and oneDNN fuses what it can.
 Measured on 2 cores, the shipped ``lite0`` at 224 px, batches of 64: eager float32 29 templates/s,
 frozen float32 43 (the same features within 1e-5 relative), frozen bfloat16 autocast 62 (4.5 %
-relative difference of the features; ``precision="bfloat16"``, chosen per run). Other devices,
+relative difference of the features; ``precision="bfloat16"``, chosen per run), on a CPU with
+bfloat16 units. Smaller batches are faster on the CPU (``forward_batch``). Other devices,
 and models that do not trace, run eagerly.
 
 Input (B, 3, S, S) float32 RGB in [0, 1] as the model's own ``forward``; output its features.
@@ -19,6 +20,17 @@ from collections.abc import Callable
 import torch
 
 PRECISIONS = ("float32", "bfloat16")
+
+
+def forward_batch(size: int, device="cpu") -> int:
+    """Images per forward when the caller does not say: 64 on a GPU; on the CPU
+    64 x (56 / size)^2, between 1 and 64 (4 at 224 px, 49 at 64 px), so that one layer's
+    activations stay near the cache. Measured on 2 cores, the shipped ``lite0`` traced at
+    224 px, 903 templates through ``matcher.index``: batches of 4 took 25 s, of 8 31 s, of 64
+    44 s (the first convolution's output alone is 103 MB at 64)."""
+    if str(device).startswith("cuda"):
+        return 64
+    return max(1, min(64, round(64 * (56 / int(size)) ** 2)))
 
 
 def _flushing() -> bool:

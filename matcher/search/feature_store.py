@@ -1,6 +1,6 @@
 """Feature banks: template features of a checkpoint, stored in the bank's ``/features`` group.
 
-    python -m matcher.index --checkpoint runs/base --bank bank.h5 [--batch 64] [--dtype float16]
+    python -m matcher.index --checkpoint runs/base --bank bank.h5 [--batch N] [--dtype float16]
                             [--precision float32|bfloat16] [--resize]
 
 Writes ``/features/maps`` (N, C, h, w) float16 (default) and ``/features/masks`` (N, h, w) uint8
@@ -40,7 +40,7 @@ import torch
 from matcher import guard
 from matcher.nets.checkpoint import CheckpointError, load_model
 from matcher.nets.image_input import check_size, fit, to_tensor
-from matcher.nets.inference import PRECISIONS, inference_forward
+from matcher.nets.inference import PRECISIONS, forward_batch, inference_forward
 from matcher.search.similarity import grid_mask
 from template_bank import Bank, BankError, FeatureSet, check_header
 from template_bank.features import FeatureWriter, check_writable
@@ -81,18 +81,20 @@ def extractor_name(model, precision: str = "float32") -> str:
     return model.config["name"] + ("" if precision == "float32" else "+bf16")
 
 
-def index_bank(model, sha: str, bank_path, *, batch: int = 64, dtype: str = "float16",
+def index_bank(model, sha: str, bank_path, *, batch: int | None = None, dtype: str = "float16",
                device: str = "cpu", progress: bool = True, resize: bool = False,
                how: str = RESIZE_HOW, precision: str = "float32") -> FeatureSet:
     """Compute (or finish) the features of every template of ``bank_path``; returns them.
     Images not at the model's input size are refused unless ``resize`` (``check_size``).
-    ``precision``: the network's arithmetic (``matcher.nets.inference``)."""
+    ``precision``: the network's arithmetic (``matcher.nets.inference``). ``batch``: templates
+    per forward (default ``forward_batch``: 4 at 224 px on the CPU, 64 on a GPU)."""
     from tqdm import tqdm
 
     bank = Bank(bank_path)
     if bank.kind != "templates":
         raise BankError(f"{bank_path}: holds {bank.kind}, not templates")
     n, size = len(bank), model.input_size
+    batch = batch or forward_batch(size, device)
     try:
         check_size(bank, size, resize, how)
         check_writable(bank_path)  # before the stale features are announced as replaced
@@ -173,7 +175,9 @@ def parse_args(argv=None):
     ap.add_argument("--checkpoint", required=True,
                     help="training run directory, or pretrained[:NAME] (a shipped model)")
     ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
-    ap.add_argument("--batch", type=int, default=64, help="templates per forward (default 64)")
+    ap.add_argument("--batch", type=int, help="templates per forward (default: 64 on a GPU; on "
+                                               "the CPU 4 at 224 px, 49 at 64 px: "
+                                               "matcher.nets.inference.forward_batch)")
     ap.add_argument("--dtype", default="float16", choices=["float16", "float32"],
                     help="storage type of the features")
     ap.add_argument("--precision", default="float32", choices=PRECISIONS,
@@ -188,7 +192,7 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.batch < 1:
+    if args.batch is not None and args.batch < 1:
         print(f"matcher.index: error: --batch {args.batch}: must be >= 1", file=sys.stderr)
         return guard.EXIT_USAGE
 
