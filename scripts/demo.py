@@ -6,7 +6,9 @@ Nothing is downloaded. Every stage is a command a user can run alone (printed as
 finished stage is skipped when the job runs again, so an interrupted job resumes.
 
 1. **Real photographs from their boxes.** Templates of the LINEMOD can and cat (``--bop``: the
-   BOP sample's CAD models; 71 upper-hemisphere views x 36 in-plane angles at 224 px, Cycles),
+   BOP sample's CAD models; 71 upper-hemisphere views x ``--inplane-steps`` in-plane angles at
+   224 px, Cycles; 12 by default, 30 deg apart, which the refinement bridges: a product bank
+   takes 36, ``docs/prediction.md``, at 3x the time),
    then ``matcher.predict`` with the shipped model on the LINEMOD cat frames and the
    Occlusion-LINEMOD frame (can + cat) from their ground-truth boxes, coarse and refined; the
    poses are scored against the ground truth (Acc15, MSPD) and drawn on the photos. Skipped,
@@ -60,12 +62,12 @@ def parse_args(argv=None):
     ap.add_argument("--bop", default=str(ROOT.parent / "shared" / "data" / "bop_mini"),
                     help="BOP sample with the LINEMOD (lm) and Occlusion-LINEMOD (lmo) frames")
     ap.add_argument("--queries", type=int, default=20, help="occluded scenes per unseen object")
-    ap.add_argument("--inplane-steps", type=int, default=36,
+    ap.add_argument("--inplane-steps", type=int, default=12,
                     help="in-plane angles per view of the photographs' bank (box crops)")
-    ap.add_argument("--epochs", type=int, default=3, help="epochs of the short training run")
+    ap.add_argument("--epochs", type=int, default=30, help="epochs of the short training run")
     ap.add_argument("--train-objects", default=ids(SPLIT["train"][:6]))
-    ap.add_argument("--train-queries", type=int, default=20, help="scenes per training object")
-    ap.add_argument("--val-queries", type=int, default=15, help="scenes per validation object")
+    ap.add_argument("--train-queries", type=int, default=30, help="scenes per training object")
+    ap.add_argument("--val-queries", type=int, default=25, help="scenes per validation object")
     args = ap.parse_args(argv)
     train = set(map(int, args.train_objects.split(",")))
     if train & (set(SPLIT["val"]) | set(SPLIT["test"])):
@@ -192,8 +194,10 @@ def training_stages(jobs: Stages, args, out: Path) -> Path:
     jobs.run(f"train the Base network for {args.epochs} epochs, validated every epoch",
              [py, "-m", "matcher.train", "--templates", f["t_train"], "--val-templates",
               f["t_val"], "--queries", f["q_train"], "--val-queries", f["q_val"], "--out", run,
-              "model=base", f"epochs={args.epochs}", "lr=1e-2", "batch_size=64",
-              "warmup_iters=20", "augment=true", "seed=0", "tensorboard=false"],
+              "model=base", f"epochs={args.epochs}", "lr=1e-2", "batch_size=32",
+              "warmup_iters=10", "augment=true", "seed=0", "tensorboard=false",
+              # level-2 templates are about 15 deg apart: a query's nearest is within ~8 deg
+              "max_positive_deg=10"],
              run / "model.safetensors")
     return run
 
@@ -208,15 +212,15 @@ def main(argv=None) -> int:
 
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    jobs, t0 = Stages(ROOT, "scripts/demo.py"), time.perf_counter()
+    jobs = Stages(ROOT, "scripts/demo.py", log_file=out / "demo_log.json")
+    t0 = time.perf_counter()
     photos = photo_stages(jobs, args, out)
     reports = unseen_stages(jobs, args, out)
     run = training_stages(jobs, args, out)
-    total = time.perf_counter() - t0
-    (out / "demo_log.json").write_text(json.dumps({"stages": jobs.log, "seconds": total},
-                                                  indent=1) + "\n")
-    md, page = write_report(out, photos, reports, run, jobs.log, total, args)
-    print(f"\ndemo finished in {total / 60:.1f} min; report: {md} and {page}")
+    md, page = write_report(out, photos, reports, run, jobs.log, jobs.seconds, args)
+    now = (time.perf_counter() - t0) / 60
+    print(f"\ndemo finished: {jobs.seconds / 60:.1f} min of stages ({now:.1f} min in this run); "
+          f"report: {md} and {page}")
     return 0
 
 

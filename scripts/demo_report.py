@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import os
+import platform
 from pathlib import Path
 
 import numpy as np
@@ -58,19 +60,21 @@ def headline(photos, reports: dict, val: list[dict], n_val: int) -> list[list[st
                      f"{_pct(v['acc15'])} +- {100 * v['acc15_se']:.1f} (recognition "
                      f"{_pct(v['recognition']['overall'])})", str(v["queries"])])
     if val:
-        rows.append([f"short training run: validation Acc15, untrained -> epoch "
-                     f"{val[-1]['epoch']}", f"{_se_pct(val[0]['acc15'], n_val)} -> "
-                     f"{_se_pct(val[-1]['acc15'], n_val)}", str(n_val)])
+        best = max(val, key=lambda r: r["acc15"])  # DIR/best: the first of equals
+        rows.append([f"short training run: validation Acc15, untrained -> chosen on "
+                     f"validation (epoch {best['epoch']} of {val[-1]['epoch']})",
+                     f"{_se_pct(val[0]['acc15'], n_val)} -> {_se_pct(best['acc15'], n_val)}",
+                     str(n_val)])
     return rows
 
 
-def _photo_table(page: Page, photos: list[dict]) -> None:
+def _photo_table(page: Page, photos: list[dict], args) -> None:
     page.heading("Real photographs (BOP sample), from their 2D boxes")
     page.text("The LINEMOD cat frames and the Occlusion-LINEMOD frame with the can and the cat. "
               "The box is the ground truth's visible box (what a detector gives, no pose); the "
-              "template bank holds 71 views x 36 in-plane angles per object, rendered from the "
-              "CAD models. View error: the paper's (Acc15: under 15 deg); MSPD: BOP's, px at 640 "
-              "px width (its thresholds are 5-50 px).")
+              f"template bank holds 71 views x {args.inplane_steps} in-plane angles per object, "
+              "rendered from the CAD models. View error: the paper's (Acc15: under 15 deg); "
+              "MSPD: BOP's, px at 640 px width (its thresholds are 5-50 px).")
     page.table(["frame", "object", "pose", "view error", "rotation error", "translation error",
                 "MSPD", "Acc15"],
                [[f"{r['split']} {r['scene_id']}/{r['im_id']}", str(r["obj_id"]), r["pose"],
@@ -111,9 +115,15 @@ def _training_table(page: Page, run: Path, val: list[dict], args) -> None:
               f"validation objects {cfg.get('val_objects')} (never trained on). Minutes of CPU: "
               f"it shows the design runs end to end; the model a user wants is the shipped one. "
               f"Checkpoint chosen on validation: `{run.name}/best`.")
-    page.table(["epoch", "validation Acc15", "loss"],
+    best = max(val, key=lambda r: r["acc15"])
+    shown = [r for r in val if r["epoch"] % 5 == 0 or r is best or r is val[-1]]
+    page.table(["epoch", "validation Acc15", "training loss", ""],
                [[str(r["epoch"]), _pct(r["acc15"]),
-                 f"{r['loss']:.3f}" if "loss" in r else "- (untrained)"] for r in val])
+                 f"{r['loss']:.3f}" if "loss" in r else "- (untrained)",
+                 "chosen (`best`)" if r is best else ""] for r in shown])
+    page.text("The chosen epoch is the best of all the validations, so its figure is "
+              "optimistic by the spread of those (one standard error is shown in the table "
+              "above); the test objects of the sections above were never used here.")
 
 
 def write_report(out: Path, photos, reports: dict, run: Path, log: list, seconds: float,
@@ -124,16 +134,18 @@ def write_report(out: Path, photos, reports: dict, run: Path, log: list, seconds
     if photos:
         page.images(_photo_figures(photos))
     page.table(["what", "measured", "instances / queries"], headline(photos, reports, val, n_val))
-    page.text(f"The whole job: {seconds / 60:.1f} min on this machine. Every figure has the "
-              f"stage command below that produced it.")
+    page.text(f"The whole job: {seconds / 60:.1f} min of stages on this machine "
+              f"({platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores). "
+              f"Every figure has the stage command below that produced it.")
     if photos:
-        _photo_table(page, photos)
+        _photo_table(page, photos, args)
     else:
         page.text("Real photographs: skipped (no BOP sample; `--bop DIR`).")
     _unseen_table(page, reports)
     _training_table(page, run, val, args)
     page.heading("Stages")
     page.table(["stage", "seconds", "command"],
-               [[s["stage"], "done before" if s.get("skipped") else f"{s['seconds']:.0f}",
+               [[s["stage"], f"{s['seconds']:.0f}" + (" (an earlier run)" if s.get("skipped")
+                                                      else ""),
                  f"`{s['command'].replace(str(out), 'OUT')}`"] for s in log])
     return page.write(out / "report")
