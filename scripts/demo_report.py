@@ -131,6 +131,9 @@ def write_report(out: Path, photos, reports: dict, run: Path, log: list, seconds
     page = Page("template-pose: poses of objects from their CAD models alone")
     val = _training(run)
     n_val = int(val[0]["val_queries"]) if val else 0
+    page.text("Each photo: the shipped model's pose drawn over the object (outline), beside the "
+              "crop of its box and the nearest template; nothing of these objects was trained "
+              "on, only their CAD models were rendered.")
     if photos:
         page.images(_photo_figures(photos))
     page.table(["what", "measured", "instances / queries"], headline(photos, reports, val, n_val))

@@ -24,8 +24,8 @@ _MIME = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}
 _STYLE = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:1.5em auto;padding:0 1em;
 color:#222}table{border-collapse:collapse;margin:.8em 0}td,th{border:1px solid #bbb;
 padding:.25em .6em;text-align:left}th{background:#eee}figure{display:inline-block;margin:.3em;
-vertical-align:top}figure img{max-width:380px;height:auto;border:1px solid #ccc}
-figcaption{font-size:.85em;max-width:380px}code{background:#f3f3f3;padding:0 .2em}
+vertical-align:top}figure img{max-width:560px;height:auto;border:1px solid #ccc}
+figcaption{font-size:.85em;max-width:560px}code{background:#f3f3f3;padding:0 .2em}
 .broken{color:#b00;font-weight:bold}"""
 _CHECK = """<script>
 window.addEventListener("load", function () {
