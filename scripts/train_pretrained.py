@@ -163,8 +163,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     jobs = Stages(ROOT)
     t0 = time.perf_counter()
-    f = render_stages(args, out)
-    chosen = select(train_stages(args, out, f), out)
+    f = render_stages(args, out, jobs)
+    chosen = select(train_stages(args, out, f, jobs), out)
     for name, c in chosen.items():
         print(f"{name}: {c['checkpoint']} (lr {c['lr']}, epoch {c['epoch']}, validation Acc15 "
               f"{100 * c['val_acc15']:.1f} %)")

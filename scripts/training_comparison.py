@@ -220,10 +220,10 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     jobs = Stages(ROOT)
     t0 = time.perf_counter()
-    f = render_stages(args, out)
-    chosen = select(train_stages(args, out, f), out)
-    eval_stages(args, out, f, chosen)
-    pretrained_stages(args, out)
+    f = render_stages(args, out, jobs)
+    chosen = select(train_stages(args, out, f, jobs), out)
+    eval_stages(args, out, f, chosen, jobs)
+    pretrained_stages(args, out, jobs)
     print("\n" + summary(out, chosen, args))
     total = time.perf_counter() - t0
     (out / "comparison_log.json").write_text(json.dumps({"stages": jobs.log, "seconds": total},
