@@ -24,13 +24,14 @@ PRECISIONS = ("float32", "bfloat16")
 
 def forward_batch(size: int, device="cpu") -> int:
     """Images per forward when the caller does not say: 64 on a GPU; on the CPU
-    64 x (56 / size)^2, between 1 and 64 (4 at 224 px, 49 at 64 px), so that one layer's
-    activations stay near the cache. Measured on 2 cores, the shipped ``lite0`` traced at
-    224 px, 903 templates through ``matcher.index``: batches of 4 took 25 s, of 8 31 s, of 64
-    44 s (the first convolution's output alone is 103 MB at 64)."""
+    32 x (56 / size)^2, between 1 and 64 (2 at 224 px, 24 at 64 px), so that one layer's
+    activations stay near the cache. Measured on 2 cores (``python benchmarks/feature_batch.py``,
+    the network as ``matcher.index`` runs it): the shipped ``lite0`` at 224 px 75-90 templates/s
+    in batches of 2, 52 in batches of 4, 23 in batches of 64 (the first convolution's output
+    alone is 103 MB at 64); the Base network at 64 px 2,270 templates/s at 24, 2,230 at 64."""
     if str(device).startswith("cuda"):
         return 64
-    return max(1, min(64, round(64 * (56 / int(size)) ** 2)))
+    return max(1, min(64, round(32 * (56 / int(size)) ** 2)))
 
 
 def _flushing() -> bool:

@@ -87,7 +87,7 @@ def index_bank(model, sha: str, bank_path, *, batch: int | None = None, dtype: s
     """Compute (or finish) the features of every template of ``bank_path``; returns them.
     Images not at the model's input size are refused unless ``resize`` (``check_size``).
     ``precision``: the network's arithmetic (``matcher.nets.inference``). ``batch``: templates
-    per forward (default ``forward_batch``: 4 at 224 px on the CPU, 64 on a GPU)."""
+    per forward (default ``forward_batch``: 2 at 224 px on the CPU, 64 on a GPU)."""
     from tqdm import tqdm
 
     bank = Bank(bank_path)
@@ -176,7 +176,7 @@ def parse_args(argv=None):
                     help="training run directory, or pretrained[:NAME] (a shipped model)")
     ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
     ap.add_argument("--batch", type=int, help="templates per forward (default: 64 on a GPU; on "
-                                               "the CPU 4 at 224 px, 49 at 64 px: "
+                                               "the CPU 2 at 224 px, 24 at 64 px: "
                                                "matcher.nets.inference.forward_batch)")
     ap.add_argument("--dtype", default="float16", choices=["float16", "float32"],
                     help="storage type of the features")
