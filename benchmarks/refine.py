@@ -13,6 +13,9 @@ Sets (each rendered when missing; finished evaluations are kept, so a rerun resu
   1, 301 templates each, query rotations): the README's set (a).
 - ``val``: the out-of-family validation scenes of ``benchmarks/unseen_render.sh val`` (run it
   first): aligned crops, 270 hard scenes, AR from the models its full frames wrote.
+- ``box``: the same objects in the prediction path's regime (the same script's ``q_box``: 270
+  hard scenes box-cropped with any camera roll, against 71 views x 36 in-plane angles per
+  object box-cropped as ``matcher.predict`` does, ``t_l2_ip36.bbox.h5``).
 
 Per set: Acc15, recognition, median rotation error (right object), median translation error,
 AR_MSSD, AR_MSPD, AR_VSD and AR (VSD where the query set's depth shows the scene) for the
@@ -84,6 +87,15 @@ def val_set(out: Path, bop: Path) -> dict:
             "models", "extra": [], "label": "out-of-family validation, aligned, 270 queries"}
 
 
+def box_set(out: Path, bop: Path) -> dict:
+    d = ROOT / "out" / "unseen" / "val"
+    if not (d / "q_box.h5").exists() or not (d / "t_l2_ip36.bbox.h5").exists():
+        sys.exit(f"refine benchmark: {d} lacks q_box.h5 or t_l2_ip36.bbox.h5; run bash "
+                 f"benchmarks/unseen_render.sh val")
+    return {"bank": d / "t_l2_ip36.bbox.h5", "queries": d / "q_box.h5", "models": d / "frames" /
+            "models", "extra": [], "label": "out-of-family validation, box crops, 270 queries"}
+
+
 def evaluate(name: str, s: dict, out: Path, checkpoint: str) -> dict:
     rep = out / f"eval_{name}"
     if not (rep / "metrics.json").exists():
@@ -112,7 +124,7 @@ def main(argv=None) -> int:
     ap.add_argument("--bop", type=Path, default=BOP)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    makers = {"lm": lm_set, "demo": demo_set, "val": val_set}
+    makers = {"lm": lm_set, "demo": demo_set, "val": val_set, "box": box_set}
     lines = [f"# Coarse against refined poses ({args.checkpoint})", "",
              "| set | pose | " + " | ".join(k[1] for k in KEYS) +
              " | recognition | fallbacks / refine time |",
