@@ -34,6 +34,12 @@ def _training(run: Path) -> list[dict]:
     return [r for r in map(json.loads, lines) if "acc15" in r and r.get("kind") in ("val", "epoch")]
 
 
+def _chosen(val: list[dict]) -> dict:
+    """The validation record of the run's ``DIR/best``: the highest Acc15, the first of equals
+    (``RunDir.save_best`` replaces it only on a strictly higher one)."""
+    return max(val, key=lambda r: r["acc15"])
+
+
 def _photo_figures(photos: list[dict]) -> list[tuple[Path, str]]:
     seen, figs = set(), []
     for r in photos:
@@ -60,7 +66,7 @@ def headline(photos, reports: dict, val: list[dict], n_val: int) -> list[list[st
                      f"{_pct(v['acc15'])} +- {100 * v['acc15_se']:.1f} (recognition "
                      f"{_pct(v['recognition']['overall'])})", str(v["queries"])])
     if val:
-        best = max(val, key=lambda r: r["acc15"])  # DIR/best: the first of equals
+        best = _chosen(val)
         rows.append([f"short training run: validation Acc15, untrained -> chosen on "
                      f"validation (epoch {best['epoch']} of {val[-1]['epoch']})",
                      f"{_se_pct(val[0]['acc15'], n_val)} -> {_se_pct(best['acc15'], n_val)}",
@@ -115,7 +121,7 @@ def _training_table(page: Page, run: Path, val: list[dict], args) -> None:
               f"validation objects {cfg.get('val_objects')} (never trained on). Minutes of CPU: "
               f"it shows the design runs end to end; the model a user wants is the shipped one. "
               f"Checkpoint chosen on validation: `{run.name}/best`.")
-    best = max(val, key=lambda r: r["acc15"])
+    best = _chosen(val)
     shown = [r for r in val if r["epoch"] % 5 == 0 or r is best or r is val[-1]]
     page.table(["epoch", "validation Acc15", "training loss", ""],
                [[str(r["epoch"]), _pct(r["acc15"]),

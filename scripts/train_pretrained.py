@@ -77,25 +77,25 @@ def render_stages(args, out: Path, jobs: Stages) -> dict:
     level2 = ["--preset", "custom", "--level", "2", "--hemisphere", "upper"]
     scenes = ["--mode", "queries", "--num-queries"]
     jobs.run("templates of the validation objects (301 views)",
-          [py, render, *common, "--obj-ids", val, "--preset", "lm", "--resume", "--out",
-           f["templates_val"]], f["templates_val"])
+             [py, render, *common, "--obj-ids", val, "--preset", "lm", "--resume", "--out",
+              f["templates_val"]], f["templates_val"])
     jobs.run("validation scenes (occluded)",
-          [py, render, *common, "--obj-ids", val, *scenes, args.val_queries, "--scene-seed",
-           "2", "--set-query", "photo_pool=val", "--resume", "--out", f["queries_val"]],
-          f["queries_val"])
+             [py, render, *common, "--obj-ids", val, *scenes, args.val_queries, "--scene-seed",
+              "2", "--set-query", "photo_pool=val", "--resume", "--out", f["queries_val"]],
+             f["queries_val"])
     for key, objs, title in (("templates_train", first, "the first training objects"),
                              ("templates_train_added", added, "the added training objects")):
         if key in DATA[args.data]:
             jobs.run(f"templates of {title} (level 2, 71 views)",
-                  [py, render, *common, "--obj-ids", objs, *level2, "--resume", "--out",
-                   f[key]], f[key])
+                     [py, render, *common, "--obj-ids", objs, *level2, "--resume", "--out",
+                      f[key]], f[key])
     for key, objs, n, seed in (("queries_train", first, args.train_queries, "10"),
                                ("queries_train_added", added, args.added_queries, "10"),
                                ("queries_train_more", first, args.train_queries, "11")):
         if key in DATA[args.data]:
             jobs.run(f"training scenes ({key}, occluded)",
-                  [py, render, *common, "--obj-ids", objs, *scenes, n, "--scene-seed", seed,
-                   "--resume", "--out", f[key]], f[key])
+                     [py, render, *common, "--obj-ids", objs, *scenes, n, "--scene-seed", seed,
+                      "--resume", "--out", f[key]], f[key])
     return f
 
 
@@ -120,14 +120,14 @@ def train_stages(args, out: Path, f: dict, jobs: Stages) -> dict:
     for kind, name, model, extra, lr in jobs:
         run = out / f"run_{name}_lr{lr}"
         jobs.run(f"train {name} ({model}), lr {lr}",
-              [*train, "--out", run, f"model={model}", f"epochs={args.epochs}", f"lr={lr}",
-               *fit, *extra, cache[model]], run / "model.safetensors")
+                 [*train, "--out", run, f"model={model}", f"epochs={args.epochs}", f"lr={lr}",
+                  *fit, *extra, cache[model]], run / "model.safetensors")
         runs.setdefault(kind, []).append(run)
     for name, model in (("raw", "lite0-raw"), ("untrained", "lite0")):
         run = out / f"run_{name}"
         jobs.run(f"{model} untrained (validation floor)",
-              [*train, "--out", run, f"model={model}", "epochs=0", *fit, cache[model]],
-              run / "best" / "config.json")
+                 [*train, "--out", run, f"model={model}", "epochs=0", *fit, cache[model]],
+                 run / "best" / "config.json")
         runs[name] = [run]
     return runs
 
@@ -161,7 +161,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    jobs = Stages(ROOT)
+    jobs = Stages(ROOT, log_file=out / "pipeline_log.json")  # written after every stage
     t0 = time.perf_counter()
     f = render_stages(args, out, jobs)
     chosen = select(train_stages(args, out, f, jobs), out)
@@ -171,8 +171,6 @@ def main(argv=None) -> int:
     if args.export:
         print(f"exported: {export(chosen, args.export)}")
     total = time.perf_counter() - t0
-    (out / "pipeline_log.json").write_text(json.dumps({"stages": jobs.log, "seconds": total},
-                                                      indent=1) + "\n")
     print(f"finished in {total / 60:.1f} min; choices: {out / 'selection.json'}")
     return 0
 

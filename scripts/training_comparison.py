@@ -88,8 +88,8 @@ def render_stages(args, out: Path, jobs: Stages) -> dict:
                        ("test", args.test_objects)):
         f[f"t_{name}"] = out / f"templates_{name}.h5"
         jobs.run(f"templates of the {name} objects", [py, render, *common, "--obj-ids", objs,
-                                                   *views, "--out", f[f"t_{name}"]],
-              f[f"t_{name}"])
+                                                      *views, "--out", f[f"t_{name}"]],
+                 f[f"t_{name}"])
     scenes = (("train", args.train_objects, args.train_queries, "0", []),
               ("val", args.val_objects, args.val_queries, "2",
                ["--set-query", "photo_pool=val"]),
@@ -97,9 +97,9 @@ def render_stages(args, out: Path, jobs: Stages) -> dict:
     for name, objs, n, seed, extra in scenes:
         f[f"q_{name}"] = out / f"queries_{name}.h5"
         jobs.run(f"{name} query scenes (occluded)", [py, render, *common, "--mode", "queries",
-                                                  "--obj-ids", objs, "--num-queries", n,
-                                                  "--scene-seed", seed, *extra, "--out",
-                                                  f[f"q_{name}"]], f[f"q_{name}"])
+                                                     "--obj-ids", objs, "--num-queries", n,
+                                                     "--scene-seed", seed, *extra, "--out",
+                                                     f[f"q_{name}"]], f[f"q_{name}"])
     return f
 
 
@@ -115,12 +115,12 @@ def train_stages(args, out: Path, f: dict, jobs: Stages) -> dict:
         for lr in args.lrs.split(","):
             run = out / f"run_{name}_lr{lr}"
             jobs.run(f"train {model} ({name} features), lr {lr}",
-                  [*train, "--out", run, f"model={model}", f"epochs={args.epochs}", f"lr={lr}",
-                   *fit], run / "model.safetensors")
+                     [*train, "--out", run, f"model={model}", f"epochs={args.epochs}", f"lr={lr}",
+                      *fit], run / "model.safetensors")
             runs.setdefault(name, []).append(run)
     run = out / "run_untrained"
     jobs.run("untrained base network (validation floor)",
-          [*train, "--out", run, "model=base", "epochs=0", *fit], run / "best" / "config.json")
+             [*train, "--out", run, "model=base", "epochs=0", *fit], run / "best" / "config.json")
     runs["untrained"] = [run]
     return runs
 
@@ -150,12 +150,12 @@ def eval_stages(args, out: Path, f: dict, chosen: dict, jobs: Stages) -> None:
             ("local", "local (base)", ["--ablations"], out / "report"))
     for name, label, extra, rep in runs:
         jobs.run(f"test: evaluate {label}", [*ev, "--checkpoint", chosen[name]["checkpoint"],
-                                          "--label", label, *extra, "--out", rep],
-              rep / "metrics.json")
+                                             "--label", label, *extra, "--out", rep],
+                 rep / "metrics.json")
     jobs.run("local vs global comparison", [py, "-m", "matcher.compare", out / "report" /
-                                         "metrics.json", out / "report_global" / "metrics.json",
-                                         "--append-to", out / "report" / "report.md"],
-          out / "report" / "comparison.md")
+                                            "metrics.json", out / "report_global" / "metrics.json",
+                                            "--append-to", out / "report" / "report.md"],
+             out / "report" / "comparison.md")
 
 
 def pretrained_stages(args, out: Path, jobs: Stages) -> bool:
@@ -171,15 +171,15 @@ def pretrained_stages(args, out: Path, jobs: Stages) -> bool:
              ["--preset", "custom", "--level", str(args.level), "--hemisphere", "upper"])
     jobs.run("templates of the test objects, 224 px",
              [py, render, *common, *views, "--out", bank],
-          bank)
+             bank)
     jobs.run("test query scenes, 224 px (occluded)",
-          [py, render, *common, "--mode", "queries", "--num-queries", args.test_queries,
-           "--scene-seed", "1", "--test-set", "--out", queries], queries)
+             [py, render, *common, "--mode", "queries", "--num-queries", args.test_queries,
+              "--scene-seed", "1", "--test-set", "--out", queries], queries)
     rep = out / "report_pretrained"
     jobs.run("test: evaluate the shipped model (pretrained)",
-          [py, "-m", "matcher.eval", "--bank", bank, "--queries", queries, "--objects",
-           args.test_objects, "--checkpoint", "pretrained", "--label", "shipped (lite0)",
-           "--out", rep], rep / "metrics.json")
+             [py, "-m", "matcher.eval", "--bank", bank, "--queries", queries, "--objects",
+              args.test_objects, "--checkpoint", "pretrained", "--label", "shipped (lite0)",
+              "--out", rep], rep / "metrics.json")
     return True
 
 
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    jobs = Stages(ROOT)
+    jobs = Stages(ROOT, log_file=out / "comparison_log.json")  # written after every stage
     t0 = time.perf_counter()
     f = render_stages(args, out, jobs)
     chosen = select(train_stages(args, out, f, jobs), out)
@@ -226,8 +226,6 @@ def main(argv=None) -> int:
     pretrained_stages(args, out, jobs)
     print("\n" + summary(out, chosen, args))
     total = time.perf_counter() - t0
-    (out / "comparison_log.json").write_text(json.dumps({"stages": jobs.log, "seconds": total},
-                                                         indent=1))
     print(f"training comparison finished in {total / 60:.1f} min; report: "
           f"{out / 'report' / 'report.md'}")
     return 0
