@@ -54,9 +54,12 @@ SIZE = "224"
 ADDED_FROM = 2102  # training objects with ids from here on were added for the second round
 # --data: the training banks. "first": the shipped model's (120 objects, 15 scenes each);
 # "all": + 99 added objects (20 scenes each) + 15 more scenes per first object (seed 11)
+# "wbmix": the first banks + the same objects' scenes by Blender's Workbench engine (scene
+# seed 12), so the head sees a renderer other than the templates' Cycles
 DATA = {"first": ("templates_train", "queries_train"),
         "all": ("templates_train", "templates_train_added", "queries_train",
-                "queries_train_added", "queries_train_more")}
+                "queries_train_added", "queries_train_more"),
+        "wbmix": ("templates_train", "queries_train", "queries_train_wb")}
 # name -> (model, extra training keys): the local variants, all chosen among on validation
 LOCAL = {"lite0": ("lite0", []),
          "lite0-grouped": ("lite0", ["batch_objects=8"]),
@@ -69,33 +72,37 @@ def render_stages(args, out: Path, jobs: Stages) -> dict:
     py, render = sys.executable, ROOT / "scripts" / "render.py"
     common = ["--models", "training:all", "--size", SIZE, "--quiet"]
     names = ("templates_val", "queries_val", "templates_train", "queries_train",
-             "templates_train_added", "queries_train_added", "queries_train_more")
+             "templates_train_added", "queries_train_added", "queries_train_more",
+             "queries_train_wb")
     f = {k: out / f"{k}.h5" for k in names}
     val = ids(SPLIT["val"])
     first = ids(o for o in SPLIT["train"] if o < ADDED_FROM)
     added = ids(o for o in SPLIT["train"] if o >= ADDED_FROM)
     level2 = ["--preset", "custom", "--level", "2", "--hemisphere", "upper"]
     scenes = ["--mode", "queries", "--num-queries"]
-    jobs.run("templates of the validation objects (301 views)",
-             [py, render, *common, "--obj-ids", val, "--preset", "lm", "--resume", "--out",
-              f["templates_val"]], f["templates_val"])
-    jobs.run("validation scenes (occluded)",
-             [py, render, *common, "--obj-ids", val, *scenes, args.val_queries, "--scene-seed",
-              "2", "--set-query", "photo_pool=val", "--resume", "--out", f["queries_val"]],
-             f["queries_val"])
+    if not args.val_bank:  # the in-family validation set, unless another is given
+        jobs.run("templates of the validation objects (301 views)",
+                 [py, render, *common, "--obj-ids", val, "--preset", "lm", "--resume", "--out",
+                  f["templates_val"]], f["templates_val"])
+        jobs.run("validation scenes (occluded)",
+                 [py, render, *common, "--obj-ids", val, *scenes, args.val_queries, "--scene-seed",
+                  "2", "--set-query", "photo_pool=val", "--resume", "--out", f["queries_val"]],
+                 f["queries_val"])
     for key, objs, title in (("templates_train", first, "the first training objects"),
                              ("templates_train_added", added, "the added training objects")):
         if key in DATA[args.data]:
             jobs.run(f"templates of {title} (level 2, 71 views)",
                      [py, render, *common, "--obj-ids", objs, *level2, "--resume", "--out",
                       f[key]], f[key])
-    for key, objs, n, seed in (("queries_train", first, args.train_queries, "10"),
-                               ("queries_train_added", added, args.added_queries, "10"),
-                               ("queries_train_more", first, args.train_queries, "11")):
+    for key, objs, n, seed, engine in (
+            ("queries_train", first, args.train_queries, "10", []),
+            ("queries_train_added", added, args.added_queries, "10", []),
+            ("queries_train_more", first, args.train_queries, "11", []),
+            ("queries_train_wb", first, args.wb_queries, "12", ["--engine", "workbench"])):
         if key in DATA[args.data]:
             jobs.run(f"training scenes ({key}, occluded)",
                      [py, render, *common, "--obj-ids", objs, *scenes, n, "--scene-seed", seed,
-                      "--resume", "--out", f[key]], f[key])
+                      *engine, "--resume", "--out", f[key]], f[key])
     return f
 
 
@@ -103,10 +110,13 @@ def train_stages(args, out: Path, f: dict, jobs: Stages) -> dict:
     """The local variants and the global network (lite0-global) for every lr; the frozen
     features (lite0-raw) and the untrained head as the floors. Returns name -> run folders."""
     used = DATA[args.data]
+    val_t, val_q = [f["templates_val"]], [f["queries_val"]]
+    if args.val_bank:  # another validation set (e.g. the out-of-family objects)
+        val_t, val_q = [args.val_bank], args.val_query_banks.split(",")
     train = [sys.executable, "-m", "matcher.train", "--templates",
-             *(f[k] for k in used if k.startswith("templates")), "--val-templates",
-             f["templates_val"], "--queries", *(f[k] for k in used if k.startswith("queries")),
-             "--val-queries", f["queries_val"]]
+             *(f[k] for k in used if k.startswith("templates")), "--val-templates", *val_t,
+             "--queries", *(f[k] for k in used if k.startswith("queries")),
+             "--val-queries", *val_q]
     fit = ["batch_size=64", "warmup_iters=20", "augment=true", "augment_versions=2",
            "trunk_cache_gb=12", "amp=true", "max_positive_deg=10", "seed=0",
            "tensorboard=false", "progress=false"]
@@ -115,7 +125,8 @@ def train_stages(args, out: Path, f: dict, jobs: Stages) -> dict:
     cache = {m: f"trunk_cache_file={out}/trunk_cache{x}.safetensors" for m, x in suffix.items()}
     jobs = [("local", name, *LOCAL[name], lr) for name in args.local.split(",")
             for lr in args.lrs.split(",")]
-    jobs += [("global", "global", "lite0-global", [], lr) for lr in args.global_lrs.split(",")]
+    jobs += [("global", "global", "lite0-global", [], lr)
+             for lr in args.global_lrs.split(",") if lr]
     runs: dict = {}
     for kind, name, model, extra, lr in jobs:
         run = out / f"run_{name}_lr{lr}"
@@ -149,16 +160,26 @@ def main(argv=None) -> int:
                     help="scenes per first training object and scene seed (10 and 11)")
     ap.add_argument("--added-queries", default="20", help="scenes per added training object")
     ap.add_argument("--val-queries", default="20", help="scenes per validation object")
+    ap.add_argument("--wb-queries", default="10",
+                    help="Workbench scenes per first training object (--data wbmix)")
+    ap.add_argument("--val-bank", metavar="BANK.h5",
+                    help="choose on this validation bank instead of the in-family one "
+                         "(with --val-query-banks), e.g. out/unseen/val/t_lm.h5")
+    ap.add_argument("--val-query-banks", metavar="A.h5,B.h5",
+                    help="the query banks searched against --val-bank (comma-separated)")
     ap.add_argument("--epochs", default="15")
     ap.add_argument("--data", default="first", choices=sorted(DATA),
                     help="training banks: first (the shipped model's) or all (second round)")
     ap.add_argument("--local", default="lite0",
                     help=f"local variants to train (val picks): {', '.join(LOCAL)}")
     ap.add_argument("--lrs", default="1e-3,3e-3", help="learning rates of the local variants")
-    ap.add_argument("--global-lrs", default="1e-3", help="learning rates of lite0-global")
+    ap.add_argument("--global-lrs", default="1e-3",
+                    help="learning rates of lite0-global ('' for none)")
     ap.add_argument("--export", metavar="NAME", nargs="?", const="lite0-occlusion",
                     help="copy the chosen local checkpoint to matcher/pretrained/NAME")
     args = ap.parse_args(argv)
+    if bool(args.val_bank) != bool(args.val_query_banks):
+        ap.error("--val-bank and --val-query-banks go together")
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     jobs = Stages(ROOT, log_file=out / "pipeline_log.json")  # written after every stage
