@@ -9,7 +9,7 @@
 # 67.3 +- 3.2 % with them (12 queries gained, 7 lost).
 set -euo pipefail
 D=${1:-out/predict_validation}
-VAL=1300,1301,1302,2950,2951,2952,2953,2954,2955,2956,2957  # datasets/training_objects.json
+VAL=1300,1301,1302,2950,2951,2952,2953,2954,2955,2956,2957  # posekit/datasets/training_objects.json
 mkdir -p "$D"
 [ -f "$D/t_l2_ip36.h5" ] || python scripts/render.py --models training:all --obj-ids $VAL \
   --size 224 --quiet --preset custom --level 2 --hemisphere upper --inplane-steps 36 \

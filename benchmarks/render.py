@@ -36,7 +36,7 @@ PSNR_TARGET = 35.0
 
 
 def _views(n: int) -> list[int]:
-    from template_bank.sphere import get_preset
+    from posekit.geometry.sphere import get_preset
 
     total = len(get_preset("lm"))
     return np.linspace(0, total - 1, n).astype(int).tolist()
@@ -46,7 +46,7 @@ def _renderer(spec: dict):
     from blender_templates.config import make_config
     from blender_templates.render import Renderer
     from blender_templates.sources import discover
-    from template_bank.crops import template_K
+    from posekit.geometry.crops import template_K
 
     size = spec["size"]
     renderer = Renderer(make_config({"engine": spec["engine"], "size_px": size,
@@ -59,7 +59,7 @@ def _renderer(spec: dict):
 def worker_render(spec: dict) -> dict:
     """Render spec["views"] (after a warm-up) and return timings, memory and images."""
     from blender_templates.outputs import finalize
-    from template_bank.sphere import get_preset
+    from posekit.geometry.sphere import get_preset
 
     views = get_preset("lm").views()
     renderer = _renderer(spec)
@@ -83,7 +83,7 @@ def worker_bank(spec: dict) -> dict:
     from blender_templates.config import make_config
     from blender_templates.job import Job, run_job
     from blender_templates.sources import discover
-    from template_bank.sphere import ViewpointSpec
+    from posekit.geometry.sphere import ViewpointSpec
 
     vp = ViewpointSpec(**spec["viewpoints"])
     job = Job(discover(spec["models"], spec["obj_ids"]), vp, Path(spec["out"]),

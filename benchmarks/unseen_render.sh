@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Render the out-of-family sets (datasets/unseen_objects.json) in both crop regimes:
+# Render the out-of-family sets (posekit/datasets/unseen_objects.json) in both crop regimes:
 #   A "aligned": 301 LINEMOD templates per object (no in-plane angles) against virtual-box
 #     crops with no roll (the paper's protocol, as matcher.prepare's align_up gives);
 #   B "box": level-2 upper-hemisphere templates x 36 in-plane angles, box-cropped as
@@ -11,7 +11,7 @@
 # training scenes instead of the other objects) and q_plain (the training scenes' default
 # settings: visibility >= 30 %, mild light and augmentations, procedural distractors).
 # "family-val" renders the shipped model's in-family validation objects (the pretrained_split
-# of datasets/training_objects.json) the same way, plus their original rolled scenes
+# of posekit/datasets/training_objects.json) the same way, plus their original rolled scenes
 # (q_rolled: virtual-box crops rolled by up to 15 deg, default scene settings), for the
 # side-by-side table.
 # Every scene set also comes as full frames (frames/, a BOP folder; see below).
@@ -21,9 +21,9 @@ set -euo pipefail
 SET=${1:?usage: unseen_render.sh val|test|family-val [OUT]}
 D=${2:-out/unseen}/$SET
 if [ "$SET" = family-val ]; then
-  FILE=datasets/training_objects.json; KEY=pretrained_split; PART=val; MODELS=training:all
+  FILE=posekit/datasets/training_objects.json; KEY=pretrained_split; PART=val; MODELS=training:all
 else
-  FILE=datasets/unseen_objects.json; KEY=split; PART=$SET; MODELS=training:$FILE
+  FILE=posekit/datasets/unseen_objects.json; KEY=split; PART=$SET; MODELS=training:$FILE
 fi
 IDS=$(python -c "import json,sys; print(','.join(map(str, json.load(open(sys.argv[1]))[sys.argv[2]][sys.argv[3]])))" "$FILE" "$KEY" "$PART")
 MF=(--models "$MODELS" --obj-ids "$IDS" --quiet)  # full frames: no crop size

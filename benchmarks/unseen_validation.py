@@ -1,5 +1,5 @@
-"""Networks compared on the out-of-family objects (``datasets/unseen_objects.json``), in both
-crop regimes, with a delta sweep: the table every choice of the shipped model is made on.
+"""Networks compared on the out-of-family objects (``posekit/datasets/unseen_objects.json``),
+in both crop regimes, with a delta sweep: the table every choice of the shipped model is made on.
 
     bash benchmarks/unseen_render.sh val                      # the banks (out/unseen/val)
     python benchmarks/unseen_validation.py --set val --out out/unseen_eval \\

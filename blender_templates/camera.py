@@ -14,7 +14,7 @@ Workbench) with ``sensor_fit = 'HORIZONTAL'`` gives, for an image of W x H pixel
       shift_x = ((W - 1) / 2 - cx) / W,    shift_y = (cy - (H - 1) / 2) * (asp_y / asp_x) / W.
 
 A template crop (``cx = cy = (size - 1) / 2``) has zero shift. The pose is applied as the
-camera's ``matrix_world`` from :func:`template_bank.poses.blender_camera_matrix_world` with the
+camera's ``matrix_world`` from :func:`posekit.geometry.poses.blender_camera_matrix_world` with the
 object at the world origin (world frame = object frame) and the scene in metres.
 """
 
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from template_bank.poses import blender_camera_matrix_world
+from posekit.geometry.poses import blender_camera_matrix_world
 
 MM_TO_SCENE = 1e-3  # the Blender scene is in metres; poses and meshes are in mm
 SENSOR_WIDTH_MM = 36.0  # arbitrary: only lens / sensor_width matters

@@ -18,9 +18,9 @@ import sys
 import traceback
 from pathlib import Path
 
+from posekit.geometry.sphere import HEMISPHERES
 from template_bank.exceptions import DiskFullError
 from template_bank.inputs import unwritable
-from template_bank.sphere import HEMISPHERES
 
 from . import argcheck, interrupt
 from .errors import EXIT_OK, EXIT_RUNTIME, InputError, TemplateRenderError
@@ -222,7 +222,7 @@ def _overrides(args, from_file: dict) -> dict:
 
 
 def _viewpoints(args):
-    from template_bank.sphere import ViewpointSpec, get_preset
+    from posekit.geometry.sphere import ViewpointSpec, get_preset
 
     custom = {"level": args.level, "hemisphere": args.hemisphere,
               "inplane_steps": args.inplane_steps, "distance_mm": args.distance_mm}

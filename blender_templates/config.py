@@ -1,7 +1,7 @@
 """Rendering configuration: a commented default dict, merged with user overrides.
 
 Every key is listed here with its unit; :func:`make_config` refuses unknown keys (with the
-closest known names) and values of the wrong type (``template_bank.config_merge``, the merger
+closest known names) and values of the wrong type (``posekit.config_merge``, the merger
 of matcher.train as well), so a typo never silently falls back to a default. The merged config
 is stored in the bank (``/meta/config``) and compared on ``--resume``.
 Units: lengths in mm, angles in degrees, light energy in W (Blender point-light Watts, for the
@@ -10,7 +10,7 @@ metre-scale scene this package builds), colours linear RGB in [0, 1].
 
 from __future__ import annotations
 
-from template_bank.config_merge import merge_config
+from posekit.config_merge import merge_config
 
 # LINEMOD camera (BOP lm), used by full-frame renders unless K is given.
 LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]

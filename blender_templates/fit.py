@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from template_bank.sphere import TemplateViews
+from posekit.geometry.sphere import TemplateViews
 
 from .errors import InputError
 from .geometry import FitReport, check_fit

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from template_bank.sphere import icosphere
+from posekit.geometry.sphere import icosphere
 
 
 def diameter(vertices: np.ndarray) -> float:

@@ -1,7 +1,7 @@
 """In-plane rotations of a rendered template, with OpenCV (``cv2.warpPerspective``).
 
 A template at in-plane angle theta (the image rotated counter-clockwise as displayed by theta
-about the principal point; pose ``R' = Rz(-theta) @ R``, see ``template_bank.poses``) is the
+about the principal point; pose ``R' = Rz(-theta) @ R``, see ``posekit.geometry.poses``) is the
 base (theta = 0) render rotated about the principal point. The three lights are fixed in the
 frame of the base view's camera, so lighting turns with the image, as in the reference, which
 rotated its renders; ``--inplane render`` reproduces this by rolling the light rig with the
@@ -12,7 +12,7 @@ image, the base is rendered on a larger *canvas* (same focal length, principal p
 the padding) that contains the output frame rotated by any angle (:func:`canvas_for`).
 
 Pixel centres: integer pixel (u, v) has its centre at (u, v) px, pixel (0, 0) covers
-[-0.5, 0.5] x [-0.5, 0.5] (OpenCV / BOP, ``template_bank.poses``); the rotation is about the
+[-0.5, 0.5] x [-0.5, 0.5] (OpenCV / BOP, ``posekit.geometry.poses``); the rotation is about the
 principal point ``K[:2, 2]`` in these coordinates. Each output pixel centre is mapped back into
 the canvas (inverse mapping) and the canvas is sampled there:
 

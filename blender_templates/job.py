@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
+from posekit.geometry.crops import template_K
+from posekit.geometry.pose_error import view_dir_from_pose
+from posekit.geometry.poses import apply_inplane
+from posekit.geometry.sphere import TemplateViews, ViewpointSpec
 from template_bank import BankError, BankWriter
-from template_bank.crops import template_K
-from template_bank.pose_error import view_dir_from_pose
-from template_bank.poses import apply_inplane
-from template_bank.sphere import TemplateViews, ViewpointSpec
 
 from . import __version__, fit, inplane, interrupt
 from .errors import InputError

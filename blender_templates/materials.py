@@ -4,7 +4,7 @@ As in the reference: LINEMOD meshes carry vertex colours (sRGB bytes in the PLY,
 Blender), T-LESS meshes get a grey 0.4 principled material. Meshes imported with their own
 textured materials (OBJ + MTL, glTF) keep them.
 
-Training objects may name an ``appearance`` (``datasets/training_objects.json``:
+Training objects may name an ``appearance`` (``posekit/datasets/training_objects.json``:
 varied appearance so that a network trained on them meets colours, textures and gloss it has
 not seen): ``appearance_material`` builds it. Kinds and keys (colours linear RGB in [0, 1],
 ``scale`` in texture repeats per metre of the object frame, ``metallic`` / ``roughness`` in

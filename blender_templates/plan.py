@@ -2,7 +2,7 @@
 rows a resumed bank already holds (numpy only).
 
 The global template list is object-major, then the viewpoint order of
-``template_bank.sphere.TemplateViews`` (view-major, in-plane minor). It is cut into
+``posekit.geometry.sphere.TemplateViews`` (view-major, in-plane minor). It is cut into
 ``num_shards`` contiguous chunks at base-view boundaries (all in-plane variants of a view stay
 in one shard, so ``--inplane rotate`` renders each base view once), balanced by template count:
 concatenating the shards in order gives the global list, and each object's rows stay
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from template_bank.sphere import TemplateViews
+from posekit.geometry.sphere import TemplateViews
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from template_bank.config_merge import merge_config
+from posekit.config_merge import merge_config
 
 from . import procedural
 from .errors import InputError

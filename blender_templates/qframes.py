@@ -11,7 +11,7 @@ on the whole frame, as a camera's blur, noise and JPEG do; ``prepare`` then resa
 from it. A crop scene renders the crop camera directly instead (sharp at 224 px whatever the
 distance), which is the difference these frames exist to measure.
 
-Layout (``template_bank.bop_write``; BOP's format):
+Layout (``posekit.bop.write``; BOP's format):
 - ``DIR/models/models_info.json`` (diameter, bounding box, symmetries, mm) and
   ``DIR/models/obj_OBJID:06d.ply`` (the rendered mesh's vertices and triangles, mm);
 - ``DIR/test/OBJID:06d/``: one scene per object, image id = query index, one annotated
@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from template_bank.bop_io import read_json
-from template_bank.bop_write import (
+from posekit.bop.io import read_json
+from posekit.bop.write import (
     camera_entry,
     gt_entry,
     gt_info_entry,

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from template_bank.crops import bbox_crop, virtual_box_crop
-from template_bank.poses import apply_inplane, look_at, project, transform
+from posekit.geometry.crops import bbox_crop, virtual_box_crop
+from posekit.geometry.poses import apply_inplane, look_at, project, transform
 
 from .config import LINEMOD_K
 

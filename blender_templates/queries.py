@@ -3,9 +3,10 @@ query crops with ground truth, written as a ``template_bank`` query set (kind "q
 
 Each scene (one query): the target at a random viewpoint (upper hemisphere by default) and
 distance, seen by a source camera (LINEMOD K) with random roll and off-centre position; the
-query crop is the LINEMOD virtual-box crop of that pose (``template_bank.crops.virtual_box_crop``,
-up-aligned), turned by a random in-plane angle and jittered (principal point shift and scale), or
-the T-LESS bounding-box crop (``bbox_crop`` of the projected mesh's box, jittered) with
+query crop is the LINEMOD virtual-box crop of that pose
+(``posekit.geometry.crops.virtual_box_crop``, up-aligned), turned by a random in-plane angle
+and jittered (principal point shift and scale), or the T-LESS bounding-box crop (``bbox_crop`` of
+the projected mesh's box, jittered) with
 ``crop="bbox"``. The renderer's camera *is* the crop camera (K = the crop's K, pose = the crop
 frame pose), which is exactly what the real photo cropped with H would show.
 
@@ -47,9 +48,9 @@ from pathlib import Path
 
 import numpy as np
 
+from posekit.geometry.pose_error import view_dir_from_pose
+from posekit.geometry.poses import project, transform
 from template_bank import BankError, BankWriter
-from template_bank.pose_error import view_dir_from_pose
-from template_bank.poses import project, transform
 from template_bank.schema import CROP_TRUNCATED, DEFAULT_DEPTH_SCALE_MM
 
 from . import __version__

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from template_bank.poses import project, transform
+from posekit.geometry.poses import project, transform
 
 from . import camera, interrupt, meshes
 from . import scene as scn

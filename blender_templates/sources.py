@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from template_bank.bop_io import BopFormatError, read_models_info
+from posekit.bop.io import BopFormatError, read_models_info
 
 from .errors import InputError
 from .mesh_source import MeshSource

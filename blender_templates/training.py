@@ -1,5 +1,5 @@
-"""The training object set (``datasets/training_objects.json``) and the guard that keeps test
-objects out of training data (no bpy).
+"""The training object set (``posekit/datasets/training_objects.json``) and the guard that
+keeps test objects out of training data (no bpy).
 
 ``--models training:all`` (or ``training:procedural``, ``training:builtin``, ``training:pip``,
 or ``training:PATH.json``) names the set's objects; entries from pip packages that are not
@@ -19,11 +19,13 @@ import json
 import sys
 from pathlib import Path
 
+from posekit.datasets import data_file
+
 from .errors import InputError
 from .mesh_source import MeshSource
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SET = ROOT / "datasets" / "training_objects.json"
+DEFAULT_SET = data_file("training_objects.json")
 TEST_DATASETS = ("lm", "lmo", "linemod", "tless")
 GROUPS = {"all": None, "procedural": ("procedural",), "builtin": ("builtin",),
           "pip": ("pip",)}
@@ -51,7 +53,7 @@ def refuse_test_objects(sources: list[MeshSource], what: str = "training data") 
         if is_test_object(s):
             raise InputError(f"{s.label} is a test object (LINEMOD / O-LM / T-LESS models "
                              f"folder): it must not be used for {what}; use --models "
-                             f"training:all (datasets/training_objects.json)")
+                             f"training:all (posekit/datasets/training_objects.json)")
 
 
 def load_set(path: Path = DEFAULT_SET) -> dict:

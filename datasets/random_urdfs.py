@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from posekit.datasets import data_file
+
 HERE = Path(__file__).resolve().parent
 BROKEN = {168}  # 168.obj has 35 vertices with NaN coordinates: refused by the renderer
 TRAIN_SHAPES = [s for s in range(2, 202) if s not in BROKEN]
@@ -71,7 +73,7 @@ def entry(shape: int, role: str, rng) -> dict:
 
 
 def main() -> None:
-    path = HERE / "training_objects.json"
+    path = data_file("training_objects.json")
     data = json.loads(path.read_text())
     keep = [o for o in data["objects"] if not 2000 <= o["obj_id"] < 3000]
     new = [entry(s, "training object of the shipped model", np.random.default_rng(s))

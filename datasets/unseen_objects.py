@@ -1,6 +1,6 @@
 """Write ``unseen_objects.json``: realistic CAD models outside the training families.
 
-    python datasets/unseen_objects.py          # rewrites datasets/unseen_objects.json
+    python datasets/unseen_objects.py          # rewrites posekit/datasets/unseen_objects.json
 
 The shipped model's training objects are procedural shapes and pybullet ``random_urdfs``
 blobs; a user's objects are household items and machine parts. Validation and test objects
@@ -20,13 +20,15 @@ its texture), re-centred on its bounding box and scaled to a 145-180 mm diagonal
 of the training objects and inside LINEMOD's 200 mm virtual box. ``robosuite`` is read from
 its wheel's files (found by import spec, never imported), so ``pip install --no-deps
 robosuite==1.5.2`` is enough; its Python dependencies (MuJoCo, ...) are not needed.
-Rendered with ``--models training:datasets/unseen_objects.json``.
+Rendered with ``--models training:posekit/datasets/unseen_objects.json``.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+
+from posekit.datasets import data_file
 
 HERE = Path(__file__).resolve().parent
 ROBOSUITE = {"install": "pip install --no-deps robosuite==1.5.2",
@@ -94,4 +96,4 @@ def build() -> dict:
 
 
 if __name__ == "__main__":
-    (HERE / "unseen_objects.json").write_text(json.dumps(build(), indent=1) + "\n")
+    data_file("unseen_objects.json").write_text(json.dumps(build(), indent=1) + "\n")

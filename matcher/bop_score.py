@@ -194,7 +194,7 @@ def _summary(hits, n_targets, n_results: int, names: list[str]) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from template_bank.bop_io import BopFormatError, PlyError
+    from posekit.bop.io import BopFormatError, PlyError
 
     try:
         if not 0 <= args.visib_gt_min <= 1:

@@ -38,8 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from template_bank.config_merge import merge_config
-from template_bank.pose_error import geodesic_deg
+from posekit.config_merge import merge_config
+from posekit.geometry.pose_error import geodesic_deg
 
 DEFAULTS: dict = {
     "top_k": 5,  # templates refined per query: the search's best k (each a hypothesis)
@@ -255,7 +255,7 @@ class Refiner:
         """The template of ``row``'s object nearest the pose: by rotation (in-plane included)
         when the object has in-plane variants, else by viewing direction (features are not
         invariant to the in-plane angle; a bank without variants has one per view)."""
-        from template_bank.pose_error import view_dir_from_pose
+        from posekit.geometry.pose_error import view_dir_from_pose
 
         tt = self.templates
         rows = np.flatnonzero(tt.obj == tt.obj[row])

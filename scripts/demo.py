@@ -14,7 +14,7 @@ finished stage is skipped when the job runs again, so an interrupted job resumes
    poses are scored against the ground truth (Acc15, MSPD) and drawn on the photos. Skipped,
    with a line, when the BOP sample is absent.
 2. **Objects never seen in training, occluded.** The three test objects of
-   ``datasets/training_objects.json``'s ``demo_split`` (L-block, dumbbell, bunny): 71
+   ``posekit/datasets/training_objects.json``'s ``demo_split`` (L-block, dumbbell, bunny): 71
    upper-hemisphere templates each at 224 px (the LINEMOD protocol's 301 take 4x the render
    time) and ``--queries`` occluded scenes each (held-out backgrounds), scored
    by ``matcher.eval`` with the ablations, for the shipped model and its frozen trunk (no head:
@@ -42,10 +42,11 @@ import time
 from pathlib import Path
 
 from matcher.stages import Stages
+from posekit.datasets import load_json
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SPLIT = json.loads((ROOT / "datasets" / "training_objects.json").read_text())["demo_split"]
+SPLIT = load_json("training_objects.json")["demo_split"]
 PHOTOS = {"lm": (6, [0, 32, 500]), "lmo": (2, [3])}  # split: (scene, image ids)
 PHOTO_OBJECTS = (5, 6)  # the can and the cat: bop_mini's objects with CAD models
 FROZEN = ("lite0-raw7", "0.1")  # the frozen-trunk baseline and its delta (validation's choice)

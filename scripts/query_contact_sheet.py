@@ -6,7 +6,7 @@
 
 For every query (up to ``--max``, spread over the objects) the sheet shows: the query crop |
 its visible mask (white) over the full mask (grey) | the nearest template of the same object by
-viewing direction (``template_bank.sphere.nearest_view`` on ``view_dir``) from the matching bank
+viewing direction (``posekit.geometry.sphere.nearest_view`` on ``view_dir``) from the matching bank
 (e.g. ``scripts/render.py --models training:all --preset lm``), with obj_id, visib_fract, the
 angle to the template's view and the query's in-plane angle written below. The pairs must show
 the same viewpoint (up to the query's small in-plane angle). Also writes ``OUT.json`` with the
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 import template_bank as tb
-from template_bank.sphere import nearest_view
+from posekit.geometry.sphere import nearest_view
 
 
 def _resize(img: np.ndarray, size: int) -> np.ndarray:

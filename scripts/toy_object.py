@@ -11,7 +11,7 @@ to check a set-up, never to measure a network. Writes under ``--out``:
 
 - ``bank.h5``: the template bank (kind ``templates``): the upper-hemisphere views of icosphere
   ``--level`` times ``--inplane-steps`` in-plane angles, 400 mm away, seen through the 0.2 m
-  virtual-box crop camera at ``--size`` px (``template_bank.crops.template_K``), as
+  virtual-box crop camera at ``--size`` px (``posekit.geometry.crops.template_K``), as
   ``scripts/render.py`` renders them;
 - ``queries.h5`` (with ``--queries N``): N occluded crops per object at random views (up to 15
   deg of roll, a grey occluder over up to 40 % of the box, a blocky background), kind
@@ -38,12 +38,12 @@ import numpy as np
 
 import template_bank as tb
 from matcher.data.raster import render_depth_mm
-from template_bank import bop_write
-from template_bank.crops import mask_box, template_K
+from posekit.bop import write as bop_write
+from posekit.geometry.crops import mask_box, template_K
+from posekit.geometry.poses import apply_inplane, look_at
+from posekit.geometry.sphere import ViewpointSpec
 from template_bank.h5util import sha256_file
-from template_bank.poses import apply_inplane, look_at
 from template_bank.schema import FIELDS_BY_NAME
-from template_bank.sphere import ViewpointSpec
 
 SIZES_MM = [(80, 50, 30), (60, 40, 70), (100, 30, 30), (45, 45, 90), (70, 70, 25)]
 FACE_COLOURS = np.array([[230, 60, 50], [60, 170, 70], [50, 90, 220], [240, 200, 40],

@@ -6,7 +6,7 @@
     python scripts/train_pretrained.py --out out/round2 --data all \
         --local lite0-grouped,lite0-ft16-grouped --lrs 1e-3
 
-Three disjoint object sets (``datasets/training_objects.json`` ``pretrained_split``):
+Three disjoint object sets (``posekit/datasets/training_objects.json`` ``pretrained_split``):
 
 * training: the demo's 20 training objects + pybullet random_urdfs shapes with randomized
   appearance (``datasets/random_urdfs.py``); templates on the level-2 upper hemisphere (71
@@ -36,7 +36,6 @@ written by hand from the measured tables).
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import time
@@ -45,9 +44,10 @@ from pathlib import Path
 from training_comparison import ids, select  # scripts/ is on sys.path when run
 
 from matcher.stages import Stages
+from posekit.datasets import load_json
 
 ROOT = Path(__file__).resolve().parents[1]
-SPLIT = json.loads((ROOT / "datasets" / "training_objects.json").read_text())["pretrained_split"]
+SPLIT = load_json("training_objects.json")["pretrained_split"]
 SIZE = "224"
 
 

@@ -3,7 +3,8 @@ choice on validation objects, test objects scored once (about 35 minutes on 2 CP
 
     python scripts/training_comparison.py --out out/compare
 
-Nothing is downloaded: the objects are the project's own (``datasets/training_objects.json``:
+Nothing is downloaded: the objects are the project's own
+(``posekit/datasets/training_objects.json``:
 procedural textured shapes, Blender's Suzanne and meshes inside the pybullet wheel), in three
 disjoint sets (the file's ``demo_split``):
 
@@ -44,9 +45,10 @@ import time
 from pathlib import Path
 
 from matcher.stages import Stages
+from posekit.datasets import load_json
 
 ROOT = Path(__file__).resolve().parents[1]
-SPLIT = json.loads((ROOT / "datasets" / "training_objects.json").read_text())["demo_split"]
+SPLIT = load_json("training_objects.json")["demo_split"]
 SIZE = "64"
 NETWORKS = (("local", "base"), ("global", "base-global"))
 

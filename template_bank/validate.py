@@ -13,12 +13,13 @@ import os
 import h5py
 import numpy as np
 
+from posekit.geometry.sphere import icosphere, view_directions
+
 from . import schema
 from .exceptions import BankError, ValidationError
 from .h5util import first_duplicate, read_str_column, row_chunks
 from .header import read_header
 from .objects import OBJECT_COLUMNS_REQUIRED, symmetry_problem
-from .sphere import icosphere, view_directions
 
 BLOCK = 256  # rows per block for image checks
 ROT_ATOL = 1e-5

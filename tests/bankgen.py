@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from posekit.geometry.sphere import ViewpointSpec
 from template_bank import ObjectInfo
-from template_bank.sphere import ViewpointSpec
 
 
 def crop_K(size: int, distance_mm: float = 400.0, side_mm: float = 200.0) -> np.ndarray:

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import template_bank as tb
-from template_bank.poses import random_rotations
+from posekit.geometry.poses import random_rotations
 
 
 @pytest.fixture

@@ -23,8 +23,8 @@ from matcher.data.bop import (
 )
 from matcher.data.query_rows import bop_silhouette
 from matcher.data.raster import render_silhouette
-from template_bank.bop_io import BopFormatError, PlyError, read_models_info, read_ply
-from template_bank.dataset_defs import load_dataset_def
+from posekit.bop.io import BopFormatError, PlyError, read_models_info, read_ply
+from posekit.datasets import load_dataset_def
 
 
 @pytest.fixture

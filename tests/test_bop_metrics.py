@@ -17,7 +17,7 @@ from matcher.evaluation.bop_metrics import (
     mssd,
     recall,
 )
-from template_bank.pose_error import axis_angle_matrix
+from posekit.geometry.pose_error import axis_angle_matrix
 
 
 def _rot(axis, deg) -> np.ndarray:

@@ -15,7 +15,7 @@ from matcher.bop_score import main
 from matcher.data.bop import BopScene
 from matcher.evaluation.bop_metrics import MSPD_THRESHOLDS_PX, MSSD_TAUS
 from matcher.prediction.results import ResultRow, save_results_csv
-from template_bank.bop_io import read_models_info
+from posekit.bop.io import read_models_info
 
 pytestmark = [pytest.mark.render, needs_bpy]
 FRAME = ["--full-frame", "--K", "286,286.2,162.4,121", "--frame-size", "320,240"]

@@ -1,4 +1,4 @@
-"""BOP writers (``template_bank.bop_write``) read back by independent readers: PNG by Pillow,
+"""BOP writers (``posekit.bop.write``) read back by independent readers: PNG by Pillow,
 PLY and models_info by the project's BOP readers; gt_info numbers against counted masks."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from template_bank.bop_io import read_models_info, read_ply
-from template_bank.bop_write import (
+from posekit.bop.io import read_models_info, read_ply
+from posekit.bop.write import (
     gt_info_entry,
     models_info_entry,
     png_bytes,

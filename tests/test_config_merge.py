@@ -1,8 +1,8 @@
-"""template_bank.config_merge: the one config merger of the renderer and of training."""
+"""posekit.config_merge: the one config merger of the renderer and of training."""
 
 import pytest
 
-from template_bank.config_merge import merge_config
+from posekit.config_merge import merge_config
 
 DEFAULTS = {"samples": 0, "grey": 0.4, "lights": [{"e": 1.0}], "name": "x", "lr": None,
             "flag": False}

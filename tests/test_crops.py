@@ -7,9 +7,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from template_bank.crops import bbox_crop, template_K, virtual_box_crop, warp_points
-from template_bank.poses import apply_inplane, look_at, project, random_rotations, rot_z, transform
-from template_bank.sphere import get_preset, icosphere, select_views
+from posekit.geometry.crops import bbox_crop, template_K, virtual_box_crop, warp_points
+from posekit.geometry.poses import (
+    apply_inplane,
+    look_at,
+    project,
+    random_rotations,
+    rot_z,
+    transform,
+)
+from posekit.geometry.sphere import get_preset, icosphere, select_views
 
 K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 seeds = st.integers(0, 2**32 - 1)
@@ -182,7 +189,7 @@ def test_warp_points_shapes():
 
 def test_mask_box_is_the_bop_box_and_the_pose_box_its_pixel_edges():
     from matcher.evaluation.pose import bbox_of_mask
-    from template_bank.crops import mask_box
+    from posekit.geometry.crops import mask_box
 
     m = np.zeros((6, 10), np.uint8)
     m[1:4, 2:8] = 1  # pixels x 2..7, y 1..3

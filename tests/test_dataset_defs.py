@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from template_bank.dataset_defs import load_dataset_def
+from posekit.datasets import load_dataset_def
+from template_bank import ObjectInfo
 
 
 def test_linemod_objects_and_splits_match_the_paper():
@@ -24,9 +25,10 @@ def test_linemod_objects_and_splits_match_the_paper():
 
 def test_symmetric_objects_are_eggbox_and_glue_only():
     lm = load_dataset_def("lm")
-    symmetric = [lm.objects[i]["name"] for i in lm.object_ids if lm.object_info(i).is_symmetric]
+    symmetric = [lm.objects[i]["name"] for i in lm.object_ids
+                 if ObjectInfo(**lm.object_fields(i)).is_symmetric]
     assert symmetric == ["eggbox", "glue"]
-    axis = lm.object_info(10).symmetry["symmetries_continuous"][0]["axis"]
+    axis = lm.object_fields(10)["symmetry"]["symmetries_continuous"][0]["axis"]
     assert axis == [0, 0, 1]
 
 

@@ -262,7 +262,7 @@ def test_ground_truth_template_matches_the_inplane_variant():
     from types import SimpleNamespace
 
     from matcher.evaluation.evaluator import Evaluation
-    from template_bank.poses import look_at, rot_z
+    from posekit.geometry.poses import look_at, rot_z
 
     R0, _ = look_at(np.array([0.0, 0.0, 1.0]))
     R1, _ = look_at(np.array([0.0, np.sin(0.3), np.cos(0.3)]))

@@ -23,8 +23,8 @@ from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
 from matcher.evaluation.metrics import summarize  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
+from posekit.geometry.poses import apply_inplane  # noqa: E402
 from template_bank import save_bank  # noqa: E402
-from template_bank.poses import apply_inplane  # noqa: E402
 
 SIZE = 32
 

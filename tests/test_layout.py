@@ -1,5 +1,6 @@
-"""The package layout rule: template_bank needs only numpy and h5py; the renderer and the matcher
-never import each other."""
+"""The package layout rule: posekit (the shared kernel) needs only numpy and imports no other
+package of the project; template_bank (the contract) only numpy, h5py and posekit; the renderer
+and the matcher never import each other."""
 
 import ast
 import subprocess
@@ -11,11 +12,13 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 STDLIB = set(sys.stdlib_module_names)
 ALLOWED = {
-    "template_bank": {"numpy", "h5py", "template_bank"},
-    "blender_templates": {"numpy", "h5py", "bpy", "mathutils", "template_bank",
+    "posekit": {"numpy", "posekit"},
+    "template_bank": {"numpy", "h5py", "posekit", "template_bank"},
+    "blender_templates": {"numpy", "h5py", "bpy", "mathutils", "posekit", "template_bank",
                           "blender_templates", "tqdm", "ray", "PIL", "cv2",
                           "addon_utils", "bmesh", "_cycles"},  # Blender's own modules
-    "matcher": {"numpy", "h5py", "torch", "torchvision", "template_bank", "matcher", "tqdm",
+    "matcher": {"numpy", "h5py", "torch", "torchvision", "posekit", "template_bank", "matcher",
+                "tqdm",
                 "safetensors", "PIL", "cv2", "matplotlib", "tensorboard",
                 "numba",  # numba: the CPU search kernel (optional, torch fallback)
                 "llvmlite",  # numba's own code generator: the kernel's bf16 bit-cast intrinsic
@@ -45,10 +48,34 @@ def test_imports_respect_the_layout(package):
 
 
 def test_core_import_pulls_in_nothing_else():
-    code = ("import sys, template_bank, template_bank.cli, template_bank.sphere, "
-            "template_bank.crops, template_bank.pose_error, template_bank.dataset_defs; "
+    code = ("import sys, template_bank, template_bank.cli, posekit.geometry.sphere, "
+            "posekit.geometry.crops, posekit.geometry.pose_error, posekit.datasets; "
             "bad = {'torch', 'bpy', 'tqdm', 'matcher', 'blender_templates', 'cv2', 'PIL'} "
             "& set(sys.modules); print(sorted(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_the_shared_kernel_needs_numpy_alone():
+    code = ("import sys, posekit.geometry.poses, posekit.geometry.sphere, posekit.geometry.crops, "
+            "posekit.geometry.pose_error, posekit.geometry.symmetry, posekit.bop.io, "
+            "posekit.bop.write, posekit.datasets, posekit.config_merge; "
+            "bad = {'h5py', 'template_bank', 'torch', 'bpy', 'matcher', 'blender_templates', "
+            "'cv2', 'PIL'} & set(sys.modules); print(sorted(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_dataset_files_are_package_data():
+    """The definitions are read through importlib.resources (an installed wheel finds them)."""
+    import posekit.datasets
+    from posekit.datasets import data_file, load_dataset_def
+
+    assert data_file("lm.json").parent == Path(posekit.datasets.__file__).parent
+    assert load_dataset_def("lmo").name == "lmo"
+    with pytest.raises(ValueError, match="training_objects.json"):
+        data_file("no_such.json")
+    toml = (ROOT / "pyproject.toml").read_text()
+    assert '"posekit.datasets" = ["*.json"]' in toml

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from template_bank.pose_error import (
+from posekit.geometry.pose_error import (
     axis_angle_matrix,
     geodesic_deg,
     rotation_error_sym_deg,
@@ -17,7 +17,7 @@ from template_bank.pose_error import (
     view_error_sym_deg,
     viewpoint_error_deg,
 )
-from template_bank.poses import apply_inplane, is_rotation, look_at, random_rotations, rot_z
+from posekit.geometry.poses import apply_inplane, is_rotation, look_at, random_rotations, rot_z
 
 SYM_Z_CONT = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
 SYM_Z_180 = {"symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from template_bank.poses import (
+from posekit.geometry.poses import (
     apply_inplane,
     blender_camera_matrix_world,
     inplane_image_rotation_2x3,

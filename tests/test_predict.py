@@ -23,9 +23,9 @@ from matcher.prediction.cli import main  # noqa: E402
 from matcher.prediction.inputs import PredictError, parse_K, read_detections  # noqa: E402
 from matcher.prediction.predictor import pose_from_template  # noqa: E402
 from matcher.prediction.results import ResultRow, load_results_csv, save_results_csv  # noqa: E402
+from posekit.geometry.crops import mask_box, ray_rotation, template_K, virtual_box_crop  # noqa: E402
+from posekit.geometry.poses import look_at  # noqa: E402
 from template_bank import Bank  # noqa: E402
-from template_bank.crops import mask_box, ray_rotation, template_K, virtual_box_crop  # noqa: E402
-from template_bank.poses import look_at  # noqa: E402
 
 K_LM = np.array(bopgen.K_LM).reshape(3, 3)
 

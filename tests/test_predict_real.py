@@ -18,7 +18,7 @@ from conftest import SHARED  # noqa: E402
 
 from matcher.prediction.cli import main  # noqa: E402
 from matcher.prediction.results import load_results_csv  # noqa: E402
-from template_bank.pose_error import viewpoint_error_deg  # noqa: E402
+from posekit.geometry.pose_error import viewpoint_error_deg  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.render]
 ROOT = Path(__file__).resolve().parents[1]

@@ -19,8 +19,8 @@ from matcher.data.crop_warp import CropSampler
 from matcher.data.prepare import main
 from matcher.data.query_rows import bop_silhouette
 from matcher.data.raster import render_silhouette
-from template_bank.bop_io import read_ply
-from template_bank.crops import virtual_box_crop
+from posekit.bop.io import read_ply
+from posekit.geometry.crops import virtual_box_crop
 from template_bank.schema import CROP_PADDED, CROP_TRUNCATED
 
 K_TLESS = [1075.65091572, 0.0, 360.0, 0.0, 1073.90347929, 270.0, 0.0, 0.0, 1.0]

@@ -13,8 +13,8 @@ from bopgen import K_LM, R_FRONT, write_models_info, write_png, write_scene
 
 import template_bank as tb
 from matcher.data.prepare import main
-from template_bank.crops import bbox_crop, virtual_box_crop, warp_points
-from template_bank.dataset_defs import definitions_dir, load_definition_file
+from posekit.datasets import definitions_dir, load_definition_file
+from posekit.geometry.crops import bbox_crop, virtual_box_crop, warp_points
 
 K = np.array(K_LM).reshape(3, 3)
 Z_MM = 1000.0

@@ -15,6 +15,7 @@ pytest.importorskip("efficientnet_lite_pytorch")
 import trainbanks  # noqa: E402
 
 from matcher.nets import checkpoint as ckpt  # noqa: E402
+from posekit.datasets import load_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(2)
@@ -31,7 +32,7 @@ def test_the_default_checkpoint_ships_with_its_card():
     rec = json.loads((folder / "config.json").read_text())
     assert rec["model"]["name"] == "lite0" and rec["model"]["input_size"] == 224
     # trained on the training objects only: no validation or test object formed a pair
-    split = json.loads((ROOT / "datasets" / "training_objects.json").read_text())
+    split = load_json("training_objects.json")
     held = set(split["pretrained_split"]["val"]) | set(split["pretrained_split"]["test"])
     assert not held & set(rec["pair_objects"]) and set(rec["val_objects"]) <= held
 

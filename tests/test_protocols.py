@@ -20,8 +20,8 @@ from matcher.data.protocols import (
     split_holdout,
     tless_test_set,
 )
-from template_bank.bop_io import BopFormatError
-from template_bank.dataset_defs import load_dataset_def
+from posekit.bop.io import BopFormatError
+from posekit.datasets import load_dataset_def
 
 SPLITS = ("split1", "split2", "split3")
 # Table 1 of the paper: training, seen LM, seen O-LM, unseen LM, unseen O-LM per split.

@@ -23,8 +23,8 @@ from blender_templates.queries import (
 )
 from blender_templates.sources import discover
 from blender_templates.training import is_test_object, load_set, refuse_test_objects
-from template_bank.crops import virtual_box_crop
-from template_bank.poses import project
+from posekit.geometry.crops import virtual_box_crop
+from posekit.geometry.poses import project
 
 CUBE = np.array([[x, y, z] for x in (-40, 40) for y in (-30, 30) for z in (-20, 20)], float)
 

@@ -16,8 +16,8 @@ from PIL import Image
 from test_render_util import ROOT, needs_bpy, run_render
 
 from matcher.data.bop import BopScene, read_depth_mm, read_mask
+from posekit.bop.io import read_models_info, read_ply
 from template_bank import Bank
-from template_bank.bop_io import read_models_info, read_ply
 
 pytestmark = [pytest.mark.render, needs_bpy]
 # a small camera (LINEMOD's K scaled by 1/4): the frames render in about a second each

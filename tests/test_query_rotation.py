@@ -1,5 +1,5 @@
 """Query in-plane rotations at search time (matcher.search.query_rotation): the image rotation's
-convention against the bank's (template_bank.poses.apply_inplane), option parsing, and an
+convention against the bank's (posekit.geometry.poses.apply_inplane), option parsing, and an
 evaluation whose queries are rolled templates: the right rotation wins and the pose comes back
 in the query's own frame."""
 
@@ -19,8 +19,8 @@ from matcher.search.query_rotation import (  # noqa: E402
     rotate_images,
     unrotate,
 )
+from posekit.geometry.poses import apply_inplane, look_at, project, transform  # noqa: E402
 from template_bank import save_bank  # noqa: E402
-from template_bank.poses import apply_inplane, look_at, project, transform  # noqa: E402
 
 
 def test_parse_rotations():

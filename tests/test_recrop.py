@@ -8,8 +8,8 @@ pytest.importorskip("tqdm")
 import trainbanks  # noqa: E402
 
 from matcher.data.recrop import main  # noqa: E402
+from posekit.geometry.crops import warp_points  # noqa: E402
 from template_bank import Bank, validate_bank  # noqa: E402
-from template_bank.crops import warp_points  # noqa: E402
 
 
 def test_recrop_fills_the_crop_and_keeps_the_geometry(tmp_path):

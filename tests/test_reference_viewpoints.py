@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from template_bank.pose_error import view_dir_from_pose
-from template_bank.poses import apply_inplane, look_at, rot_z
-from template_bank.sphere import (
+from posekit.geometry.pose_error import view_dir_from_pose
+from posekit.geometry.poses import apply_inplane, look_at, rot_z
+from posekit.geometry.sphere import (
     ViewpointSpec,
     get_preset,
     icosphere,

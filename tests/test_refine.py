@@ -22,8 +22,8 @@ from matcher.data.template_table import TemplateTable  # noqa: E402
 from matcher.evaluation.pose import bbox_of_mask, projective_translation  # noqa: E402
 from matcher.nets.checkpoint import load_model  # noqa: E402
 from matcher.refine import Refiner, make_config  # noqa: E402
+from posekit.geometry.pose_error import geodesic_deg  # noqa: E402
 from template_bank import Bank  # noqa: E402
-from template_bank.pose_error import geodesic_deg  # noqa: E402
 
 BANK_ARGS = ["--models", "builtin:suzanne", "--preset", "custom", "--level", "2", "--hemisphere",
              "upper", "--size", "224", "--samples", "4", "--quiet"]

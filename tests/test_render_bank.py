@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from test_render_util import LM_MODELS, ROOT, SCRIPT, needs_bpy, needs_shared, run_render, validate
 
+from posekit.geometry.sphere import ViewpointSpec
 from template_bank import Bank, merge_banks
 from template_bank.h5util import sha256_file
-from template_bank.sphere import ViewpointSpec
 
 pytestmark = [pytest.mark.render, needs_bpy]
 TINY = ["--preset", "custom", "--level", "0", "--hemisphere", "upper", "--samples", "4",

@@ -11,8 +11,8 @@ import sys
 import pytest
 from test_render_util import LM_MODELS, ROOT, SCRIPT, needs_bpy, needs_shared, validate
 
+from posekit.geometry.sphere import ViewpointSpec
 from template_bank import Bank
-from template_bank.sphere import ViewpointSpec
 
 BLENDER = shutil.which("blender")
 TINY = ["--preset", "custom", "--level", "0", "--hemisphere", "upper", "--size", "32",

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from test_render_util import LM_MODELS, needs_bpy, write_ply
 
-from template_bank.crops import template_K
-from template_bank.poses import look_at, project, transform
-from template_bank.sphere import get_preset
+from posekit.geometry.crops import template_K
+from posekit.geometry.poses import look_at, project, transform
+from posekit.geometry.sphere import get_preset
 
 pytestmark = [pytest.mark.render, needs_bpy]
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from test_render_util import LM_MODELS, iou, needs_bpy
 
+from posekit.geometry.sphere import ViewpointSpec
 from template_bank import Bank
-from template_bank.sphere import ViewpointSpec
 
 pytestmark = [pytest.mark.render, needs_bpy]
 

@@ -13,10 +13,10 @@ from test_render_util import box_mesh, iou, needs_bpy, validate, write_box, writ
 from blender_templates.config import LINEMOD_K, make_config
 from blender_templates.errors import InputError
 from blender_templates.fit import Camera, check_object
+from posekit.geometry.crops import template_K, virtual_box_crop
+from posekit.geometry.sphere import ViewpointSpec, get_preset, icosphere, icosphere_faces
 from template_bank import load_bank
-from template_bank.crops import template_K, virtual_box_crop
 from template_bank.lock import lock_path
-from template_bank.sphere import ViewpointSpec, get_preset, icosphere, icosphere_faces
 
 TINY = ["--preset", "custom", "--level", "0", "--hemisphere", "upper", "--samples", "4",
         "--quiet"]

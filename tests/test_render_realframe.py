@@ -24,7 +24,7 @@ from test_render_util import (
     scene_gt,
 )
 
-from template_bank.crops import virtual_box_crop
+from posekit.geometry.crops import virtual_box_crop
 
 pytestmark = [pytest.mark.render, needs_bpy]
 FRAMES = (0, 32, 500)

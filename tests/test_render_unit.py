@@ -15,9 +15,9 @@ from blender_templates.errors import InputError
 from blender_templates.geometry import check_fit, diameter
 from blender_templates.plan import remaining, row_keys, shard_groups
 from blender_templates.sources import discover, resolve_units
-from template_bank.crops import template_K
-from template_bank.poses import inplane_image_rotation_2x3
-from template_bank.sphere import ViewpointSpec, get_preset
+from posekit.geometry.crops import template_K
+from posekit.geometry.poses import inplane_image_rotation_2x3
+from posekit.geometry.sphere import ViewpointSpec, get_preset
 
 
 def test_config_defaults_and_overrides():

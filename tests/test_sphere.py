@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from template_bank.pose_error import view_dir_from_pose
-from template_bank.poses import is_rotation
-from template_bank.sphere import (
+from posekit.geometry.pose_error import view_dir_from_pose
+from posekit.geometry.poses import is_rotation
+from posekit.geometry.sphere import (
     PRESETS,
     ViewpointSpec,
     get_preset,

@@ -1,4 +1,4 @@
-"""The out-of-family object set (datasets/unseen_objects.json): families split, provenance
+"""The out-of-family object set (posekit/datasets/unseen_objects.json): families split, provenance
 complete, the file in step with its generator, and a textured robosuite mesh that renders."""
 
 import importlib.util
@@ -8,8 +8,10 @@ from pathlib import Path
 
 import pytest
 
+from posekit.datasets import data_file, load_json
+
 ROOT = Path(__file__).resolve().parents[1]
-SET = ROOT / "datasets" / "unseen_objects.json"
+SET = data_file("unseen_objects.json")
 
 
 def _data() -> dict:
@@ -35,7 +37,7 @@ def test_no_family_spans_two_sets_and_none_is_a_training_family():
     # both sets mix textured and untextured objects
     for ids in (val, test):
         assert {by_id[i]["textured"] for i in ids} == {True, False}
-    training = json.loads((ROOT / "datasets" / "training_objects.json").read_text())
+    training = load_json("training_objects.json")
     train_files = {o.get("file") for o in training["objects"]}
     assert not train_files & {o["file"] for o in data["objects"]}
     assert min(by_id) >= data["id_min"] > max(o["obj_id"] for o in training["objects"])

@@ -12,7 +12,7 @@ import pytest
 
 from matcher.data.raster import render_silhouette
 from matcher.evaluation.vsd import pose_vsd, render_depth_mm, vsd_error, vsd_recall
-from template_bank.poses import look_at
+from posekit.geometry.poses import look_at
 
 HW = (48, 64)  # H != W so that a transposed image fails
 K = np.array([[100.0, 0.0, 32.0], [0.0, 120.0, 23.5], [0.0, 0.0, 1.0]])

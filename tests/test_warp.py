@@ -17,8 +17,8 @@ import pytest
 
 from blender_templates import inplane
 from matcher.data.crop_warp import CropSampler, crop_depth_mm
-from template_bank.crops import template_K, virtual_box_crop
-from template_bank.poses import inplane_image_rotation_2x3
+from posekit.geometry.crops import template_K, virtual_box_crop
+from posekit.geometry.poses import inplane_image_rotation_2x3
 
 BILINEAR_STEP_PX = 1 / 32  # OpenCV's sampling-position grid for INTER_LINEAR
 K_LM = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]])

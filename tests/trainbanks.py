@@ -19,7 +19,7 @@ def _texture(points: np.ndarray, obj: int) -> np.ndarray:
 
 def render_rows(obj_ids, size: int, level: int = 2, queries: bool = False, seed: int = 0,
                 noise: float = 0.08):
-    from template_bank.sphere import ViewpointSpec
+    from posekit.geometry.sphere import ViewpointSpec
 
     n_views = len(ViewpointSpec(level, "upper", 1).views())
     rows = bankgen.template_rows(obj_ids, n_views, size, seed)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from template_bank.bop_io import BopFormatError, int_keys, read_json
+from posekit.bop.io import BopFormatError, int_keys, read_json
 
 MODELS_DIRS = ("models", "models_cad", "models_eval")  # searched in this order
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")

@@ -25,9 +25,9 @@ from pathlib import Path
 from matcher.data.bop import BopScene, model_path, read_test_targets
 from matcher.data.protocols import QueryRecord, by_object, gt_records
 from matcher.data.query_rows import CropSpec, FrameCheck, check_frame
+from posekit.bop.io import BopFormatError, read_models_info
+from posekit.datasets import DatasetDef
 from template_bank import ObjectInfo
-from template_bank.bop_io import BopFormatError, read_models_info
-from template_bank.dataset_defs import DatasetDef
 from template_bank.h5util import sha256_file
 from template_bank.objects import SYMMETRY_KEYS
 
@@ -206,10 +206,10 @@ def object_table(defn: DatasetDef, models_dir: Path, obj_ids: list[int],
         if obj_id not in info:
             raise PrepareError(f"{info_path}: object {obj_id} is absent (objects there: "
                                f"{sorted(info)})")
-        objects.append(defn.object_info(
+        objects.append(ObjectInfo(**defn.object_fields(
             obj_id, diameter_mm=float(info[obj_id]["diameter"]),
             symmetry=_symmetry(symmetry, defn, obj_id, info[obj_id]),
-            mesh_sha256=_sha256(model_path(models_dir, obj_id)), mesh_units="mm"))
+            mesh_sha256=_sha256(model_path(models_dir, obj_id)), mesh_units="mm")))
     return objects
 
 

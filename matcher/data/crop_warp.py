@@ -1,8 +1,8 @@
-"""Image warping for crops defined by a homography (``template_bank.crops``), with OpenCV.
+"""Image warping for crops defined by a homography (``posekit.geometry.crops``), with OpenCV.
 
 A crop is a homography ``H`` (3, 3) from source pixels (u, v, 1) to crop pixels. Pixel
 centres: integer pixel (u, v) has its centre at (u, v) px in both images, pixel (0, 0) covers
-[-0.5, 0.5] x [-0.5, 0.5] (OpenCV / BOP, ``template_bank.poses``). Every crop pixel centre is
+[-0.5, 0.5] x [-0.5, 0.5] (OpenCV / BOP, ``posekit.geometry.poses``). Every crop pixel centre is
 mapped back through ``inv(H)`` (inverse mapping) and the source is sampled there by
 ``cv2.warpPerspective``:
 

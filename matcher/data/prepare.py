@@ -35,7 +35,8 @@ virtual``, ``--box-side-mm``) or T-LESS (``--crop bbox``) (``matcher.data.bop_pl
         --out ycbv_bop19_224.h5
 
 A dataset definition of your own (objects, splits, symmetries, camera, crop; the format of
-``datasets/lm.json``, described in ``template_bank/dataset_defs.py``) replaces ``--dataset``: a
+``posekit/datasets/lm.json``, described in ``posekit/datasets/__init__.py``) replaces
+``--dataset``: a
 ``name`` of lm, lmo or tless keeps that protocol, any other the generic one
 (``matcher.data.protocols.definition_test_set``)::
 
@@ -88,9 +89,9 @@ from matcher.data.protocols import (
     split_dir_of,
 )
 from matcher.data.query_rows import CropSpec, FrameCheck, make_query_row
+from posekit.bop.io import BopFormatError, PlyError, read_ply
+from posekit.datasets import DatasetDef, load_dataset_def, load_definition_file
 from template_bank import BankWriter, ObjectInfo
-from template_bank.bop_io import BopFormatError, PlyError, read_ply
-from template_bank.dataset_defs import DatasetDef, load_dataset_def, load_definition_file
 from template_bank.exceptions import BankError, DiskFullError
 from template_bank.h5util import sha256_file
 from template_bank.inputs import refuse_input_out
@@ -130,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "BOP dataset: every instance of the split folder, no protocol)")
     which.add_argument("--definition", type=Path,
                        help="a dataset definition file of your own, in the datasets/*.json "
-                            "format (template_bank/dataset_defs.py), instead of --dataset")
+                            "format (posekit/datasets/__init__.py), instead of --dataset")
     p.add_argument("--root", required=True, type=Path,
                    help="the BOP dataset folder, e.g. /data/bop/lm")
     p.add_argument("--split", help="split1, split2 or split3 (lm, lmo), a definition's split; "
@@ -183,7 +184,7 @@ def _parse_ids(text: str | None) -> list[int] | None:
 
 def min_visib_of(defn: DatasetDef, args) -> float | None:
     """The visibility rule: T-LESS evaluates instances with visib_fract >= 0.1 (BOP'19, the
-    paper; ``datasets/tless.json`` metric); LINEMOD and O-LM keep every instance."""
+    paper; ``posekit/datasets/tless.json`` metric); LINEMOD and O-LM keep every instance."""
     if defn.name != "tless":
         if args.min_visib is not None:
             raise PrepareError(f"--min-visib applies to tless; {defn.name} keeps every instance")
@@ -254,7 +255,7 @@ def _protocol_selection(args, obj_ids: list[int] | None) -> Selection:
         raise PrepareError(f"--obj-ids: {unknown} are not {defn.name} objects "
                            f"({defn.object_ids})")
     if "crop" not in defn.raw:
-        raise PrepareError(f"{where}: the definition has no 'crop' (see datasets/lm.json)")
+        raise PrepareError(f"{where}: the definition has no 'crop' (see posekit/datasets/lm.json)")
     spec = crop_spec(defn["crop"], args.box_side_mm, args.size, where)
     stats: dict = {}
     records = _records(defn, args, split, test_set, obj_ids, stats)

@@ -38,8 +38,8 @@ from typing import NamedTuple
 import numpy as np
 
 from matcher.data.bop import BopScene, list_scene_ids, read_test_targets
-from template_bank.bop_io import BopFormatError
-from template_bank.dataset_defs import DatasetDef, load_dataset_def
+from posekit.bop.io import BopFormatError
+from posekit.datasets import DatasetDef, load_dataset_def
 
 SPLIT_DIRS = {"lm": "test", "lmo": "test", "tless": "test_primesense"}
 TARGETS_FILE = "test_targets_bop19.json"

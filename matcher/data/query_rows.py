@@ -2,10 +2,10 @@
 
 The crop follows the protocol of the dataset (``datasets/*.json`` ``crop``):
 
-* ``virtual_box`` (LINEMOD, O-LM): :func:`template_bank.crops.virtual_box_crop` from the GT
+* ``virtual_box`` (LINEMOD, O-LM): :func:`posekit.geometry.crops.virtual_box_crop` from the GT
   pose, a square of ``box_side_mm`` at the object origin, aligned with the object's up axis;
   the row's pose and ``K`` are those of the virtual crop camera (``t_m2c = (0, 0, |t|)``).
-* ``bbox`` (T-LESS): :func:`template_bank.crops.bbox_crop` of the GT amodal mask's bounding box
+* ``bbox`` (T-LESS): :func:`posekit.geometry.crops.bbox_crop` of the GT amodal mask's bounding box
   (``scene_gt_info`` ``bbox_obj``, else the mask's box); the row keeps the source pose and
   ``K = H @ K_source``.
 
@@ -28,9 +28,9 @@ from matcher.data.bop import BopScene, read_depth_mm, read_mask, read_rgb
 from matcher.data.crop_warp import CropSampler, crop_depth_mm
 from matcher.data.protocols import QueryRecord
 from matcher.data.raster import render_silhouette
-from template_bank.bop_io import BopFormatError, Mesh
-from template_bank.crops import bbox_crop, mask_box, virtual_box_crop, warp_points
-from template_bank.pose_error import view_dir_from_pose
+from posekit.bop.io import BopFormatError, Mesh
+from posekit.geometry.crops import bbox_crop, mask_box, virtual_box_crop, warp_points
+from posekit.geometry.pose_error import view_dir_from_pose
 from template_bank.schema import CROP_PADDED, CROP_TRUNCATED
 
 # BOP's masks (official ones and those of shared/bop_mini) are rendered with the principal point

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from template_bank.poses import project, transform
+from posekit.geometry.poses import project, transform
 
 _CHUNK = 1 << 21  # bound on the bounding-box pixels of the triangles rasterised in one pass
 _EPS = 1e-9  # edge-function tolerance (pixel centres on an edge are covered)

@@ -5,7 +5,7 @@
 The T-LESS protocol crops a query by the square of its object's bounding box (``matcher.prepare``
 and ``scripts/render.py --mode queries --crop bbox``); templates must be cropped the same way,
 or the object fills the query crop but only the middle of a virtual-box template. This tool
-applies ``template_bank.crops.bbox_crop`` to every row of a rendered bank (each in-plane
+applies ``posekit.geometry.crops.bbox_crop`` to every row of a rendered bank (each in-plane
 variant gets its own box): colour bilinear, mask and depth nearest (``matcher.data.crop_warp``,
 the same sampler as the query crops), ``K`` becomes ``H @ K``; the camera does not move, so
 ``R_m2c``, ``t_m2c`` and the z-depth values stay. Render the input at about twice ``--size``
@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from matcher.data.crop_warp import CropSampler
+from posekit.geometry.crops import bbox_crop, mask_box
 from template_bank import Bank, BankError, BankWriter
-from template_bank.crops import bbox_crop, mask_box
 from template_bank.inputs import refuse_input_out
 from template_bank.writer import partial_path
 

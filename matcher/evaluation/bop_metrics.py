@@ -19,14 +19,14 @@ Symmetries (:func:`bop_symmetries`): the identity and every ``symmetries_discret
 each composed with a continuous symmetry discretised into ``ceil(pi / max_sym_disc_step)``
 rotations about its axis through its offset (``max_sym_disc_step`` 0.01 as BOP'19:
 315 steps), exactly as bop_toolkit; translations (offsets) included, unlike
-``template_bank.pose_error.symmetry_transforms``, which serves rotation errors only.
+``posekit.geometry.pose_error.symmetry_transforms``, which serves rotation errors only.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from template_bank.pose_error import axis_angle_matrix
+from posekit.geometry.pose_error import axis_angle_matrix
 
 MAX_SYM_DISC_STEP = 0.01
 MSSD_TAUS = tuple(np.round(np.arange(0.05, 0.51, 0.05), 2))  # fractions of the diameter

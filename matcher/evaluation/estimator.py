@@ -7,7 +7,7 @@
     best = est.refine(crop_rgb, K_crop, hyps)                # PnP refinement (matcher.refine)
 
 Input: ``crop_rgb`` uint8 (H, W, 3) RGB (or float in [0, 1]), the query crop made with the same
-geometry as the templates (``template_bank.crops``: virtual box or box crop); ``K_crop`` (3, 3)
+geometry as the templates (``posekit.geometry.crops``: virtual box or box crop); ``K_crop`` (3, 3)
 its intrinsics in px; ``box_xywh`` the object's box in the crop in px (integer pixel centres;
 e.g. from a detector's mask via ``matcher.evaluation.pose.bbox_of_mask``). Output: ``Hypothesis``
 list, ``R_m2c`` (3, 3) and ``t_m2c`` (3,) mm in the crop camera (OpenCV), object to camera;

@@ -137,7 +137,7 @@ def _variants(args, is_global: bool, delta: float) -> list[Variant]:
 def _vsd_errors(ev: Evaluation, qbank, pred: dict, models_dir: Path) -> np.ndarray:
     from matcher.data.bop import model_path
     from matcher.evaluation.vsd import pose_vsd
-    from template_bank.bop_io import read_ply
+    from posekit.bop.io import read_ply
 
     meshes, out = {}, np.full(len(pred["row"]), np.nan)
     has_depth = "depth" in qbank.fields

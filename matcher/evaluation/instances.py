@@ -46,7 +46,7 @@ def score_instances(poses: list[dict], dets: list[dict], symmetry: dict, models:
     ``models``: obj id -> (vertices mm, faces, models_info entry) (``refined.load_models``);
     ``K``: (scene id, image id) -> (3, 3)."""
     from matcher.evaluation.bop_metrics import bop_symmetries, mspd
-    from template_bank.pose_error import geodesic_deg, viewpoint_error_deg
+    from posekit.geometry.pose_error import geodesic_deg, viewpoint_error_deg
 
     rows = []
     for p in (p for p in poses if p["rank"] == 0):

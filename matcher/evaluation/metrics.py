@@ -2,7 +2,7 @@
 
 * pose error: the angle (deg) between the predicted and ground-truth viewing directions on the
   sphere, in-plane rotation removed, minimised over the GT object's symmetries
-  (``template_bank.pose_error.view_error_sym_deg``: closed form for continuous symmetries);
+  (``posekit.geometry.pose_error.view_error_sym_deg``: closed form for continuous symmetries);
 * Acc15: pose error < 15 deg AND the retrieved template's object is the query's object;
 * recognition: the retrieved object is the query's object;
 * for T-LESS, VSD recall (``matcher.evaluation.vsd``) with the predicted translation.
@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from matcher.evaluation.vsd import vsd_recall
-from template_bank.pose_error import view_error_sym_deg
+from posekit.geometry.pose_error import view_error_sym_deg
 
 ACC_DEG = 15.0  # Acc15: the paper's threshold on the viewing-direction error (deg)
 VSD_TAU = 0.3  # VSD recall: error below this counts as correct (BOP, the paper's T-LESS metric)

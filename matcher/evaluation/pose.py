@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from template_bank.crops import mask_box
+from posekit.geometry.crops import mask_box
 
 
 def edge_box(bop_box) -> np.ndarray:
@@ -33,7 +33,7 @@ def edge_box(bop_box) -> np.ndarray:
 
 def bbox_of_mask(mask: np.ndarray) -> np.ndarray:
     """``(x, y, w, h)`` float64 of the pixels of a 0/1 mask in pixel-edge coordinates: the
-    :func:`edge_box` of :func:`template_bank.crops.mask_box`."""
+    :func:`edge_box` of :func:`posekit.geometry.crops.mask_box`."""
     return edge_box(mask_box(mask))
 
 

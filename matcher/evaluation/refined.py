@@ -29,7 +29,7 @@ from matcher.evaluation.metrics import query_errors
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.evaluation.vsd import pose_vsd_taus
 from matcher.search.query_rotation import unrotate
-from template_bank.pose_error import rotation_error_sym_deg, view_dir_from_pose
+from posekit.geometry.pose_error import rotation_error_sym_deg, view_dir_from_pose
 
 
 def _hypotheses(ev, qbank, r: int, rows_k: np.ndarray, rot_deg: float, bb_q) -> list:
@@ -188,7 +188,7 @@ def load_models(models_dir, obj_ids, info: dict | None = None) -> dict:
     from pathlib import Path
 
     from matcher.data.bop import model_path
-    from template_bank.bop_io import read_models_info, read_ply
+    from posekit.bop.io import read_models_info, read_ply
 
     where = Path(models_dir) / "models_info.json"
     info = read_models_info(where) if info is None else info

@@ -2,7 +2,7 @@
 
 Conventions: ``K`` (3, 3) float64 intrinsics in px (integer pixel centres, OpenCV / BOP);
 boxes ``(x, y, w, h)`` in px, BOP convention (the box covers pixels x .. x + w - 1, see
-``template_bank.crops``); images (H, W, 3) uint8 RGB.
+``posekit.geometry.crops``); images (H, W, 3) uint8 RGB.
 
 Detections (``--detections``) are BOP's default-detection JSON, as written by CNOS and the BOP
 challenge's default detections: a list of ``{"scene_id": int, "image_id": int, "category_id":

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from matcher.data.raster import render_silhouette
-from template_bank.bop_io import BopFormatError, PlyError, read_ply
+from posekit.bop.io import BopFormatError, PlyError, read_ply
 
 COLOURS = [(255, 64, 64), (64, 220, 64), (64, 160, 255), (255, 200, 0), (255, 0, 255),
            (0, 255, 255)]

@@ -6,7 +6,7 @@
     pred.estimates[0].R_m2c, pred.estimates[0].t_m2c, pred.timing
 
 Input: ``rgb`` (H, W, 3) uint8 RGB photo; ``K`` (3, 3) its intrinsics in px; the box ``(x, y,
-w, h)`` px in BOP convention (``template_bank.crops``), e.g. a detector's. Output: estimates of
+w, h)`` px in BOP convention (``posekit.geometry.crops``), e.g. a detector's. Output: estimates of
 ``R_m2c`` (3, 3) and ``t_m2c`` (3,) mm, object to the photo's camera (OpenCV frame).
 
 The method (paper Sec. 3, with the T-LESS crop of Sec. 4.4 for both sides): the query is the
@@ -16,7 +16,7 @@ Sim* give the rotation, the projective distance between the template's and the d
 the translation (``matcher.evaluation.pose``, supplementary Eqs. 8-10). Box crops do not rotate
 the camera, so for an object off the optical axis the template's rotation is corrected by the
 rotation that turns the template's viewing ray onto the detection's
-(``template_bank.crops.ray_rotation``): ``R_m2c = R_ray(t).T @ R_ray(t_tpl) @ R_tpl``. The paper
+(``posekit.geometry.crops.ray_rotation``): ``R_m2c = R_ray(t).T @ R_ray(t_tpl) @ R_tpl``. The paper
 evaluates with ground-truth crops and does not need this; without it the viewing direction is
 off by the ray's angle (a few degrees near the image border). Templates need the in-plane
 rotations the photos can show (render with ``--inplane-steps``): a box crop keeps the object's
@@ -38,7 +38,7 @@ from matcher.evaluation.pose import edge_box, projective_translation
 from matcher.nets.checkpoint import model_config
 from matcher.prediction.templates import bbox_bank
 from matcher.refine import Refiner
-from template_bank.crops import bbox_crop, ray_rotation
+from posekit.geometry.crops import bbox_crop, ray_rotation
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Template banks cropped by the queries' rule: the square of the object's 2D box.
 
-``matcher.predict`` crops a photo by its detection box only (``template_bank.crops.bbox_crop``:
+``matcher.predict`` crops a photo by its detection box only (``posekit.geometry.crops.bbox_crop``:
 a square of side ``max(w, h) * scale`` around the box), so the templates must be cropped the
 same way (``matcher.recrop``: each template by the box of its own mask). A bank that is already
 such a crop at the model's input size and scale is used as it is; any other bank is re-cropped

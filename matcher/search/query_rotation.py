@@ -13,7 +13,7 @@ steps of 5 (the choice of angles was made there).
 
 Conventions: images ``(B, 3, H, W)`` float RGB in [0, 1]; ``rotate_images(x, a)`` turns the
 content counter-clockwise by ``a`` degrees as displayed, about the image centre, which is the
-bank's in-plane convention (``template_bank.poses.apply_inplane``: the pose seen in that image
+bank's in-plane convention (``posekit.geometry.poses.apply_inplane``: the pose seen in that image
 is ``Rz(-a) @ R_m2c``). A template matched to the rotated query so gives the original query's
 pose as :func:`unrotate` of it. Pixels from outside the crop are black (0), as templates' are.
 """
@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from template_bank.poses import apply_inplane
+from posekit.geometry.poses import apply_inplane
 
 if TYPE_CHECKING:  # torch is imported where images are turned (the config check needs none)
     import torch

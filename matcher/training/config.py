@@ -1,7 +1,7 @@
 """Training configuration: one commented default dict, merged with a JSON file then key=value.
 
 Unknown keys are rejected, with the closest known names (a typo never silently trains with a
-default): the merge is ``template_bank.config_merge.merge_config``, the renderer's as well;
+default): the merge is ``posekit.config_merge.merge_config``, the renderer's as well;
 values are checked by :func:`check` (ranges and types, naming the key). Values given as
 ``key=value`` are parsed as JSON when they parse (``lr=1e-3``, ``grid=[12,12]``,
 ``augment=true``), else kept as strings (``model=resnet18``).
@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from matcher.search.query_rotation import check_rotations
-from template_bank.config_merge import merge_config
+from posekit.config_merge import merge_config
 
 DEFAULTS: dict = {
     # ---- model (matcher.nets.models registry)

@@ -1,7 +1,7 @@
 """Training pairs from template banks and query sets (template_bank.Bank, lazy and fork-safe).
 
 Positive pair (Sec. 3.2): a query and the template of the same object whose viewpoint is
-nearest (``template_bank.sphere.nearest_view`` on ``view_dir``), accepted only within
+nearest (``posekit.geometry.sphere.nearest_view`` on ``view_dir``), accepted only within
 ``max_positive_deg`` (5 deg). In-plane: a query without ``inplane_deg`` (or with 0, LINEMOD's
 up-aligned crops) is matched to templates with ``inplane_deg == 0``; a query with a non-zero
 in-plane angle is matched to the nearest (view, in-plane) template. Queries without a positive
@@ -26,8 +26,8 @@ import torch
 from matcher.data.template_table import TemplateTable
 from matcher.nets.image_input import DataError, fit, to_tensor
 from matcher.search.query_rotation import rotate_images
+from posekit.geometry.sphere import nearest_view
 from template_bank import Bank
-from template_bank.sphere import nearest_view
 
 
 def template_table(banks: list[Bank]) -> TemplateTable:

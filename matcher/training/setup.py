@@ -142,7 +142,7 @@ def _split_objects(cfg, index: TemplateTable, t_objs, held) -> tuple[list[int], 
     train_objs = sorted(set(index.obj.tolist()))
     val_objs: list[int] = list(held)
     if cfg["dataset"]:
-        from template_bank.dataset_defs import load_dataset_def
+        from posekit.datasets import load_dataset_def
 
         ddef = load_dataset_def(cfg["dataset"])
         val_objs = [o for o in ddef.unseen(cfg["split"]) if o in set(train_objs)]

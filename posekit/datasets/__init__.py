@@ -1,14 +1,17 @@
-"""Load the declarative dataset definitions: the repository's ``datasets/`` folder or a user's file.
+"""The declarative dataset definitions and object sets: package data of ``posekit.datasets``
+(read through ``importlib.resources``, so an installed wheel finds them) or a user's file.
 
-The folder is not a Python package (a package named ``datasets`` would shadow Hugging Face's).
-Each ``datasets/<name>.json`` declares a dataset's objects, splits, symmetries, camera and crop
-convention; a definition with ``"base"`` inherits its objects and camera from another one (O-LM
-from LINEMOD). ``TEMPLATE_POSE_DATASETS`` overrides the folder's location.
+The package is ``posekit.datasets``, not ``datasets`` (that name would shadow Hugging Face's);
+the scripts that write the object sets (``random_urdfs.py``, ``unseen_objects.py``) stay in the
+repository's ``datasets/`` folder. Each ``posekit/datasets/<name>.json`` dataset definition
+declares a dataset's objects, splits, symmetries, camera and crop convention; a definition
+with ``"base"`` inherits its objects and camera from another one (O-LM from LINEMOD).
+``TEMPLATE_POSE_DATASETS`` overrides the folder's location.
 :func:`load_dataset_def` loads a built-in definition by name, :func:`load_definition_file` a
 user's own file in the same format (``python -m matcher.prepare --definition my.json``); both
 validate alike and every error is a ``ValueError`` whose message names the file.
 
-The format (a JSON object; see ``datasets/lm.json``; unknown keys are refused)
+The format (a JSON object; see ``posekit/datasets/lm.json``; unknown keys are refused)
 --------------------------------------------------------------------------------
 * ``name`` (required): the dataset's name; ``lm``, ``lmo`` and ``tless`` select those
   protocols in ``matcher.prepare``, any other name the generic one
@@ -34,9 +37,8 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
-
-from .objects import ObjectInfo
 
 _KEYS = {"name", "title", "doc", "source", "base", "objects", "object_ids", "symmetry_doc",
          "splits", "seen_holdout", "camera", "crop", "templates", "metric", "test_only",
@@ -44,8 +46,25 @@ _KEYS = {"name", "title", "doc", "source", "base", "objects", "object_ids", "sym
 
 
 def definitions_dir() -> Path:
+    """The folder of the built-in definitions: this package's data (``TEMPLATE_POSE_DATASETS``
+    overrides it)."""
     env = os.environ.get("TEMPLATE_POSE_DATASETS")
-    return Path(env) if env else Path(__file__).resolve().parents[1] / "datasets"
+    return Path(env) if env else Path(str(resources.files(__name__)))
+
+
+def data_file(name: str) -> Path:
+    """The path of one shipped JSON file of this package, e.g. ``training_objects.json``;
+    raises ``ValueError`` naming the known files when there is none of that name."""
+    path = Path(str(resources.files(__name__).joinpath(name)))
+    if not path.is_file():
+        known = sorted(p.name for p in path.parent.glob("*.json"))
+        raise ValueError(f"posekit.datasets has no {name!r}; known: {known}")
+    return path
+
+
+def load_json(name: str) -> dict:
+    """One shipped JSON file of this package, parsed (``data_file``)."""
+    return json.loads(data_file(name).read_text())
 
 
 @dataclass
@@ -70,20 +89,21 @@ class DatasetDef:
     def seen(self, split: str) -> list[int]:
         return sorted(set(self.object_ids) - set(self.unseen(split)))
 
-    def object_info(self, obj_id: int, **overrides) -> ObjectInfo:
-        """An ``ObjectInfo`` from the definition (mesh checksum etc. given by the caller)."""
+    def object_fields(self, obj_id: int, **overrides) -> dict:
+        """The keyword arguments of ``template_bank.ObjectInfo`` from the definition (mesh
+        checksum etc. given by the caller): ``ObjectInfo(**d.object_fields(i))``."""
         obj = self.objects[int(obj_id)]
         values = {"obj_id": obj_id, "name": obj.get("name", f"obj_{obj_id:06d}"),
                   "diameter_mm": obj.get("diameter_mm", 0.0),
                   "symmetry": obj.get("symmetry", {})}
-        return ObjectInfo(**{**values, **overrides})
+        return {**values, **overrides}
 
     def __getitem__(self, key: str):
         return self.raw[key]
 
 
 def load_dataset_def(name: str) -> DatasetDef:
-    """Load the built-in ``datasets/<name>.json``; raises ``ValueError`` naming the file."""
+    """Load the built-in ``posekit/datasets/<name>.json``; raises ``ValueError`` naming the file."""
     path = definitions_dir() / f"{name}.json"
     if not path.is_file():
         known = sorted(p.stem for p in definitions_dir().glob("*.json"))
@@ -92,7 +112,7 @@ def load_dataset_def(name: str) -> DatasetDef:
 
 
 def load_definition_file(path: str | os.PathLike) -> DatasetDef:
-    """Load a user's definition file (the ``datasets/`` format, module docstring); raises
+    """Load a user's definition file (the format of the module docstring); raises
     ``ValueError`` naming the file when it is missing, not JSON or not a valid definition. A
     ``base`` names a built-in definition."""
     path = Path(path)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .objects import SYMMETRY_KEYS, symmetry_problem
+from posekit.geometry.symmetry import SYMMETRY_KEYS, symmetry_problem
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",

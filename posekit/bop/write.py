@@ -1,4 +1,4 @@
-"""BOP file writers in numpy, paired with the readers of :mod:`template_bank.bop_io` and
+"""BOP file writers in numpy, paired with the readers of :mod:`posekit.bop.io` and
 ``matcher.data.bop``: ``models_info.json``, PLY models, and a scene folder's
 ``scene_camera.json`` / ``scene_gt.json`` / ``scene_gt_info.json`` with its images.
 

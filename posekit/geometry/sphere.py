@@ -7,7 +7,7 @@ Conventions (the project's contract)
   For an object-to-camera pose (R_m2c, t_m2c) it is ``C / |C|`` with ``C = -R_m2c.T @ t_m2c``.
 * Poses are object-to-camera, OpenCV camera frame (x right, y down, z forward), translation in mm.
   Templates look at the object origin from ``distance_mm`` (400 mm by default) with world up =
-  object +z (see :func:`template_bank.poses.look_at`).
+  object +z (see :func:`posekit.geometry.poses.look_at`).
 * ``level`` counts midpoint subdivisions of the icosahedron: level L has ``10 * 4**L + 2``
   vertices (0: 12, 1: 42, 2: 162, 3: 642, 4: 2562). The reference code names these spheres one
   lower ("level 2" = 642 vertices, "level 3" = 2562), because Blender's ``subdivisions=1`` is the
@@ -21,7 +21,7 @@ Conventions (the project's contract)
   face order then edge order, so ``icosphere(L) == icosphere(L + 1)[:len(icosphere(L))]`` bit for
   bit: a vertex index (``view_id``) names the same direction at every level >= its own.
 * Template order is view-major, in-plane minor; in-plane angles are ``k * 360 / inplane_steps``
-  deg (see :func:`template_bank.poses.apply_inplane` for their sense).
+  deg (see :func:`posekit.geometry.poses.apply_inplane` for their sense).
 
 Reference viewpoint files (measured; see ``tests/test_reference_viewpoints.py``)
 ---------------------------------------------------------------------------------

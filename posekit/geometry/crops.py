@@ -19,7 +19,7 @@ Conventions (the project's contract)
   axis projected perpendicular to the ray (this removes the in-plane rotation); a square of side
   ``box_side_mm`` centred on the origin and perpendicular to the ray spans the whole crop.
   When the object's z axis is parallel to the ray, the virtual x axis is the object's -x axis
-  projected perpendicular to the ray, the same rule as :func:`template_bank.poses.look_at` at
+  projected perpendicular to the ray, the same rule as :func:`posekit.geometry.poses.look_at` at
   the poles, so every look-at template crops onto itself.
 """
 
