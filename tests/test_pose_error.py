@@ -8,11 +8,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from posekit.geometry.pose_error import (
+    angle_deg,
     axis_angle_matrix,
     geodesic_deg,
     rotation_error_sym_deg,
     symmetry_transforms,
-    view_angle_deg,
     view_dir_from_pose,
     view_error_sym_deg,
     viewpoint_error_deg,
@@ -42,12 +42,58 @@ def err(pred, gt, sym=None) -> float:
     return float(viewpoint_error_deg(*pose_deg(*pred), *pose_deg(*gt), sym=sym))
 
 
-def test_view_angle_basic():
-    assert view_angle_deg([1, 0, 0], [0, 2, 0]) == pytest.approx(90.0)
-    assert view_angle_deg([1, 0, 0], [-1, 0, 0]) == pytest.approx(180.0)
-    assert view_angle_deg([0.3, 0.4, 0.5], [0.3, 0.4, 0.5]) == 0.0
-    out = view_angle_deg(np.eye(3)[:, None], np.eye(3)[None])
+def test_angle_deg_basic():
+    assert angle_deg([1, 0, 0], [0, 2, 0]) == pytest.approx(90.0)
+    assert angle_deg([1, 0, 0], [-1, 0, 0]) == pytest.approx(180.0)
+    assert angle_deg([0.3, 0.4, 0.5], [0.3, 0.4, 0.5]) == 0.0
+    out = angle_deg(np.eye(3)[:, None], np.eye(3)[None])
     np.testing.assert_allclose(out, 90.0 * (1 - np.eye(3)))
+
+
+def test_angle_deg_broadcasts_and_ignores_length():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(5, 3)), rng.normal(size=(7, 3))
+    out = angle_deg(a[:, None], b[None])
+    assert out.shape == (5, 7)
+    unit = lambda v: v / np.linalg.norm(v, axis=-1, keepdims=True)  # noqa: E731
+    cos = np.clip(unit(a) @ unit(b).T, -1.0, 1.0)
+    np.testing.assert_allclose(out, np.rad2deg(np.arccos(cos)), atol=1e-9)
+    np.testing.assert_allclose(angle_deg(a[:, None] * 1e3, b[None] * 1e-3), out, atol=1e-12)
+    assert angle_deg(np.zeros(3), [1, 0, 0]) == 0.0
+
+
+def _perpendicular_pair(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A unit vector u along ``axis`` and a unit w perpendicular to it."""
+    u = axis / np.linalg.norm(axis)
+    w = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+    return u, w / np.linalg.norm(w)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3)
+       .filter(lambda v: np.linalg.norm(v) > 0.1),
+       st.floats(1e-9, 1e-4), st.booleans())
+def test_angle_deg_accurate_near_0_and_180(axis, eps_rad, opposite):
+    """Directions eps apart (or 180 deg - eps): angle_deg keeps at least 6 digits of eps."""
+    u, w = _perpendicular_pair(np.asarray(axis))
+    v = np.cos(eps_rad) * u + np.sin(eps_rad) * w
+    if opposite:  # v at 180 deg - eps from -u's antipode, i.e. the angle to -u is pi - eps
+        u = -u
+    got = angle_deg(u, v)
+    off_deg = 180.0 - got if opposite else got
+    assert off_deg == pytest.approx(np.rad2deg(eps_rad), rel=1e-6)
+
+
+@pytest.mark.parametrize("eps_rad, arccos_rel_err", [(1e-7, 1e-4), (1e-8, 0.1)])
+def test_arccos_loses_what_angle_deg_keeps(eps_rad, arccos_rel_err):
+    """The cosine of eps rounds to 1 - eps^2 / 2 +- 1e-16: arccos is off by 4e-4 of the angle
+    at 1e-7 rad and by tens of percent at 1e-8 rad; angle_deg by 1e-9 or less."""
+    u, v = np.array([1.0, 0.0, 0.0]), np.array([np.cos(eps_rad), np.sin(eps_rad), 0.0])
+    want = np.rad2deg(eps_rad)
+    assert float(angle_deg(u, v)) == pytest.approx(want, rel=1e-9)
+    assert 180.0 - float(angle_deg(u, -v)) == pytest.approx(want, rel=1e-6)
+    arccos = np.rad2deg(np.arccos(np.clip(u @ v, -1.0, 1.0)))
+    assert abs(arccos - want) > arccos_rel_err * want
 
 
 def test_view_dir_from_pose_roundtrip():
@@ -117,7 +163,7 @@ def test_cylinder_flip_symmetry():
 def _brute_force(v_pred, v_gt, sym, steps):
     S = symmetry_transforms(sym, steps)
     v_gt_s = np.einsum("kji,j->ki", S, v_gt)  # S.T @ v_gt: view dirs of R_gt @ S
-    return view_angle_deg(v_pred, v_gt_s).min()
+    return angle_deg(v_pred, v_gt_s).min()
 
 
 @settings(max_examples=60, deadline=None)

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from posekit.geometry.pose_error import angle_deg
+
 
 @dataclass(frozen=True)
 class CoarseToFine:
@@ -61,8 +63,8 @@ def cover_views(dirs: np.ndarray, spacing_deg: float) -> np.ndarray:
 def mean_spacing_deg(dirs: np.ndarray) -> float:
     """Mean angle to the nearest other view."""
     cos = dirs @ dirs.T
-    np.fill_diagonal(cos, -1)
-    return float(np.degrees(np.arccos(np.clip(cos.max(1), -1, 1))).mean())
+    np.fill_diagonal(cos, -np.inf)
+    return float(angle_deg(dirs, dirs[cos.argmax(1)]).mean())
 
 
 def view_inplane_plan(dirs: np.ndarray, view: np.ndarray, inplane: np.ndarray, n_inplane: int,

@@ -18,6 +18,7 @@ import numpy as np
 from matcher.data.template_table import TemplateTable
 from matcher.nets.image_input import DataError
 from matcher.training.pairs import _circ
+from posekit.geometry.pose_error import angle_deg
 
 
 def neighbour_views(index: TemplateTable, positives: np.ndarray, k: int,
@@ -34,8 +35,7 @@ def neighbour_views(index: TemplateTable, positives: np.ndarray, k: int,
         if t not in table:
             cand = np.flatnonzero((index.obj == index.obj[t])
                                   & (_circ(index.inplane_deg, index.inplane_deg[t]) < 1e-3))
-            cos = np.clip(index.view_dir[cand] @ index.view_dir[t], -1.0, 1.0)
-            ang = np.degrees(np.arccos(cos))
+            ang = angle_deg(index.view_dir[cand], index.view_dir[t])
             far = ang >= min_deg
             if not far.any():
                 raise DataError(f"hard_negatives: object {int(index.obj[t])} has no template "

@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from posekit.geometry.pose_error import angle_deg
+
 
 class ResumableSampler(torch.utils.data.DistributedSampler):
     """DistributedSampler (random order per epoch and seed) that skips the first
@@ -104,9 +106,10 @@ def negatives_to_ignore(tids: torch.Tensor, obj: np.ndarray, view_dir: np.ndarra
     c = t if columns is None else columns.cpu().numpy().astype(np.int64)
     same = t[:, None] == c[None, :]
     if min_deg is not None:
-        cos = np.clip(view_dir[t] @ view_dir[c].T, -1.0, 1.0)
-        close = np.degrees(np.arccos(cos)) < float(min_deg)
-        same |= (obj[t][:, None] == obj[c][None, :]) & close
+        # Angles only for the same-object pairs: no (B, M, 3) intermediate.
+        rows, cols = np.nonzero(obj[t][:, None] == obj[c][None, :])
+        close = angle_deg(view_dir[t[rows]], view_dir[c[cols]]) < float(min_deg)
+        same[rows[close], cols[close]] = True
     np.fill_diagonal(same, False)  # the first B columns: the positives
     if not same.any():
         return None

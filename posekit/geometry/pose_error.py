@@ -32,28 +32,29 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def _angle_rad(v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
-    # atan2(|cross|, dot) stays accurate near 0 and 180 deg, where arccos loses digits.
-    v1, v2 = np.broadcast_arrays(v1, v2)
-    return np.arctan2(np.linalg.norm(np.cross(v1, v2), axis=-1), np.sum(v1 * v2, axis=-1))
+def angle_deg(v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
+    """Angle between two directions, the project's one formula for it.
 
-
-def view_angle_deg(v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
-    """Angle between viewing directions.
+    Computed as ``atan2(|v1 x v2|, v1 . v2)``: unlike ``arccos`` of the cosine it keeps its
+    relative precision near 0 and 180 deg (the cosine's rounding, 1e-16, alone moves ``arccos``
+    by up to 1.5e-8 rad there), and it needs no normalisation, since scaling either vector
+    scales both arguments alike.
 
     Parameters
     ----------
     v1, v2 : np.ndarray
-        (..., 3) directions, broadcast against each other (normalised here).
+        (..., 3) directions of any non-zero length, broadcast against each other over the
+        leading axes (``angle_deg(a[:, None], b[None])`` is the (N, M) matrix of two sets).
 
     Returns
     -------
     np.ndarray
-        (...) float64 angle in degrees, in [0, 180].
+        (...) float64 angle in degrees, in [0, 180] (0 where a vector is zero).
     """
-    v1 = _unit(np.asarray(v1, dtype=np.float64))
-    v2 = _unit(np.asarray(v2, dtype=np.float64))
-    return np.rad2deg(_angle_rad(v1, v2))
+    v1, v2 = np.broadcast_arrays(np.asarray(v1, dtype=np.float64),
+                                 np.asarray(v2, dtype=np.float64))
+    sin = np.linalg.norm(np.cross(v1, v2), axis=-1)
+    return np.rad2deg(np.arctan2(sin, np.sum(v1 * v2, axis=-1)))
 
 
 def view_dir_from_pose(R_m2c: np.ndarray, t_m2c: np.ndarray) -> np.ndarray:
@@ -172,10 +173,6 @@ def symmetry_transforms(sym: dict | None, continuous_steps: int = 360) -> np.nda
     return (cont[:, None] @ discrete[None, :]).reshape(-1, 3, 3)
 
 
-def _polar_rad(v: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    return _angle_rad(v, np.broadcast_to(axis, v.shape))
-
-
 def viewpoint_error_deg(R_pred: np.ndarray, t_pred: np.ndarray, R_gt: np.ndarray,
                         t_gt: np.ndarray, sym: dict | None = None) -> np.ndarray:
     """The paper's pose error: angle between viewing directions, minimised over symmetries.
@@ -223,11 +220,10 @@ def view_error_sym_deg(v_pred: np.ndarray, v_gt: np.ndarray,
     # D @ v_pred for every discrete symmetry D: (K, ..., 3).
     pred_d = np.einsum("kij,...j->k...i", discrete, v_pred)
     if len(axes) == 0:
-        err = _angle_rad(pred_d, v_gt[None])
-    else:
-        err = np.stack([np.abs(_polar_rad(pred_d, a) - _polar_rad(v_gt, a)[None])
-                        for a in axes])
-    return np.rad2deg(err.reshape((-1,) + v_gt.shape[:-1]).min(axis=0))
+        err = angle_deg(pred_d, v_gt[None])
+    else:  # polar angles about each axis (see the module docstring)
+        err = np.stack([np.abs(angle_deg(pred_d, a) - angle_deg(v_gt, a)[None]) for a in axes])
+    return err.reshape((-1,) + v_gt.shape[:-1]).min(axis=0)
 
 
 def rotation_error_sym_deg(R_pred: np.ndarray, R_gt: np.ndarray, sym: dict | None = None,

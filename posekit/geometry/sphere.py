@@ -47,6 +47,7 @@ from functools import cache
 
 import numpy as np
 
+from .pose_error import angle_deg
 from .poses import apply_inplane, look_at
 
 HEMISPHERES = ("upper", "no-equator", "full", "upper+mirror")
@@ -208,11 +209,7 @@ def nearest_view(bank_dirs: np.ndarray, query_dirs: np.ndarray,
     for start in range(0, len(queries), chunk):
         cos = queries[start:start + chunk] @ bank.T
         idx[start:start + chunk] = np.argmax(cos, axis=1)
-    # Angle from atan2(|cross|, dot): arccos loses precision for near-identical directions.
-    nearest = bank[idx]
-    angle = np.arctan2(np.linalg.norm(np.cross(queries, nearest), axis=1),
-                       np.sum(queries * nearest, axis=1))
-    return idx, np.rad2deg(angle)
+    return idx, angle_deg(queries, bank[idx])
 
 
 def nearest_neighbour_spacing_deg(dirs: np.ndarray) -> np.ndarray:
@@ -229,9 +226,9 @@ def nearest_neighbour_spacing_deg(dirs: np.ndarray) -> np.ndarray:
         (N,) float64 degrees.
     """
     dirs = _unit(np.asarray(dirs, dtype=np.float64))
-    cos = dirs @ dirs.T
+    cos = dirs @ dirs.T  # picks the nearest; its angle comes from angle_deg, not arccos
     np.fill_diagonal(cos, -np.inf)
-    return np.rad2deg(np.arccos(np.clip(cos.max(axis=1), -1.0, 1.0)))
+    return angle_deg(dirs, dirs[np.argmax(cos, axis=1)])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
