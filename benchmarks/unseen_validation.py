@@ -8,7 +8,9 @@ in both crop regimes, with a delta sweep: the table every choice of the shipped 
 Regimes (``benchmarks/unseen_render.sh``): ``aligned``, 301 templates per object without
 in-plane angles against virtual-box crops with no roll (the paper's protocol); ``box``, level-2
 templates x 36 in-plane angles box-cropped as ``matcher.predict`` does, against box crops of
-any roll. All objects of the set are searched together. Each (checkpoint, regime) is one
+any roll; ``frames`` and ``frames_wb``, the aligned regime's scenes rendered as whole frames
+(by Cycles, and by Blender's Workbench engine: another renderer than the templates') and
+cropped by ``matcher.prepare``. All objects of the set are searched together. Each (checkpoint, regime) is one
 ``matcher.eval --ablations`` run (kept: a rerun evaluates only what is missing); the bank's
 features are recomputed when the checkpoint changes (``--reindex``). Writes ``OUT/SET.md``
 (Acc15 +- one binomial standard error, recognition, per delta) and ``OUT/SET.json``.
@@ -24,7 +26,12 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-REGIMES = {"aligned": ("t_lm.h5", "q_aligned.h5"), "box": ("t_l2_ip36.bbox.h5", "q_box.h5")}
+# regime -> (templates, queries): the crop-camera scenes of both regimes, and the aligned
+# regime's full frames cropped by matcher.prepare, rendered by Cycles ("frames") and by
+# Blender's Workbench engine ("frames_wb": a renderer the templates were not made with)
+REGIMES = {"aligned": ("t_lm.h5", "q_aligned.h5"), "box": ("t_l2_ip36.bbox.h5", "q_box.h5"),
+           "frames": ("t_lm.h5", "q_frames_aligned.h5"),
+           "frames_wb": ("t_lm.h5", "q_frames_wb_aligned.h5")}
 
 
 def evaluate(ckpt: str, regime: str, data: Path, out: Path, deltas: str) -> dict:
@@ -67,8 +74,9 @@ def main(argv=None) -> int:
     ap.add_argument("--set", default="val", choices=["val", "test"])
     ap.add_argument("--data", default="out/unseen", help="benchmarks/unseen_render.sh's OUT")
     ap.add_argument("--out", default="out/unseen_eval")
-    ap.add_argument("--checkpoints", required=True, help="comma-separated checkpoints")
-    ap.add_argument("--regimes", default="aligned,box")
+    ap.add_argument("--checkpoints", required=True,
+                    help="comma-separated checkpoints, each CKPT or NAME=CKPT (NAME: its row)")
+    ap.add_argument("--regimes", default="aligned,box", help=f"some of {', '.join(REGIMES)}")
     ap.add_argument("--deltas", default="0,0.1,0.2,0.3,0.4,0.5")
     args = ap.parse_args(argv)
     data, out = Path(args.data) / args.set, Path(args.out) / args.set
@@ -77,8 +85,9 @@ def main(argv=None) -> int:
     if bad:
         sys.exit(f"unseen_validation: --regimes {bad}: expected {sorted(REGIMES)}")
     rows = []
-    for ckpt in args.checkpoints.split(","):
-        name = ckpt.rstrip("/").replace("pretrained:", "").split("/")[-1]
+    for item in args.checkpoints.split(","):
+        name, _, ckpt = item.rpartition("=")
+        name = name or ckpt.rstrip("/").replace("pretrained:", "").split("/")[-1]
         for regime in regimes:
             rows += rows_of(name, regime, evaluate(ckpt, regime, data, out / name / regime,
                                                    args.deltas))
