@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from posekit.bop.io import BopFormatError, read_models_info
+from posekit.bop.ply import PlyError, read_ply_data, read_ply_header
 
 from .errors import InputError
 from .mesh_source import MeshSource
@@ -160,59 +161,23 @@ def ply_texture_file(path: Path) -> Path | None:
     """The texture a PLY header names (``comment TextureFile NAME``), resolved beside it."""
     if path.suffix.lower() != ".ply":
         return None
-    with open(path, "rb") as handle:
-        for _ in range(200):
-            line = handle.readline()
-            if not line or line.strip() == b"end_header":
-                break
-            parts = line.decode("latin-1").split()
-            if len(parts) >= 3 and parts[0] == "comment" and parts[1].lower() == "texturefile":
-                return path.parent / " ".join(parts[2:])
+    try:
+        comments = read_ply_header(path).comments
+    except PlyError:
+        return None  # a bad header is check_ply_header's to report
+    for comment in comments:
+        parts = comment.split(None, 1)
+        if len(parts) == 2 and parts[0].lower() == "texturefile":
+            return path.parent / parts[1]
     return None
 
 
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
-              "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
-              "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
-              "float64": "f8"}
-
-
 def _ply_vertices(path: Path) -> np.ndarray | None:
-    """(N, 3) float64 x, y, z of a PLY file's vertices, or None when it cannot tell."""
-    with open(path, "rb") as handle:
-        header = []
-        while True:
-            line = handle.readline()
-            if not line:
-                return None
-            header.append(line.decode("latin-1").strip())
-            if header[-1] == "end_header":
-                break
-        fmt = next((h.split()[1] for h in header if h.startswith("format ")), "")
-        props, count, in_vertex = [], 0, False
-        for h in header:
-            parts = h.split()
-            if parts[:1] == ["element"]:
-                in_vertex = parts[1] == "vertex"
-                count = int(parts[2]) if in_vertex else count
-                if not in_vertex and props:
-                    break
-            elif parts[:1] == ["property"] and in_vertex:
-                if parts[1] == "list":
-                    return None
-                props.append((parts[2], parts[1]))
-        names = [n for n, _ in props]
-        if not all(c in names for c in "xyz"):
-            return None
-        cols = [names.index(c) for c in "xyz"]
-        if fmt == "ascii":
-            rows = [handle.readline().split() for _ in range(count)]
-            return np.array([[float(r[c]) for c in cols] for r in rows]) if count else \
-                np.zeros((0, 3))
-        endian = "<" if fmt == "binary_little_endian" else ">"
-        dtype = np.dtype([(n, endian + _PLY_TYPES[t]) for n, t in props])
-        data = np.frombuffer(handle.read(dtype.itemsize * count), dtype, count)
-        return np.stack([data[c].astype(np.float64) for c in "xyz"], axis=1)
+    """(N, 3) float64 x, y, z of a PLY file's vertices, or None when it has none."""
+    vertex = read_ply_data(path, ("vertex",)).elements.get("vertex", {})
+    if not all(c in vertex for c in "xyz"):
+        return None
+    return np.stack([np.asarray(vertex[c], dtype=np.float64) for c in "xyz"], axis=1)
 
 
 def non_finite_vertices(path: Path) -> int:
@@ -235,72 +200,11 @@ def non_finite_vertices(path: Path) -> int:
     return 0
 
 
-_PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
-_PLY_KEYWORDS = ("comment", "obj_info", "format", "element", "property", "end_header")
-
-
 def check_ply_header(path: Path, label: str) -> None:
-    """InputError naming the file and line unless the PLY header is well formed (and a binary
-    body holds at least the bytes its fixed-size elements declare)."""
-    with open(path, "rb") as handle:
-        first = handle.readline()
-        if first.strip() != b"ply":
-            raise InputError(f"{label}: not a PLY file (line 1 is {first[:40]!r}, expected "
-                             f"'ply')")
-        elements: list[list] = []  # [name, count, bytes per row or None]
-        fmt = None
-        for number in range(2, 10_000):
-            raw = handle.readline()
-            if not raw:
-                raise InputError(f"{label}: PLY header has no end_header (truncated file?)")
-            parts = raw.decode("latin-1").split()
-            if parts == ["end_header"]:
-                break
-            fmt = _ply_header_line(parts, number, label, elements) or fmt
-        body = path.stat().st_size - handle.tell()
-    _check_ply_body(fmt, elements, body, label)
-
-
-def _ply_header_line(parts: list[str], number: int, label: str, elements: list) -> str | None:
-    """Check one header line; returns the format for a 'format' line."""
-    def bad(why: str):
-        return InputError(f"{label}: bad PLY header, line {number} {' '.join(parts)!r}: {why}")
-
-    if not parts or parts[0] not in _PLY_KEYWORDS:
-        raise bad(f"expected one of {', '.join(_PLY_KEYWORDS)}")
-    if parts[0] == "format":
-        if len(parts) != 3 or parts[1] not in _PLY_FORMATS:
-            raise bad(f"expected 'format {{{'|'.join(_PLY_FORMATS)}}} 1.0'")
-        return parts[1]
-    if parts[0] == "element":
-        if len(parts) != 3 or not parts[2].isdigit():
-            raise bad("expected 'element NAME COUNT' with a non-negative integer COUNT")
-        elements.append([parts[1], int(parts[2]), 0])
-    elif parts[0] == "property":
-        types = parts[2:4] if parts[1:2] == ["list"] else parts[1:2]
-        if not elements:
-            raise bad("a property before any element")
-        if len(parts) != (5 if parts[1] == "list" else 3) or any(t not in _PLY_TYPES
-                                                                 for t in types):
-            raise bad(f"expected 'property TYPE NAME' or 'property list TYPE TYPE NAME', "
-                      f"TYPE one of {', '.join(_PLY_TYPES)}")
-        row = elements[-1]
-        size = None if parts[1] == "list" else int(_PLY_TYPES[parts[1]][1])
-        row[2] = None if row[2] is None or size is None else row[2] + size
-    return None
-
-
-def _check_ply_body(fmt: str | None, elements: list, body: int, label: str) -> None:
-    if fmt is None:
-        raise InputError(f"{label}: PLY header has no 'format' line")
-    if fmt == "ascii":
-        return
-    need = 0
-    for _name, count, row_bytes in elements:  # fixed-size elements up to the first list
-        if row_bytes is None:
-            break
-        need += count * row_bytes
-    if body < need:
-        raise InputError(f"{label}: truncated PLY: the header declares {need} bytes of "
-                         f"{', '.join(f'{c} {n}' for n, c, _ in elements)} data, the file holds "
-                         f"{body}")
+    """InputError naming the object (``label``) and the header line unless the PLY header is
+    well formed and a binary body holds at least the bytes its fixed-size elements declare
+    (:func:`posekit.bop.ply.read_ply_header`)."""
+    try:
+        read_ply_header(path)
+    except PlyError as err:
+        raise InputError(f"{label}: {err.reason}") from None
