@@ -65,7 +65,10 @@ LOCAL = {"lite0": ("lite0", []),
          "lite0-grouped": ("lite0", ["batch_objects=8"]),
          # 4x slower per pair (the stride-16 blocks learn): fewer epochs, the validation
          # Acc15 of the frozen-trunk runs peaks by epoch 5
-         "lite0-ft16-grouped": ("lite0-ft16", ["batch_objects=8", "epochs=6"])}
+         "lite0-ft16-grouped": ("lite0-ft16", ["batch_objects=8", "epochs=6"]),
+         # the frozen stride-8 and block-7 features kept beside the learned head (120 + 16
+         # channels, learned weights): a head that cannot lose what the trunk knows
+         "lite0-res": ("lite0-res", ["feature_dim=136"])}
 
 
 def render_stages(args, out: Path, jobs: Stages) -> dict:
@@ -121,7 +124,8 @@ def train_stages(args, out: Path, f: dict, jobs: Stages) -> dict:
            "trunk_cache_gb=12", "amp=true", "max_positive_deg=10", "seed=0",
            "tensorboard=false", "progress=false"]
     # one cache file per frozen trunk (lite0 and lite0-global share theirs)
-    suffix = {"lite0": "", "lite0-global": "", "lite0-raw": "_s8", "lite0-ft16": "_ft16"}
+    suffix = {"lite0": "", "lite0-global": "", "lite0-raw": "_s8", "lite0-ft16": "_ft16",
+              "lite0-res": "_res"}
     cache = {m: f"trunk_cache_file={out}/trunk_cache{x}.safetensors" for m, x in suffix.items()}
     jobs = [("local", name, *LOCAL[name], lr) for name in args.local.split(",")
             for lr in args.lrs.split(",")]
