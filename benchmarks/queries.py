@@ -25,10 +25,10 @@ TARGETS = {224: 2.0}
 
 def worker(size: int, scenes: int, backgrounds: str, obj_id: int) -> dict:
     from blender_templates.config import make_config
-    from blender_templates.qscene import QueryScene
-    from blender_templates.queries import _Backgrounds, make_query_config, make_scene
-    from blender_templates.render import Renderer
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.queries.job import _Backgrounds, make_query_config, make_scene
+    from blender_templates.queries.scene import QueryScene
+    from blender_templates.scene.render import Renderer
 
     cfg = make_config({"size_px": size})
     q = make_query_config({"backgrounds": backgrounds})

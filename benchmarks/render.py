@@ -44,8 +44,8 @@ def _views(n: int) -> list[int]:
 
 def _renderer(spec: dict):
     from blender_templates.config import make_config
-    from blender_templates.render import Renderer
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.scene.render import Renderer
     from posekit.geometry.crops import template_K
 
     size = spec["size"]
@@ -58,7 +58,7 @@ def _renderer(spec: dict):
 
 def worker_render(spec: dict) -> dict:
     """Render spec["views"] (after a warm-up) and return timings, memory and images."""
-    from blender_templates.outputs import finalize
+    from blender_templates.scene.outputs import finalize
     from posekit.geometry.sphere import get_preset
 
     views = get_preset("lm").views()
@@ -81,8 +81,8 @@ def worker_render(spec: dict) -> dict:
 def worker_bank(spec: dict) -> dict:
     """Time a whole bank through the job pipeline (HDF5 writing and validation included)."""
     from blender_templates.config import make_config
-    from blender_templates.job import Job, run_job
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.templates.job import Job, run_job
     from posekit.geometry.sphere import ViewpointSpec
 
     vp = ViewpointSpec(**spec["viewpoints"])

@@ -22,7 +22,8 @@ from posekit.geometry.sphere import HEMISPHERES
 from template_bank.exceptions import DiskFullError
 from template_bank.inputs import unwritable
 
-from . import argcheck, interrupt
+from . import interrupt
+from .command import argcheck
 from .errors import EXIT_OK, EXIT_RUNTIME, InputError, TemplateRenderError
 
 PRESET_CHOICES = ("lm", "lm-train", "tless", "tless-dense", "custom")
@@ -122,7 +123,7 @@ def _add_images_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--full-frame", action="store_true",
                    help="render whole camera images (default 640x480 LINEMOD K) instead of "
                         "crops; with --mode queries, --out is a BOP dataset folder "
-                        "(blender_templates/qframes.py) for matcher.prepare --dataset bop")
+                        "(blender_templates/queries/frames.py) for matcher.prepare --dataset bop")
     g.add_argument("--K", type=_float_list(4), metavar="FX,FY,CX,CY",
                    help="intrinsics (px) of --full-frame renders")
     g.add_argument("--frame-size", type=_float_list(2), metavar="WxH",
@@ -273,7 +274,7 @@ def _configs(args) -> tuple[dict, dict | None]:
         raise InputError(f"{where}{err}") from err
     argcheck.refuse_inapplicable_config(args, cfg)
     if args.mode == "queries":
-        from .queries import make_query_config
+        from .queries.job import make_query_config
 
         return cfg, make_query_config(_query_overrides(args, file_queries))
     if _query_overrides(args) or args.num_queries != 10:
@@ -308,8 +309,8 @@ def _check_out(args) -> Path:
 def make_job(args):
     """(Job, config) from parsed arguments; raises InputError for bad values (QueryJob and
     (config, query config) with --mode queries)."""
-    from .job import Job
-    from .sources import discover
+    from .objects.sources import discover
+    from .templates.job import Job
 
     argcheck.refuse_inapplicable(args)
     argcheck.apply_defaults(args)
@@ -325,8 +326,8 @@ def make_job(args):
     named = args.models.startswith(("builtin:", "training:"))
     models = args.models if named else str(Path(args.models).resolve())
     if args.mode == "queries":
-        from .queries import QueryJob, plan
-        from .training import refuse_test_objects
+        from .objects.training import refuse_test_objects
+        from .queries.job import QueryJob, plan
 
         if qcfg["purpose"] == "training":
             refuse_test_objects(sources, "query scenes (training data); a synthetic test set "
@@ -336,7 +337,7 @@ def make_job(args):
                         args.shard_index, args.resume, args.overwrite, not args.quiet), \
             (cfg, qcfg)
     try:
-        from .plan import shard_groups
+        from .templates.plan import shard_groups
 
         shard_groups(1, viewpoints.views(), args.num_shards, args.shard_index)
     except ValueError as err:
@@ -378,15 +379,15 @@ def _run(args) -> int:
     try:
         job, cfg = make_job(args)
         if args.mode == "queries" and cfg[0]["full_frame"]:
-            from .qframes import run_frame_job
+            from .queries.frames import run_frame_job
 
             result = run_frame_job(job, *cfg)
         elif args.mode == "queries":
-            from .queries import run_query_job
+            from .queries.job import run_query_job
 
             result = run_query_job(job, *cfg)
         else:
-            from .job import run_job
+            from .templates.job import run_job
 
             result = run_job(job, cfg)
     except KeyboardInterrupt:

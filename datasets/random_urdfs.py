@@ -3,13 +3,14 @@
     python datasets/random_urdfs.py            # rewrites the entries with ids 2000-2999
 
 pybullet's wheel ships 1,000 random shapes (``pybullet_data/random_urdfs/NNN/NNN.obj``, zlib
-licence). Each entry gets a seeded random size and appearance (``blender_templates.materials``:
-plain matte / glossy / metallic colours, two-colour noise patterns, box-projected training-pool
-photos), so the set is reproducible from this file. Shapes 002-201 (but 168, whose file has NaN
-vertices) are training objects (002-101 trained the first shipped model, 102-201 were added
-for the second), scaled to a bounding-box diagonal of 90-170 mm (inside LINEMOD's 200 mm box)
-(``pretrained_split.train``), 950-957 validation objects (``pretrained_split.val``); shapes 000
-and 001 are the demo's validation objects (ids 1300-1302 keep their own entries).
+licence). Each entry gets a seeded random size and appearance
+(``blender_templates.scene.materials``: plain matte / glossy / metallic colours, two-colour
+noise patterns, box-projected training-pool photos), so the set is reproducible from this file.
+Shapes 002-201 (but 168, whose file has NaN vertices) are training objects (002-101 trained the
+first shipped model, 102-201 were added for the second), scaled to a bounding-box diagonal of
+90-170 mm (inside LINEMOD's 200 mm box) (``pretrained_split.train``), 950-957 validation objects
+(``pretrained_split.val``); shapes 000 and 001 are the demo's validation objects (ids 1300-1302
+keep their own entries).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ BROKEN = {168}  # 168.obj has 35 vertices with NaN coordinates: refused by the r
 TRAIN_SHAPES = [s for s in range(2, 202) if s not in BROKEN]
 VAL_SHAPES = range(950, 958)
 PHOTOS = ("astronaut.png", "coffee.png", "rocket.jpg", "hubble_deep_field.jpg", "logo.png",
-          "color.png")  # the packaged training pool (blender_templates.backgrounds)
+          "color.png")  # the packaged training pool (blender_templates.photos)
 
 
 def _rgb(rng) -> list:

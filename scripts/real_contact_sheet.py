@@ -49,9 +49,9 @@ def build_queries(bop: Path, size: int, out: Path) -> list[Path]:
 def render_templates(bank: tb.Bank, models: Path, samples: int) -> list[dict]:
     """Render every row's object at the row's crop camera; returns finalize() dicts."""
     from blender_templates.config import make_config
-    from blender_templates.outputs import finalize
-    from blender_templates.render import Renderer
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.scene.outputs import finalize
+    from blender_templates.scene.render import Renderer
 
     height, width = bank.image_size
     renderer = Renderer(make_config({"samples": samples, "size_px": width}), width, height)

@@ -15,8 +15,8 @@ disjoint sets (the file's ``demo_split``):
 
 Their scenes are kept apart too: training scenes never show the test shapes as distractors, and
 training / validation / test scenes take their backgrounds from disjoint photo pools
-(``blender_templates.qconfig``). Deviation from the paper: a learning-rate sweep of two values
-(``--lrs``) instead of the paper's fixed 1e-2 for Base (chosen on the validation objects).
+(``blender_templates.queries.config``). Deviation from the paper: a learning-rate sweep of two
+values (``--lrs``) instead of the paper's fixed 1e-2 for Base (chosen on the validation objects).
 
 Stages (each a command a user can run alone; printed as it starts; a finished stage is skipped
 when the comparison is run again, so an interrupted one resumes):

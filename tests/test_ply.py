@@ -1,6 +1,6 @@
 """The one PLY parser (posekit.bop.ply): the three body formats give the same mesh, vertex
 attributes, polygons of several sizes, header and body errors naming the file and line, and
-the renderer's checks (blender_templates.sources) built on it."""
+the renderer's checks (blender_templates.objects.sources) built on it."""
 
 from __future__ import annotations
 
@@ -161,7 +161,11 @@ def test_missing_elements_and_bad_indices(tmp_path):
 
 def test_renderer_checks_use_the_same_parser(tmp_path):
     from blender_templates.errors import InputError
-    from blender_templates.sources import check_ply_header, non_finite_vertices, ply_texture_file
+    from blender_templates.objects.sources import (
+        check_ply_header,
+        non_finite_vertices,
+        ply_texture_file,
+    )
 
     path = write_binary(tmp_path / "obj_000002.ply", ">")
     check_ply_header(path, "obj 2")

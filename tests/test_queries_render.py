@@ -97,11 +97,11 @@ def test_visibility_spans_030_to_100(query_set):
 
 def _scene_tools(size=48, **over):
     from blender_templates.config import make_config
-    from blender_templates.qconfig import distractor_pool
-    from blender_templates.qscene import QueryScene
-    from blender_templates.queries import _Backgrounds, make_query_config
-    from blender_templates.render import Renderer
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.queries.config import distractor_pool
+    from blender_templates.queries.job import _Backgrounds, make_query_config
+    from blender_templates.queries.scene import QueryScene
+    from blender_templates.scene.render import Renderer
 
     cfg = make_config({"size_px": size, "samples": 4})
     q = make_query_config({"store_index_pass": True, "backgrounds": BACKGROUNDS, **over})
@@ -116,11 +116,11 @@ def test_mesh_distractors_are_the_other_objects_never_the_target_itself(tiny):
     """distractor_meshes: the pool holds every object of the job (its own mesh, pass index
     2 + pool index); a target's scenes show the others only, never its own copy."""
     from blender_templates.config import make_config
-    from blender_templates.qconfig import distractor_pool
-    from blender_templates.qscene import MeshDistractor, QueryScene
-    from blender_templates.queries import _Backgrounds, make_query_config, make_scene
-    from blender_templates.render import Renderer
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.queries.config import distractor_pool
+    from blender_templates.queries.job import _Backgrounds, make_query_config, make_scene
+    from blender_templates.queries.scene import MeshDistractor, QueryScene
+    from blender_templates.scene.render import Renderer
 
     cfg = make_config({"size_px": 48, "samples": 4})
     q = make_query_config({"store_index_pass": True, "backgrounds": BACKGROUNDS,
@@ -143,7 +143,7 @@ def test_mesh_distractors_are_the_other_objects_never_the_target_itself(tiny):
 def test_visible_mask_equals_the_rendered_one(query_set):
     """mask_visib agrees with an independent object-index pass of the same render, and a
     deterministic re-render of a written scene reproduces the stored visible mask."""
-    from blender_templates.queries import make_scene
+    from blender_templates.queries.job import make_scene
 
     cfg, q, qs, loaded, bgs = _scene_tools()
     with Bank(query_set) as bank:
@@ -161,7 +161,7 @@ def test_visible_mask_equals_the_rendered_one(query_set):
 
 def _occluded_scene(seed: int):
     """A scene of object 1000 (proc:box:0) with >= 20 occluded target pixels."""
-    from blender_templates.queries import make_scene
+    from blender_templates.queries.job import make_scene
 
     cfg, q, qs, loaded, bgs = _scene_tools(p_no_occluder=0.0, occluders=[2, 3])
     assert not {d.kind for d in qs.pool} & {"lblock", "dumbbell"}
@@ -178,7 +178,7 @@ def test_scene_depth_shows_the_occluders_and_vsd_of_the_gt_pose_is_zero(tiny):
     (the target-only depth, today's, would equal the target's); VSD of the ground-truth pose
     with it is ~0 and its visible set excludes the occluded pixels. The distractors seen in
     the render (object-index pass) are of the allowed kinds."""
-    from blender_templates.procedural import make
+    from blender_templates.objects.procedural import make
     from matcher.evaluation.vsd import pose_vsd, render_depth_mm
 
     row, qs = _occluded_scene(7)
@@ -202,7 +202,7 @@ def test_vsd_refuses_a_synthetic_query_set_with_target_only_depth(tmp_path, tiny
     lacks the key) is refused; the new one is evaluated (GT pose: VSD ~0)."""
     import h5py
 
-    from blender_templates.procedural import make
+    from blender_templates.objects.procedural import make
     from matcher.evaluation.eval_cli import EvalError, _vsd_errors
     from template_bank.h5util import read_json, write_json
 
@@ -236,7 +236,7 @@ def test_vsd_refuses_a_synthetic_query_set_with_target_only_depth(tmp_path, tiny
 def test_validation_scenes_take_the_val_photo_pool(tmp_path):
     """--set-query photo_pool=val (the demo's validation scenes): only val photos are used,
     and the bank's config names them."""
-    from blender_templates.backgrounds import pool_of
+    from blender_templates.photos import pool_of
 
     out = tmp_path / "val.h5"
     proc = run_render(["--mode", "queries", "--models", "training:procedural", "--obj-ids",

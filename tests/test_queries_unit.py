@@ -12,17 +12,17 @@ import pytest
 
 from blender_templates.config import LINEMOD_K
 from blender_templates.errors import InputError
-from blender_templates.mesh_source import MeshSource
-from blender_templates.qsample import sample_camera, sample_scene_camera
-from blender_templates.queries import (
+from blender_templates.objects.mesh_source import MeshSource
+from blender_templates.objects.sources import discover
+from blender_templates.objects.training import is_test_object, load_set, refuse_test_objects
+from blender_templates.queries.job import (
     inplane_of,
     make_query_config,
     measure_visibility,
     plan,
     touches_border,
 )
-from blender_templates.sources import discover
-from blender_templates.training import is_test_object, load_set, refuse_test_objects
+from blender_templates.queries.sample import sample_camera, sample_scene_camera
 from posekit.geometry.crops import virtual_box_crop
 from posekit.geometry.poses import project
 
@@ -131,7 +131,7 @@ def test_linemod_cat_and_can_are_refused_as_training_objects(tmp_path):
 
 
 def test_procedural_shapes_are_deterministic_and_centred():
-    from blender_templates.procedural import KINDS, make, parse
+    from blender_templates.objects.procedural import KINDS, make, parse
 
     for kind in KINDS:
         v, f, c = make(kind, 0)
@@ -146,7 +146,7 @@ def test_procedural_shapes_are_deterministic_and_centred():
 
 
 def test_augmentations_are_seeded():
-    from blender_templates.augment import augment
+    from blender_templates.queries.augment import augment
 
     rgb = np.random.default_rng(0).integers(0, 255, (32, 32, 3), dtype=np.uint8)
     a = augment(rgb, np.random.default_rng(5))
@@ -156,7 +156,7 @@ def test_augmentations_are_seeded():
 
 
 def test_jpeg_augmentation_is_opt_in_and_leaves_the_other_draws_alone():
-    from blender_templates.augment import _jpeg, augment
+    from blender_templates.queries.augment import _jpeg, augment
 
     y, x = np.mgrid[0:64, 0:64]
     rgb = np.stack([x * 4, y * 4, (x + y) * 2], -1).astype(np.uint8)  # smooth: JPEG-friendly
@@ -174,7 +174,7 @@ def test_jpeg_augmentation_is_opt_in_and_leaves_the_other_draws_alone():
 def test_unreadable_backgrounds_are_named(tmp_path, capsys):
     from PIL import Image
 
-    from blender_templates.backgrounds import folder_images, load_photos
+    from blender_templates.photos import folder_images, load_photos
 
     (tmp_path / "broken.jpg").write_bytes(b"not a jpeg")
     Image.new("RGB", (40, 30), (200, 10, 10)).save(tmp_path / "ok.png")
@@ -190,8 +190,8 @@ def test_unreadable_backgrounds_are_named(tmp_path, capsys):
 def test_training_distractor_pool_has_no_test_shape(capsys):
     """The demo's unseen test objects 1008 (proc:lblock:0) and 1009 (proc:dumbbell:0): no
     distractor of a training (or test) scene set is an L-block or a dumbbell by default."""
-    from blender_templates.procedural import KINDS
-    from blender_templates.qconfig import RESERVED_TEST_KINDS, distractor_pool
+    from blender_templates.objects.procedural import KINDS
+    from blender_templates.queries.config import RESERVED_TEST_KINDS, distractor_pool
 
     assert set(RESERVED_TEST_KINDS) == {"lblock", "dumbbell"}
     for purpose in ("training", "test"):
@@ -216,7 +216,7 @@ def test_training_distractor_pool_has_no_test_shape(capsys):
 
 
 def test_photo_pools_are_disjoint_and_cover_the_packaged_photos():
-    from blender_templates.backgrounds import PHOTO_POOLS, POOLS, packaged_photos, pool_photos
+    from blender_templates.photos import PHOTO_POOLS, POOLS, packaged_photos, pool_photos
 
     assert not set(PHOTO_POOLS["val"]) & set(PHOTO_POOLS["test"])
     pools = {pool: set(pool_photos(pool)) for pool in POOLS}
@@ -236,8 +236,8 @@ def test_photo_pools_are_disjoint_and_cover_the_packaged_photos():
 def test_photo_pool_defaults_by_purpose_and_a_folder_is_used_whole(tmp_path):
     from PIL import Image
 
-    from blender_templates.backgrounds import Backgrounds, pool_of
-    from blender_templates.qconfig import photo_pool_of
+    from blender_templates.photos import Backgrounds, pool_of
+    from blender_templates.queries.config import photo_pool_of
 
     assert photo_pool_of(make_query_config()) == "train"
     assert photo_pool_of(make_query_config({"purpose": "training"})) == "train"
@@ -263,8 +263,8 @@ def test_photo_pool_defaults_by_purpose_and_a_folder_is_used_whole(tmp_path):
 
 
 def test_distractors_are_drawn_from_the_eligible_entries_only():
-    from blender_templates.qconfig import make_query_config
-    from blender_templates.qsample import sample_distractors
+    from blender_templates.queries.config import make_query_config
+    from blender_templates.queries.sample import sample_distractors
 
     q = make_query_config({"occluders": [2, 2], "clutter": [2, 2], "p_no_occluder": 0.0})
     K = np.array([[300.0, 0, 112], [0, 300.0, 112], [0, 0, 1]])

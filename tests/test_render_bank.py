@@ -50,8 +50,8 @@ def test_lm_bank_of_can_and_cat_validates(tmp_path):
 
 
 def _job(out, **kw):
-    from blender_templates.job import Job
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.templates.job import Job
 
     return Job(discover("builtin:suzanne"), ViewpointSpec(1, "upper", 1), out, progress=False,
                **kw)
@@ -59,7 +59,7 @@ def _job(out, **kw):
 
 def test_shards_merge_into_the_single_run_bank(tmp_path):
     from blender_templates.config import make_config
-    from blender_templates.job import run_job
+    from blender_templates.templates.job import run_job
 
     cfg = make_config({"size_px": 32, "samples": 4})
     single = run_job(_job(tmp_path / "single.h5"), cfg).out
@@ -144,7 +144,7 @@ def test_local_launcher_renders_shards_and_merges(tmp_path):
 
 def test_ray_launcher_when_ray_is_installed(tmp_path):
     pytest.importorskip("ray", reason="ray is not installed (optional 'cluster' extra)")
-    from blender_templates.ray_launch import main
+    from blender_templates.launch.ray_tasks import main
 
     out = tmp_path / "bank.h5"
     assert main(["--jobs", "2", "--", "--models", "builtin:torus", *TINY, "--size", "32",
@@ -154,7 +154,7 @@ def test_ray_launcher_when_ray_is_installed(tmp_path):
 
 def test_ray_launcher_retries_and_resumes_a_failed_shard(tmp_path, monkeypatch):
     pytest.importorskip("ray", reason="ray is not installed (optional 'cluster' extra)")
-    import blender_templates.ray_launch as ray_launch
+    import blender_templates.launch.ray_tasks as ray_launch
 
     real = ray_launch.shard_command
     flag = tmp_path / "failed"
@@ -179,8 +179,8 @@ def test_ray_launcher_retries_and_resumes_a_failed_shard(tmp_path, monkeypatch):
 
 def test_full_frame_bank_stores_the_camera_K(tmp_path):
     from blender_templates.config import LINEMOD_K, make_config
-    from blender_templates.job import Job, run_job
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.templates.job import Job, run_job
 
     job = Job(discover("builtin:torus"), ViewpointSpec(0, "upper", 1), tmp_path / "ff.h5",
               progress=False)

@@ -28,8 +28,8 @@ BLENDER_ENV = {**os.environ, "PATH": f"/usr/bin:{os.environ.get('PATH', '')}"}
 @needs_bpy
 def test_workbench_bank_validates(tmp_path):
     from blender_templates.config import make_config
-    from blender_templates.job import Job, run_job
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.templates.job import Job, run_job
 
     job = Job(discover("builtin:suzanne"), ViewpointSpec(0, "upper", 2), tmp_path / "wb.h5",
               progress=False)

@@ -35,7 +35,7 @@ def _write_stl(path, scale):
 def _write_glb(path):
     import bpy
 
-    from blender_templates.scene import new_scene
+    from blender_templates.scene.stage import new_scene
 
     new_scene()
     bpy.ops.mesh.primitive_cube_add(size=0.05)  # metres, as glTF requires
@@ -45,8 +45,8 @@ def _write_glb(path):
 
 def _render(path, tmp_path, units="auto"):
     from blender_templates.config import make_config
-    from blender_templates.job import Job, run_job
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.templates.job import Job, run_job
 
     job = Job(discover(str(path), units=units), ViewpointSpec(0, "upper", 1),
               tmp_path / f"{path.stem}.h5", progress=False)

@@ -24,7 +24,7 @@ LM_K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]])
 
 def _renderer(width, height, **over):
     from blender_templates.config import make_config
-    from blender_templates.render import Renderer
+    from blender_templates.scene.render import Renderer
 
     return Renderer(make_config({"samples": 64, "denoise": "off", **over}), width, height)
 
@@ -39,7 +39,7 @@ def _polygon_area_centroid(P):
 
 @pytest.mark.parametrize("region", [True, False])
 def test_square_silhouette_and_depth_match_K_and_pose(tmp_path, region):
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
 
     half = 20.0
     V = np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]])
@@ -72,8 +72,8 @@ def test_depth_matches_ray_casts_on_a_real_mesh():
     import mathutils
     from mathutils.bvhtree import BVHTree
 
-    from blender_templates.outputs import finalize
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.scene.outputs import finalize
 
     size = 64
     src = (discover(str(LM_MODELS), [6]) if LM_MODELS.is_dir() else discover("builtin:suzanne"))

@@ -19,8 +19,8 @@ pytestmark = [pytest.mark.render, needs_bpy]
 
 def _bank(tmp_path, mode: str):
     from blender_templates.config import make_config
-    from blender_templates.job import Job, run_job
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.templates.job import Job, run_job
 
     sources = (discover(str(LM_MODELS), [6]) if LM_MODELS.is_dir()
                else discover("builtin:suzanne"))

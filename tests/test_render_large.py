@@ -12,7 +12,7 @@ from test_render_util import box_mesh, iou, needs_bpy, validate, write_box, writ
 
 from blender_templates.config import LINEMOD_K, make_config
 from blender_templates.errors import InputError
-from blender_templates.fit import Camera, check_object
+from blender_templates.templates.fit import Camera, check_object
 from posekit.geometry.crops import template_K, virtual_box_crop
 from posekit.geometry.sphere import ViewpointSpec, get_preset, icosphere, icosphere_faces
 from template_bank import load_bank

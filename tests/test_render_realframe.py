@@ -34,8 +34,8 @@ FRAMES = (0, 32, 500)
 def cat_renderer():
     needs_shared()
     from blender_templates.config import make_config
-    from blender_templates.render import Renderer
-    from blender_templates.sources import discover
+    from blender_templates.objects.sources import discover
+    from blender_templates.scene.render import Renderer
 
     renderer = Renderer(make_config({"samples": 16, "denoise": "off"}), 640, 480)
     renderer.set_object(discover(str(LM_MODELS), [6])[0])
@@ -45,7 +45,7 @@ def cat_renderer():
 
 @pytest.mark.parametrize("frame", FRAMES)
 def test_full_frame_render_matches_the_real_mask(cat_renderer, frame):
-    from blender_templates.outputs import finalize
+    from blender_templates.scene.outputs import finalize
 
     K, R, t = scene_gt(frame)
     real = read_png_bpy(LM_FRAMES / "mask" / f"{frame:06d}_000000.png")[..., 0] > 0.5
@@ -60,7 +60,7 @@ def test_full_frame_render_matches_the_real_mask(cat_renderer, frame):
 
 @pytest.mark.parametrize("frame", FRAMES)
 def test_crop_template_matches_the_warped_real_mask(cat_renderer, frame):
-    from blender_templates.outputs import finalize
+    from blender_templates.scene.outputs import finalize
 
     size = 64
     K, R, t = scene_gt(frame)

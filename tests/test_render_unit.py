@@ -9,12 +9,12 @@ import pytest
 from test_render_util import write_box
 
 from blender_templates import inplane
-from blender_templates.camera import BlenderIntrinsics, intrinsics_from_K
 from blender_templates.config import DEFAULT_CONFIG, make_config, sampling_plan
 from blender_templates.errors import InputError
-from blender_templates.geometry import check_fit, diameter
-from blender_templates.plan import remaining, row_keys, shard_groups
-from blender_templates.sources import discover, resolve_units
+from blender_templates.objects.geometry import check_fit, diameter
+from blender_templates.objects.sources import discover, resolve_units
+from blender_templates.scene.camera import BlenderIntrinsics, intrinsics_from_K
+from blender_templates.templates.plan import remaining, row_keys, shard_groups
 from posekit.geometry.crops import template_K
 from posekit.geometry.poses import inplane_image_rotation_2x3
 from posekit.geometry.sphere import ViewpointSpec, get_preset
@@ -156,7 +156,7 @@ def test_inplane_rotation_sense_matches_the_contract():
 
 
 def test_depth_fill_takes_the_nearest_3x3_minimum_also_at_the_border():
-    from blender_templates.outputs import _fill_missing
+    from blender_templates.scene.outputs import _fill_missing
 
     depth = np.zeros((5, 6), np.float32)
     depth[0, 1], depth[1, 1], depth[4, 5] = 500.0, 400.0, 700.0
@@ -187,7 +187,7 @@ def test_check_fit_flags_large_and_off_centre_objects():
 
 
 def test_non_finite_vertices_ascii_and_binary_ply(tmp_path):
-    from blender_templates.sources import non_finite_vertices
+    from blender_templates.objects.sources import non_finite_vertices
 
     v = np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, np.inf]], np.float32)
     header = (b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"

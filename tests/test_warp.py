@@ -1,6 +1,6 @@
 """The project's two image samplers, both ``cv2.warpPerspective``: query / re-crop warps
 (``matcher.data.crop_warp``: edge pixels replicated inside the image extent, 0 beyond) and
-in-plane rotations of renders (``blender_templates.inplane``: 0 outside the canvas).
+in-plane rotations of renders (``blender_templates.scene.inplane``: 0 outside the canvas).
 
 The convention under test: integer pixel (u, v) has its centre at (u, v) px, pixel (0, 0)
 covers [-0.5, 0.5]^2. Nearest sampling takes ``rint`` of the position (ties to even) and is
@@ -148,7 +148,7 @@ def test_crop_depth_matches_rotation_free_case():
     np.testing.assert_array_equal(crop_depth_mm(depth, sampler, np.eye(3)), depth[::2, ::2])
 
 
-# ---- blender_templates.inplane -----------------------------------------------------------------
+# ---- blender_templates.scene.inplane -------------------------------------------------------------
 
 def _square(size, seed=3):
     rng = np.random.default_rng(seed)

@@ -14,10 +14,10 @@ import bpy
 import mathutils
 import numpy as np
 
-from . import procedural
-from .camera import MM_TO_SCENE, apply_pose
-from .qconfig import DEFAULT_DISTRACTOR_KINDS, distractor_pool
-from .quiet import quiet_stdout
+from ..objects import procedural
+from ..scene.camera import MM_TO_SCENE, apply_pose
+from ..scene.quiet import quiet_stdout
+from .config import DEFAULT_DISTRACTOR_KINDS, distractor_pool
 
 TARGET_PASS_INDEX = 1  # meshes.load_object sets it; distractors get 2, 3, ...
 
@@ -76,7 +76,7 @@ class MeshDistractor:
     scaled to the placement's radius (no recolouring: it looks as it does as a target)."""
 
     def __init__(self, scene, index: int, source, cfg: dict):
-        from . import meshes
+        from ..scene import meshes
 
         self.kind, self.obj_id = f"mesh:{source.name}", source.obj_id
         loaded = meshes.load_object(source, scene, cfg, recenter=True)

@@ -1,8 +1,9 @@
 """Render shards as Ray tasks (optional; ``pip install ray``), then merge them.
 
-    python -m blender_templates.ray_launch --jobs 8 [--address auto] -- --models ... --out bank.h5
+    python -m blender_templates.launch.ray_tasks --jobs 8 [--address auto] -- --models ... \\
+        --out bank.h5
 
-Same arguments and shard files as :mod:`blender_templates.launch`; each shard runs
+Same arguments and shard files as :mod:`blender_templates.launch.local`; each shard runs
 ``scripts/render.py --resume`` in a subprocess of a Ray task that reserves ``--threads`` CPUs
 (default: cores of this machine / jobs). A shard that fails at run time (exit status 1: a
 crash, a killed worker, a lost node) raises, so Ray retries it up to ``--retries`` times, and
@@ -19,7 +20,7 @@ import subprocess
 import sys
 import time
 
-from .launch import ROOT, out_path, shard_command, shard_paths, split_args
+from .local import ROOT, out_path, shard_command, shard_paths, split_args
 
 
 def _merge(out, shards, overwrite: bool, keep: bool) -> int:
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
               "blender_templates.launch on one machine)", file=sys.stderr)
         return 1
     mine, render_args = split_args(sys.argv[1:] if argv is None else argv)
-    p = argparse.ArgumentParser(prog="python -m blender_templates.ray_launch",
+    p = argparse.ArgumentParser(prog="python -m blender_templates.launch.ray_tasks",
                                 description=__doc__)
     p.add_argument("--jobs", type=int, default=2, help="number of shards (Ray tasks)")
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray)")

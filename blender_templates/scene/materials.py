@@ -15,7 +15,7 @@ not seen): ``appearance_material`` builds it. Kinds and keys (colours linear RGB
 * ``{"kind": "noise", "rgb": [...], "rgb2": [...], "scale", "seed", "roughness"}``: a procedural
   noise pattern between two colours (4D noise, ``seed`` is its fourth coordinate);
 * ``{"kind": "photo", "photo": FILE NAME, "scale", "roughness"}``: a packaged training-pool
-  photo (``blender_templates.backgrounds``), box-projected in object coordinates (no UVs needed).
+  photo (``blender_templates.photos``), box-projected in object coordinates (no UVs needed).
 """
 
 from __future__ import annotations

@@ -21,13 +21,15 @@ import numpy as np
 from template_bank import ObjectInfo
 from template_bank.h5util import sha256_file
 
-from . import builtin, interrupt, materials
-from .backgrounds import pool_photos
+from .. import interrupt
+from ..errors import InputError
+from ..objects import builtin
+from ..objects.geometry import diameter
+from ..objects.mesh_source import MeshSource
+from ..objects.sources import UNIT_TO_MM, non_finite_vertices, ply_texture_file, resolve_units
+from ..photos import pool_photos
+from . import materials
 from .camera import MM_TO_SCENE
-from .errors import InputError
-from .geometry import diameter
-from .mesh_source import MeshSource
-from .sources import UNIT_TO_MM, non_finite_vertices, ply_texture_file, resolve_units
 
 MIN_SIZE_MM = 1e-3  # a bounding box thinner than this in every direction is degenerate
 
@@ -145,7 +147,7 @@ def photo_folder(name: str, label: str) -> Path:
         if p.name == name:
             return p.parent
     raise InputError(f"{label}: appearance photo {name!r} is not a packaged training-pool "
-                     f"photo (blender_templates.backgrounds)")
+                     f"photo (blender_templates.photos)")
 
 
 def _material(source: MeshSource, obj, cfg: dict) -> str:

@@ -146,7 +146,7 @@ class Backgrounds:
     whole), Blender's HDRIs, or none; :meth:`record` says which, for the bank's config."""
 
     def __init__(self, q: dict):
-        from .qconfig import BACKGROUNDS, photo_pool_of
+        from .queries.config import BACKGROUNDS, photo_pool_of
 
         mode = q["backgrounds"]
         self.photos, self.names, self.hdris = [], [], []

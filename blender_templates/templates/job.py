@@ -25,13 +25,15 @@ from posekit.geometry.poses import apply_inplane
 from posekit.geometry.sphere import TemplateViews, ViewpointSpec
 from template_bank import BankError, BankWriter
 
-from . import __version__, fit, inplane, interrupt
-from .errors import InputError
+from .. import __version__, interrupt
+from ..errors import InputError
+from ..objects.mesh_source import MeshSource
+from ..progress import Progress
+from ..scene import inplane
+from ..scene.outputs import finalize
+from . import fit
 from .fit import Camera
-from .mesh_source import MeshSource
-from .outputs import finalize
 from .plan import Group, existing_keys, remaining, shard_groups
-from .progress import Progress
 
 PRODUCER = f"blender_templates {__version__}"
 
@@ -178,7 +180,7 @@ def _open_writer(job: Job, config: dict, camera: Camera, blender: str) -> BankWr
 
 def run_job(job: Job, cfg: dict) -> JobResult:
     """Render ``job`` with config ``cfg``; returns the summary. See module docstring."""
-    from .render import Renderer
+    from ..scene.render import Renderer
 
     start = time.perf_counter()
     views = job.viewpoints.views()

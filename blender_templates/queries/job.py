@@ -53,19 +53,19 @@ from posekit.geometry.poses import project, transform
 from template_bank import BankError, BankWriter
 from template_bank.schema import CROP_TRUNCATED, DEFAULT_DEPTH_SCALE_MM
 
-from . import __version__
-from .backgrounds import Backgrounds
-from .errors import InputError
-from .job import JobResult
-from .mesh_source import MeshSource
-from .outputs import NO_HIT_M, finalize, srgb_uint8
-from .progress import Progress
-from .qconfig import QUERY_DEFAULTS as QUERY_DEFAULTS  # re-exported (cli, tests)
-from .qconfig import distractor_pool, photo_pool_of
-from .qconfig import make_query_config as make_query_config
-from .qsample import inplane_of as inplane_of  # re-exported (tests)
-from .qsample import sample_distractors, sample_lights, sample_scene_camera
-from .training import refuse_test_objects
+from .. import __version__
+from ..errors import InputError
+from ..objects.mesh_source import MeshSource
+from ..objects.training import refuse_test_objects
+from ..photos import Backgrounds
+from ..progress import Progress
+from ..scene.outputs import NO_HIT_M, finalize, srgb_uint8
+from ..templates.job import JobResult
+from .config import QUERY_DEFAULTS as QUERY_DEFAULTS  # re-exported (cli, tests)
+from .config import distractor_pool, photo_pool_of
+from .config import make_query_config as make_query_config
+from .sample import inplane_of as inplane_of  # re-exported (tests)
+from .sample import sample_distractors, sample_lights, sample_scene_camera
 
 _Backgrounds = Backgrounds  # the old name (tests, benchmarks/queries.py)
 PRODUCER = f"blender_templates {__version__} (queries)"
@@ -153,8 +153,8 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
     ``frame = (K_src, width, height)`` renders the scene whole by its source camera instead of
     the ``size`` crop camera (``qframes``: full-frame scenes); the draws are the same, so the
     scene of a seed is the same in both."""
+    from ..objects.geometry import diameter
     from .augment import augment
-    from .geometry import diameter
 
     # background and augmentation draw from their own streams: the geometry of a scene does
     # not depend on which backgrounds are installed
@@ -189,7 +189,7 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
                        "value": 1 + rng.uniform(-1, 1) * q["material_value"],
                        "roughness": rng.uniform(-1, 1) * q["material_roughness"]})
     ch_t = qs.render_target(R_cam, t_cam, q["mask_samples"])
-    from .render import _channel
+    from ..scene.render import _channel
 
     rgba_t = np.stack([_channel(ch_t, "Combined", c) for c in "RGBA"], axis=-1)
     target = finalize(rgba_t, _channel(ch_t, "Depth", "Z"), cfg["mask_alpha"])
@@ -277,8 +277,8 @@ def resolve_query_config(job: QueryJob, q: dict) -> dict:
 
 def run_query_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
     """Render the query set of ``job``; returns the summary (see module docstring)."""
-    from .qscene import QueryScene
-    from .render import Renderer
+    from ..scene.render import Renderer
+    from .scene import QueryScene
 
     q = resolve_query_config(job, q)
     start = time.perf_counter()

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from posekit.config_merge import merge_config
 
-from . import procedural
-from .errors import InputError
+from ..errors import InputError
+from ..objects import procedural
 
 BACKGROUNDS = ("auto", "photos", "hdri", "mixed", "none")
 CROPS = ("virtual", "bbox")

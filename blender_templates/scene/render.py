@@ -3,7 +3,7 @@
 :class:`Renderer` builds the scene once (camera, lights fixed to it, world, engine, EXR output on
 a RAM disk), imports an object, and renders poses by moving the camera only, with
 ``use_persistent_data`` so that Cycles keeps the object's BVH and shaders between renders.
-Each render is written to a 32-bit multilayer EXR and parsed by :mod:`blender_templates.exr`
+Each render is written to a 32-bit multilayer EXR and parsed by :mod:`blender_templates.scene.exr`
 (the 'Render Result' pixels are not readable in background mode).
 """
 
@@ -20,10 +20,11 @@ import numpy as np
 
 from posekit.geometry.poses import project, transform
 
-from . import camera, interrupt, meshes
-from . import scene as scn
-from .config import sampling_plan
-from .errors import InputError, RenderError
+from .. import interrupt
+from ..config import sampling_plan
+from ..errors import InputError, RenderError
+from . import camera, meshes
+from . import stage as scn
 from .exr import read_exr
 from .quiet import quiet_stdout
 

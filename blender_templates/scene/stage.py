@@ -1,6 +1,6 @@
 """The Blender scene: a fresh empty scene in metres, a camera with three lights fixed to it, a
 dark grey world, the render engine (Cycles or Workbench) and the EXR output read back by
-:mod:`blender_templates.render`.
+:mod:`blender_templates.scene.render`.
 
 Works with Blender 3.4 (Debian's binary) and 5.0 (``bpy`` from PyPI); the differences handled
 here are the EXR output settings (5.0 has ``media_type`` and writes multilayer EXR as multi-part)

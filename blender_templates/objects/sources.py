@@ -23,7 +23,7 @@ import numpy as np
 from posekit.bop.io import BopFormatError, read_models_info
 from posekit.bop.ply import PlyError, read_ply_data, read_ply_header
 
-from .errors import InputError
+from ..errors import InputError
 from .mesh_source import MeshSource
 from .procedural import parse as parse_procedural
 from .training import discover_training

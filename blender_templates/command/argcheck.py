@@ -16,8 +16,8 @@ from pathlib import Path
 from template_bank.inputs import refuse_input_out
 from template_bank.lock import LockedError, WriterLock
 
-from .errors import InputError
-from .qconfig import BACKGROUNDS
+from ..errors import InputError
+from ..queries.config import BACKGROUNDS
 
 # Options whose parser default is None, so that "given" can be told from "left at default".
 TEMPLATE_ONLY = ("preset", "level", "hemisphere", "inplane_steps", "distance_mm", "inplane")

@@ -13,7 +13,7 @@ import numpy as np
 from posekit.geometry.crops import bbox_crop, virtual_box_crop
 from posekit.geometry.poses import apply_inplane, look_at, project, transform
 
-from .config import LINEMOD_K
+from ..config import LINEMOD_K
 
 
 def _rot(axis: int, deg: float) -> np.ndarray:

@@ -21,8 +21,8 @@ import numpy as np
 
 from posekit.geometry.sphere import TemplateViews
 
-from .errors import InputError
-from .geometry import FitReport, check_fit
+from ..errors import InputError
+from ..objects.geometry import FitReport, check_fit
 
 
 @dataclass(frozen=True)

@@ -21,10 +21,10 @@ from pathlib import Path
 
 from posekit.datasets import data_file
 
-from .errors import InputError
+from ..errors import InputError
 from .mesh_source import MeshSource
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_SET = data_file("training_objects.json")
 TEST_DATASETS = ("lm", "lmo", "linemod", "tless")
 GROUPS = {"all": None, "procedural": ("procedural",), "builtin": ("builtin",),

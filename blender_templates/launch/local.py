@@ -28,7 +28,7 @@ and a merge that runs only if every task succeeded::
 (``--resume`` makes a requeued task continue where it stopped, taking over its earlier run's
 ``OUT.lock``; ``merge`` refuses a set with a missing shard or shards of different settings, so a
 failed task cannot be skipped silently.) With Ray installed
-(``pip install ray``), :mod:`blender_templates.ray_launch` does the same on a Ray cluster.
+(``pip install ray``), :mod:`blender_templates.launch.ray_tasks` does the same on a Ray cluster.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "render.py"
 
 

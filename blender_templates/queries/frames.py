@@ -48,10 +48,10 @@ from posekit.bop.write import (
 )
 from template_bank.schema import DEFAULT_DEPTH_SCALE_MM
 
-from .errors import InputError
-from .progress import Progress
-from .qconfig import distractor_pool
-from .queries import (
+from ..errors import InputError
+from ..progress import Progress
+from .config import distractor_pool
+from .job import (
     QueryJob,
     QueryResult,
     make_scene,
@@ -147,9 +147,9 @@ def _write_model(out: Path, loaded, info_all: dict) -> None:
 
 def run_frame_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
     """Render the full-frame scenes of ``job`` into the BOP folder ``job.out``."""
-    from .backgrounds import Backgrounds
-    from .qscene import QueryScene
-    from .render import Renderer
+    from ..photos import Backgrounds
+    from ..scene.render import Renderer
+    from .scene import QueryScene
 
     if job.num_shards != 1:
         raise InputError("--full-frame queries are one job (--num-shards 1): the scenes share "
