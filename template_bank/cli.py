@@ -122,9 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    with interrupt.handling():
-        return _run(args)
+    return interrupt.run_command(build_parser(), _run, argv)
 
 
 def _run(args) -> int:

@@ -11,6 +11,7 @@ be resumed and never reads as finished.
 from __future__ import annotations
 
 import os
+import shutil
 import stat
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -77,6 +78,33 @@ def check_writable(path: str | os.PathLike) -> None:
         return
     link = f" (a link to {real})" if Path(path).is_symlink() else ""
     raise BankError(f"{path}{link}: read-only: chmod u+w it or index a copy")
+
+
+def drop_features(path: str | os.PathLike, holder: str = "dropping /features") -> None:
+    """Replace the bank ``path`` by a copy without ``/features``, under the bank's writer lock
+    (``holder`` says who holds it, in the message another writer gets).
+
+    A copy, because HDF5 never gives a deleted group's space back (the file grew by the size
+    of the features at every swap). It replaces the file a symlink points to, not the link
+    (which would become a private copy, its target keeping the old features), and takes the
+    bank's mode (a new file gets the umask's)."""
+    check_writable(path)
+    real = Path(path).resolve()
+    tmp = real.with_name(f"{real.name}.repack")
+    lock = WriterLock(path, holder).acquire()
+    try:
+        with h5py.File(real, "r") as src, h5py.File(tmp, "w") as dst:
+            for name in src.attrs:  # keep each attribute's stored type (strings stay strings)
+                dst.attrs.create(name, src.attrs[name], dtype=src.attrs.get_id(name).dtype)
+            for name in src:
+                if name != "features":
+                    src.copy(src[name], dst, name=name)
+        check_header(tmp)
+        shutil.copymode(real, tmp)
+        os.replace(tmp, real)
+    finally:
+        tmp.unlink(missing_ok=True)
+        lock.release()
 
 
 class FeatureWriter:

@@ -95,6 +95,15 @@ def deferred():
     check()
 
 
+def run_command(parser, run, argv=None) -> int:
+    """The frame of a command line: parse ``argv`` with ``parser`` (an argparse parser; a
+    usage error exits 2 before any handler is installed), then ``run(args)`` under
+    :func:`handling`; returns its exit code."""
+    args = parser.parse_args(argv)
+    with handling():
+        return run(args)
+
+
 def requested() -> bool:
     return bool(_requested)
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from posekit.geometry.symmetry import SYMMETRY_KEYS, symmetry_problem
 
+from .exceptions import BankError
 from .h5util import read_str_column, write_str_column
 from .schema import OBJECT_COLUMNS
 
@@ -113,3 +114,24 @@ def object_runs(obj_ids: np.ndarray) -> tuple[list[int], list[int]]:
         raise ValueError(f"the rows of an object are not contiguous (objects in row order: "
                          f"{order})")
     return order, np.diff(np.r_[starts, len(ids)]).tolist()
+
+
+def contiguous_order(order: list[int], obj_ids: np.ndarray, where) -> list[int]:
+    """The object order (``order``, ids in row order) after a batch of rows ``obj_ids``;
+    rows of one object must stay contiguous (``where`` names the file in the refusal)."""
+    order = list(order)
+    runs = obj_ids[np.r_[True, obj_ids[1:] != obj_ids[:-1]]].tolist()
+    previous = order[-1] if order else None
+    started = set(order)
+    for obj_id in runs:
+        if obj_id == previous:
+            continue
+        if obj_id in started:
+            raise BankError(f"{where}: rows of object {obj_id} must be contiguous, but rows of "
+                            f"object {previous} came in between; write objects one after "
+                            f"another, or write shards and join them with "
+                            f"`python -m template_bank merge`")
+        started.add(obj_id)
+        order.append(obj_id)
+        previous = obj_id
+    return order

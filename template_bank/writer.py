@@ -35,14 +35,18 @@ from .h5util import attr_str, check_space, open_h5, read_json, write_json
 from .header import check_header
 from .inputs import unwritable
 from .lock import WriterLock
-from .objects import ObjectInfo, object_runs, read_objects, update_ranges, write_objects
+from .objects import (
+    ObjectInfo,
+    contiguous_order,
+    object_runs,
+    read_objects,
+    update_ranges,
+    write_objects,
+)
+from .partial import file_identity, partial_path
 
 MODES = ("create", "resume", "append")
 _SMALL_CHUNK = 4096  # rows per chunk for per-row scalars and poses
-
-
-def partial_path(path: str | os.PathLike) -> Path:
-    return Path(f"{path}.partial")
 
 
 def library_versions() -> dict:
@@ -89,7 +93,7 @@ class BankWriter:
             if self._fresh:  # e.g. Ctrl-C while creating it: a half-made file resumes nothing
                 self.partial.unlink(missing_ok=True)
             raise
-        self._identity = _file_identity(self.partial)
+        self._identity = file_identity(self.partial)
 
     def _open(self, mode: str, overwrite: bool, producer: str, versions: dict) -> None:
         if mode == "create":
@@ -259,7 +263,7 @@ class BankWriter:
         n = len(arrays["obj_id"])
         if n == 0:
             return
-        order = self._check_contiguous(arrays["obj_id"])
+        order = contiguous_order(self._order, arrays["obj_id"], self.partial)
         check_space(self.partial, sum(v.nbytes for v in arrays.values()))  # (uncompressed)
         group = self._h5[self.kind]
         start = self.num_rows
@@ -321,25 +325,6 @@ class BankWriter:
                             f"depth_scale_mm={self._depth_scale}")
         return raw.astype(np.uint16)
 
-    def _check_contiguous(self, obj_ids: np.ndarray) -> list[int]:
-        """The object order after this batch; rows of one object must stay contiguous."""
-        order = list(self._order)
-        runs = obj_ids[np.r_[True, obj_ids[1:] != obj_ids[:-1]]].tolist()
-        previous = order[-1] if order else None
-        started = set(order)
-        for obj_id in runs:
-            if obj_id == previous:
-                continue
-            if obj_id in started:
-                raise BankError(f"{self.partial}: rows of object {obj_id} must be contiguous, but "
-                                f"rows of object {previous} came in between; write objects one "
-                                f"after another, or write shards and join them with "
-                                f"`python -m template_bank merge`")
-            started.add(obj_id)
-            order.append(obj_id)
-            previous = obj_id
-        return order
-
     def _write_objects(self) -> None:
         order = self._order + [i for i in self._objects if i not in self._order]
         counts = np.array([self._counts.get(i, 0) for i in order], np.int64)
@@ -370,7 +355,7 @@ class BankWriter:
             self.partial.unlink(missing_ok=True)
             raise BankError(f"{self.path}: closed with no rows written; nothing was saved "
                             f"(and {self.partial.name} was removed)")
-        if _file_identity(self.partial) != self._identity:
+        if file_identity(self.partial) != self._identity:
             raise BankError(f"{self.partial}: was removed or replaced while this writer had it "
                             f"open (another writer, or its lock file deleted by hand); "
                             f"{self.path} is not written")
@@ -382,13 +367,17 @@ class BankWriter:
         os.replace(self.partial, self.path)
         return self.path
 
-    def abort(self) -> None:
-        """Close without finishing; ``OUT.partial`` stays for ``mode='resume'``."""
+    def abort(self, *, discard_empty: bool = False) -> None:
+        """Close without finishing; ``OUT.partial`` stays for ``mode='resume'``, unless
+        ``discard_empty`` and no row was committed (a refused input: nothing to resume)."""
+        empty = discard_empty and self._h5 is not None and self.num_rows == 0
         if self._h5 is not None:
             with contextlib.suppress(OSError, RuntimeError):  # a full disk: close anyway
                 self._h5.flush()
             self._h5.close()
             self._h5 = None
+        if empty:
+            self.partial.unlink(missing_ok=True)  # before the lock is given back
         self._lock.release()
 
     def __enter__(self) -> BankWriter:
@@ -400,11 +389,3 @@ class BankWriter:
         else:
             self.abort()
 
-
-def _file_identity(path: Path) -> tuple[int, int] | None:
-    """(device, inode) of ``path``: tells whether the file was replaced under a writer."""
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
-    return st.st_dev, st.st_ino
