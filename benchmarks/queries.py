@@ -26,7 +26,9 @@ TARGETS = {224: 2.0}
 def worker(size: int, scenes: int, backgrounds: str, obj_id: int) -> dict:
     from blender_templates.config import make_config
     from blender_templates.objects.sources import discover
-    from blender_templates.queries.job import _Backgrounds, make_query_config, make_scene
+    from blender_templates.queries.backgrounds import Backgrounds
+    from blender_templates.queries.compose import make_scene
+    from blender_templates.queries.config import make_query_config
     from blender_templates.queries.scene import QueryScene
     from blender_templates.scene.render import Renderer
 
@@ -36,7 +38,7 @@ def worker(size: int, scenes: int, backgrounds: str, obj_id: int) -> dict:
     qs = QueryScene(r, q["pool_size"], q["lights"][1])
     loaded = r.set_object(discover("training:all", [obj_id])[0])
     qs.prepare_target()
-    bgs = _Backgrounds(q)
+    bgs = Backgrounds(q)
     make_scene(qs, bgs, loaded, q, cfg, size, [99, obj_id, 0])  # warm-up
     start, resampled = time.perf_counter(), 0
     for i in range(scenes):

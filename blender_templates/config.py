@@ -63,7 +63,8 @@ DEFAULT_CONFIG: dict = {
     "mask_alpha": 0.5,  # a pixel is in the mask when its coverage (alpha) >= this
     # ---- geometry checks and batching
     # An object larger than the virtual box (LM iron 278 mm, lamp 283 mm at 200 mm) is rendered
-    # clipped at the crop border, as its query crops are (fit.py; recorded in config "clipped").
+    # clipped at the crop border, as its query crops are (templates/fit.py; recorded in config
+    # "clipped").
     # Refused as mistakes: a diameter (mm) below / above these multiples of box_side_mm (of a
     # full frame: the side of the square its image shows at the camera distance), i.e. wrong
     # units (10 mm .. 1000 mm at the 200 mm box) ...

@@ -1,5 +1,7 @@
-"""Backgrounds of query scenes: real photos that ship inside pip packages, a folder of images, or
-the HDRIs that ship with Blender (no bpy needed except for :func:`blender_hdris`).
+"""Photos and HDRIs found by path: the backgrounds of query scenes (``queries.backgrounds``)
+and the photo looks of training objects (``scene.meshes``): real photos that ship inside pip
+packages, a folder of images, or the HDRIs that ship with Blender (no bpy needed except for
+:func:`blender_hdris`).
 
 Photos are found by file path, without importing the (heavy) packages: scikit-image's
 ``skimage/data`` (astronaut, coffee, chelsea, rocket, motorcycle, ...; ``pip install
@@ -10,7 +12,6 @@ read are reported by name and skipped; no readable image at all is an error.
 The packaged photos are split into three disjoint pools by file name (:data:`PHOTO_POOLS`):
 "train", "val", "test"; the query config's ``photo_pool`` picks one (or "all"), by default the
 one of the scene set's purpose. A folder given with ``--backgrounds DIR`` is used whole.
-:class:`Backgrounds` is the set of backgrounds of one job.
 """
 
 from __future__ import annotations
@@ -140,56 +141,3 @@ def random_crop(photo: np.ndarray, size: int, rng: np.random.Generator) -> np.nd
         part = part.transpose(Image.FLIP_LEFT_RIGHT)
     return np.asarray(part.resize((size, size), Image.BILINEAR), dtype=np.uint8)
 
-
-class Backgrounds:
-    """The backgrounds of one query job: photos (a pool of the packaged ones, or a folder used
-    whole), Blender's HDRIs, or none; :meth:`record` says which, for the bank's config."""
-
-    def __init__(self, q: dict):
-        from .queries.config import BACKGROUNDS, photo_pool_of
-
-        mode = q["backgrounds"]
-        self.photos, self.names, self.hdris = [], [], []
-        self.pool = photo_pool_of(q) if mode in BACKGROUNDS else "folder"
-        if mode == "auto":
-            mode = "photos" if pool_photos(self.pool) else "hdri"
-            if mode == "hdri":
-                print(f"warning: no background photos of pool {self.pool!r} found in this "
-                      f"Python (pip install scikit-image); using Blender's HDRIs as "
-                      f"backgrounds", file=sys.stderr)
-        if mode in ("photos", "mixed"):
-            paths = pool_photos(self.pool)
-            if not paths and mode == "photos":
-                raise InputError(f"--backgrounds photos: no photos of pool {self.pool!r} found "
-                                 f"(pip install scikit-image, or pass --backgrounds DIR / hdri "
-                                 f"/ none)")
-            if paths:
-                self.photos, self.names = load_photos(paths)
-        elif mode not in BACKGROUNDS:  # a folder: every image in it, whatever photo_pool says
-            paths = folder_images(Path(mode))
-            if not paths:
-                raise InputError(f"--backgrounds {mode}: no images in this folder")
-            self.photos, self.names = load_photos(paths)
-        if mode in ("hdri", "mixed"):
-            self.hdris = [str(p) for p in blender_hdris()]
-            if not self.hdris:
-                raise InputError("--backgrounds hdri: this Blender has no "
-                                 "datafiles/studiolights/world/*.exr")
-
-    def record(self) -> dict:
-        """{"photo_pool", "photos" (file names), "hdris" (file names)} of the bank's config."""
-        return {"photo_pool": self.pool if self.photos else "none",
-                "photos": [Path(n).name for n in self.names],
-                "hdris": [Path(h).name for h in self.hdris]}
-
-    def draw(self, rng, size: int):
-        """("photo", uint8 image, name) | ("hdri", path, path) | ("none", None, "")."""
-        kinds = (["photo"] if self.photos else []) + (["hdri"] if self.hdris else [])
-        if not kinds:
-            return "none", None, ""
-        kind = kinds[int(rng.integers(len(kinds)))]
-        if kind == "photo":
-            i = int(rng.integers(len(self.photos)))
-            return "photo", random_crop(self.photos[i], size, rng), self.names[i]
-        i = int(rng.integers(len(self.hdris)))
-        return "hdri", self.hdris[i], self.hdris[i]

@@ -98,8 +98,8 @@ def test_visibility_spans_030_to_100(query_set):
 def _scene_tools(size=48, **over):
     from blender_templates.config import make_config
     from blender_templates.objects.sources import discover
-    from blender_templates.queries.config import distractor_pool
-    from blender_templates.queries.job import _Backgrounds, make_query_config
+    from blender_templates.queries.backgrounds import Backgrounds
+    from blender_templates.queries.config import distractor_pool, make_query_config
     from blender_templates.queries.scene import QueryScene
     from blender_templates.scene.render import Renderer
 
@@ -109,7 +109,7 @@ def _scene_tools(size=48, **over):
     qs = QueryScene(r, distractor_pool(q), q["lights"][1])
     loaded = r.set_object(discover("training:all", [1000])[0])
     qs.prepare_target()
-    return cfg, q, qs, loaded, _Backgrounds(q)
+    return cfg, q, qs, loaded, Backgrounds(q)
 
 
 def test_mesh_distractors_are_the_other_objects_never_the_target_itself(tiny):
@@ -117,8 +117,9 @@ def test_mesh_distractors_are_the_other_objects_never_the_target_itself(tiny):
     2 + pool index); a target's scenes show the others only, never its own copy."""
     from blender_templates.config import make_config
     from blender_templates.objects.sources import discover
-    from blender_templates.queries.config import distractor_pool
-    from blender_templates.queries.job import _Backgrounds, make_query_config, make_scene
+    from blender_templates.queries.backgrounds import Backgrounds
+    from blender_templates.queries.compose import make_scene
+    from blender_templates.queries.config import distractor_pool, make_query_config
     from blender_templates.queries.scene import MeshDistractor, QueryScene
     from blender_templates.scene.render import Renderer
 
@@ -135,7 +136,7 @@ def test_mesh_distractors_are_the_other_objects_never_the_target_itself(tiny):
     qs.prepare_target()
     seen = set()
     for i in range(4):
-        row, _ = make_scene(qs, _Backgrounds(q), loaded, q, cfg, 48, [0, 1000, i])
+        row, _ = make_scene(qs, Backgrounds(q), loaded, q, cfg, 48, [0, 1000, i])
         seen |= set(np.unique(row["_index"]).tolist())
     assert 1 in seen and 3 in seen and 2 not in seen  # target, 1007's copy, not 1000's
 
@@ -143,7 +144,7 @@ def test_mesh_distractors_are_the_other_objects_never_the_target_itself(tiny):
 def test_visible_mask_equals_the_rendered_one(query_set):
     """mask_visib agrees with an independent object-index pass of the same render, and a
     deterministic re-render of a written scene reproduces the stored visible mask."""
-    from blender_templates.queries.job import make_scene
+    from blender_templates.queries.compose import make_scene
 
     cfg, q, qs, loaded, bgs = _scene_tools()
     with Bank(query_set) as bank:
@@ -161,7 +162,7 @@ def test_visible_mask_equals_the_rendered_one(query_set):
 
 def _occluded_scene(seed: int):
     """A scene of object 1000 (proc:box:0) with >= 20 occluded target pixels."""
-    from blender_templates.queries.job import make_scene
+    from blender_templates.queries.compose import make_scene
 
     cfg, q, qs, loaded, bgs = _scene_tools(p_no_occluder=0.0, occluders=[2, 3])
     assert not {d.kind for d in qs.pool} & {"lblock", "dumbbell"}

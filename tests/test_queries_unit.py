@@ -15,14 +15,10 @@ from blender_templates.errors import InputError
 from blender_templates.objects.mesh_source import MeshSource
 from blender_templates.objects.sources import discover
 from blender_templates.objects.training import is_test_object, load_set, refuse_test_objects
-from blender_templates.queries.job import (
-    inplane_of,
-    make_query_config,
-    measure_visibility,
-    plan,
-    touches_border,
-)
-from blender_templates.queries.sample import sample_camera, sample_scene_camera
+from blender_templates.queries.compose import measure_visibility, touches_border
+from blender_templates.queries.config import make_query_config
+from blender_templates.queries.job import plan
+from blender_templates.queries.sample import inplane_of, sample_camera, sample_scene_camera
 from posekit.geometry.crops import virtual_box_crop
 from posekit.geometry.poses import project
 
@@ -236,7 +232,8 @@ def test_photo_pools_are_disjoint_and_cover_the_packaged_photos():
 def test_photo_pool_defaults_by_purpose_and_a_folder_is_used_whole(tmp_path):
     from PIL import Image
 
-    from blender_templates.photos import Backgrounds, pool_of
+    from blender_templates.photos import pool_of
+    from blender_templates.queries.backgrounds import Backgrounds
     from blender_templates.queries.config import photo_pool_of
 
     assert photo_pool_of(make_query_config()) == "train"

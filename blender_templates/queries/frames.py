@@ -4,8 +4,8 @@ LINEMOD camera, 640 x 480) and written as a BOP dataset folder, so that they rea
 the way a user's photos do: ``python -m matcher.prepare --dataset bop --root DIR``.
 
 A scene is drawn exactly as a crop scene (target pose, occluders, clutter, lights, background,
-material, augmentations: ``queries.render_scene`` and ``qsample``), then rendered whole by the
-camera that the crop would be cut from (:func:`qsample.sample_scene_camera`; both cameras share
+material, augmentations: ``compose.render_scene`` and ``sample``), then rendered whole by the
+camera that the crop would be cut from (:func:`sample.sample_scene_camera`; both cameras share
 one centre, so the occluders placed in the crop still cover the target). The augmentations act
 on the whole frame, as a camera's blur, noise and JPEG do; ``prepare`` then resamples the crop
 from it. A crop scene renders the crop camera directly instead (sharp at 224 px whatever the
@@ -50,11 +50,11 @@ from template_bank.schema import DEFAULT_DEPTH_SCALE_MM
 
 from ..errors import InputError
 from ..progress import Progress
+from .compose import make_scene
 from .config import distractor_pool
 from .job import (
     QueryJob,
     QueryResult,
-    make_scene,
     plan,
     query_bank_config,
     resolve_query_config,
@@ -147,8 +147,8 @@ def _write_model(out: Path, loaded, info_all: dict) -> None:
 
 def run_frame_job(job: QueryJob, cfg: dict, q: dict) -> QueryResult:
     """Render the full-frame scenes of ``job`` into the BOP folder ``job.out``."""
-    from ..photos import Backgrounds
     from ..scene.render import Renderer
+    from .backgrounds import Backgrounds
     from .scene import QueryScene
 
     if job.num_shards != 1:

@@ -4,7 +4,7 @@ perturbation of the target, and the two renders of a scene (target alone, full s
 The target object stays at the world origin with the identity transform (world frame = object
 frame, as for templates); the camera is the crop camera. Distractors are procedural shapes
 (``procedural.py``; kinds ``distractor_kinds`` of the query config, seeds 500+, see
-``qconfig.distractor_pool``) created once per job and moved, scaled, recoloured and shown or
+``config.distractor_pool``) created once per job and moved, scaled, recoloured and shown or
 hidden per scene, so that no mesh is created per scene.
 """
 
@@ -95,7 +95,7 @@ class QueryScene:
 
     def __init__(self, renderer, pool: int | list[tuple[str, int]], max_lights: int,
                  mesh_sources: list | None = None):
-        """``pool``: (kind, seed) of each distractor (``qconfig.distractor_pool``), or a pool
+        """``pool``: (kind, seed) of each distractor (``config.distractor_pool``), or a pool
         size for the default kinds."""
         if isinstance(pool, int):
             pool = distractor_pool({"pool_size": pool, "distractor_kinds":

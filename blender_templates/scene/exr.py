@@ -16,6 +16,8 @@ import zlib
 
 import numpy as np
 
+from ..errors import RenderError
+
 _MAGIC = 20000630
 _TILED, _NON_IMAGE, _MULTIPART = 0x200, 0x800, 0x1000
 _COMPRESSION = {0: "NONE", 1: "RLE", 2: "ZIPS", 3: "ZIP", 4: "PIZ", 5: "PXR24", 6: "B44",
@@ -153,3 +155,19 @@ def read_exr(path: str) -> dict[str, np.ndarray]:
         part = index if version & _MULTIPART else None
         channels.update(_decode_part(buf, header, offsets, part))
     return channels
+
+
+def channel(channels: dict, pass_name: str, component: str) -> np.ndarray:
+    """One channel of a render by pass and component; Blender names them differently by
+    version and file layout (``ViewLayer.Depth.Z``, ``Depth.Z``, ``Z``)."""
+    for key in (f"ViewLayer.{pass_name}.{component}", f"{pass_name}.{component}", component):
+        if key in channels:
+            return channels[key]
+    raise RenderError(f"render output has no {pass_name}.{component} channel "
+                      f"(channels: {sorted(channels)})")
+
+
+def rgba_depth(channels: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(linear premultiplied RGBA (H, W, 4), z-depth in m (H, W)) of a render's channels."""
+    rgba = np.stack([channel(channels, "Combined", c) for c in "RGBA"], axis=-1)
+    return rgba, channel(channels, "Depth", "Z")

@@ -18,10 +18,9 @@ import bpy
 import mathutils
 import numpy as np
 
-from template_bank import ObjectInfo
+from template_bank import ObjectInfo, interrupt
 from template_bank.h5util import sha256_file
 
-from .. import interrupt
 from ..errors import InputError
 from ..objects import builtin
 from ..objects.geometry import diameter

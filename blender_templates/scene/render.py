@@ -19,13 +19,13 @@ import bpy
 import numpy as np
 
 from posekit.geometry.poses import project, transform
+from template_bank import interrupt
 
-from .. import interrupt
 from ..config import sampling_plan
 from ..errors import InputError, RenderError
 from . import camera, meshes
 from . import stage as scn
-from .exr import read_exr
+from .exr import read_exr, rgba_depth
 from .quiet import quiet_stdout
 
 REGION_MARGIN_PX = 3  # beyond the projected vertices: pixel filter (1.5 px) + rounding
@@ -63,14 +63,6 @@ def _ram_dir() -> str:
             except OSError:
                 pass
     return tempfile.mkdtemp(prefix=f"blender_templates_{os.getpid()}_", dir=base)
-
-
-def _channel(channels: dict, pass_name: str, component: str) -> np.ndarray:
-    for key in (f"ViewLayer.{pass_name}.{component}", f"{pass_name}.{component}", component):
-        if key in channels:
-            return channels[key]
-    raise RenderError(f"render output has no {pass_name}.{component} channel "
-                      f"(channels: {sorted(channels)})")
 
 
 class Renderer:
@@ -148,8 +140,7 @@ class Renderer:
         if self.cfg["render_region"]:
             self._set_region(R_m2c, t_m2c)
         channels = self.render_scene(self.loaded.source.label)
-        rgba = np.stack([_channel(channels, "Combined", c) for c in "RGBA"], axis=-1)
-        depth = _channel(channels, "Depth", "Z")
+        rgba, depth = rgba_depth(channels)
         if rgba.shape[:2] != self.size:
             raise RenderError(f"render is {rgba.shape[:2]}, expected {self.size}")
         return RawRender(rgba=rgba, depth_m=depth)

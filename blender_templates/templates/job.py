@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +23,11 @@ from posekit.geometry.crops import template_K
 from posekit.geometry.pose_error import view_dir_from_pose
 from posekit.geometry.poses import apply_inplane
 from posekit.geometry.sphere import TemplateViews, ViewpointSpec
-from template_bank import BankError, BankWriter
+from template_bank import BankError, BankWriter, interrupt
 
-from .. import __version__, interrupt
+from .. import __version__
 from ..errors import InputError
+from ..jobs import JobOptions, JobResult
 from ..objects.mesh_source import MeshSource
 from ..progress import Progress
 from ..scene import inplane
@@ -39,7 +40,7 @@ PRODUCER = f"blender_templates {__version__}"
 
 
 @dataclass
-class Job:
+class Job(JobOptions):
     """What to render. ``sources`` from :func:`sources.discover`; ``viewpoints`` a
     ``ViewpointSpec`` (``preset`` is its name or "custom")."""
 
@@ -47,35 +48,6 @@ class Job:
     viewpoints: ViewpointSpec
     out: Path
     preset: str = "custom"
-    models: str = ""
-    recenter: bool = False
-    num_shards: int = 1
-    shard_index: int = 0
-    resume: bool = False
-    overwrite: bool = False
-    progress: bool = True
-
-
-@dataclass
-class JobResult:
-    """Summary of a finished job (what the command line prints)."""
-
-    out: Path
-    rows: int
-    rendered: int
-    seconds: float
-    size_bytes: int
-    engine: dict = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)
-
-    @property
-    def rate(self) -> float:
-        return self.rendered / self.seconds if self.seconds > 0 else 0.0
-
-    def line(self) -> str:
-        return (f"{self.out}: {self.rows} templates ({self.rendered} rendered now) in "
-                f"{self.seconds:.1f} s, {self.rate:.2f} templates/s, "
-                f"{self.size_bytes / 2**20:.1f} MiB")
 
 
 def image_camera(cfg: dict, distance_mm: float) -> Camera:
@@ -219,9 +191,8 @@ def _write(job, cfg, renderer, writer, views, groups, camera, warnings) -> tuple
         return writer.close(), total, rendered
     except InputError as err:
         rows = writer.num_rows
-        writer.abort()
+        writer.abort(discard_empty=True)
         if rows == 0:
-            writer.partial.unlink(missing_ok=True)
             raise
         raise InputError(f"{err} ({writer.partial} is kept with the {rows} templates committed "
                          f"before this: fix the cause and rerun with --resume to continue)"
