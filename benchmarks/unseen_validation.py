@@ -10,8 +10,9 @@ in-plane angles against virtual-box crops with no roll (the paper's protocol); `
 templates x 36 in-plane angles box-cropped as ``matcher.predict`` does, against box crops of
 any roll; ``frames`` and ``frames_wb``, the aligned regime's scenes rendered as whole frames
 (by Cycles, and by Blender's Workbench engine: another renderer than the templates') and
-cropped by ``matcher.prepare``. All objects of the set are searched together. Each (checkpoint, regime) is one
-``matcher.eval --ablations`` run (kept: a rerun evaluates only what is missing); the bank's
+cropped by ``matcher.prepare``. All objects of the set are searched together. Each
+(checkpoint, regime) is one ``matcher.eval --ablations`` run (kept: a rerun evaluates only what is
+missing); the bank's
 features are recomputed when the checkpoint changes (``--reindex``). Writes ``OUT/SET.md``
 (Acc15 +- one binomial standard error, recognition, per delta) and ``OUT/SET.json``.
 ``--set test`` scores the test objects: once, after every choice.

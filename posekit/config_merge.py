@@ -1,8 +1,9 @@
 """Merging a config with overrides: the one rule of the renderer and of training.
 
 A config is a dict of defaults, every key listed (and commented) where the dict is defined
-(``blender_templates.config.DEFAULT_CONFIG``, ``blender_templates.qconfig.QUERY_DEFAULTS``,
-``matcher.training.config.DEFAULTS``). :func:`merge_config` returns a deep copy of a base (the
+(``blender_templates.config.DEFAULT_CONFIG``,
+``blender_templates.queries.config.QUERY_DEFAULTS``, ``matcher.training.config.DEFAULTS``).
+:func:`merge_config` returns a deep copy of a base (the
 defaults, or a config already merged) updated with overrides:
 
 * a key that is not in the defaults is refused, every unknown key of the overrides at once,
