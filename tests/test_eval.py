@@ -319,3 +319,57 @@ def test_the_checkpoints_delta_is_the_default_and_delta_overrides_it(setup, tmp_
         assert "[0, 1)" in capsys.readouterr().err and not out.exists()
     with pytest.raises(ValueError, match="delta 2"):
         PoseEstimator(run, [local], delta=2)
+
+
+def test_ablations_at_a_given_delta_report_it_in_their_rows(setup, tmp_path):
+    d, bank, q, other, run = setup
+    local = _copy(bank, tmp_path)
+
+    def report(name, *extra):
+        out = tmp_path / name
+        assert eval_main(["--checkpoint", run, "--bank", str(local), "--queries", q, "--out",
+                          str(out), "--no-progress", "--figures", "0", "--delta", "0.35",
+                          *extra]) == 0
+        return json.loads((out / "metrics.json").read_text()), out
+
+    m, out = report("abl", "--ablations", "--deltas", "0,0.35,0.4")
+    v = m["sets"]["q"]["variants"]
+    assert v["Sim* (M, O)"]["scoring"] == {"delta": 0.35, "use_mask": True,
+                                           "use_occlusion": True}
+    assert v["no O (Sim)"]["scoring"] == {"delta": 0.35, "use_mask": True,
+                                          "use_occlusion": False}
+    assert v["no M"]["scoring"] == {"delta": 0.35, "use_mask": False, "use_occlusion": True}
+    assert v["no M, no O"]["scoring"]["delta"] == 0.35
+    assert [k for k in v if k.startswith("delta=")] == ["delta=0", "delta=0.4"]
+    assert v["delta=0.4"]["scoring"]["delta"] == 0.4
+    assert "default variant: Sim*, delta = 0.35" in (out / "report.md").read_text()
+    plain, plain_out = report("plain")  # the ablation run's first row is the plain run
+    assert v["Sim* (M, O)"]["acc15"] == plain["sets"]["q"]["variants"]["Sim* (M, O)"]["acc15"]
+    assert (out / "predictions.csv").read_text() == (plain_out / "predictions.csv").read_text()
+
+
+def test_estimator_scoring_sets_the_scores(setup, tmp_path):
+    from matcher.evaluation.estimator import PoseEstimator
+    from matcher.search.scoring import Scoring
+
+    d, bank, q, other, run = setup
+    local = _copy(bank, tmp_path)
+    ck = ckpt.Checkpoint.resolve(run)
+    low, high = PoseEstimator(ck, [local], delta=0.0), PoseEstimator(ck, [local],
+                                                                      scoring=Scoring(0.95))
+    assert low.model is high.model  # one checkpoint, one model
+    assert (low.delta, high.delta) == (0.0, 0.95)
+    with Bank(q) as qb:
+        crop = qb.read("rgb", 0)
+    a, b = low.estimate(crop, k=5), high.estimate(crop, k=5)  # untrained: cosines near 0.95
+    # fewer cells count at the higher threshold: every k-th best score is lower or equal
+    assert all(x.score >= y.score - 1e-6 for x, y in zip(a, b, strict=True))
+    assert [x.score for x in a] != [y.score for y in b]
+    feats = high.features(crop)
+    want = high._ev.index.scores(feats, scoring=Scoring(0.95)).max()
+    assert b[0].score == pytest.approx(float(want), abs=1e-6)
+    with pytest.raises(ValueError, match="not both"):
+        PoseEstimator(ck, [local], scoring=Scoring(0.1), delta=0.1)
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match=f"delta {bad}"):
+            PoseEstimator(ck, [local], delta=bad)

@@ -190,6 +190,27 @@ def test_one_image_finds_the_pasted_template_and_its_pose(setup, tmp_path):
     assert not (tmp_path / "pred.partial").exists()
 
 
+def test_delta_sets_the_scores_and_a_bad_one_is_refused(setup, tmp_path, capsys):
+    scores = {}
+    for delta in ("0", "0.95"):
+        out = tmp_path / f"pred{delta}"
+        assert main(_single(setup, out, "--topk", "3", "--cache-dir", str(tmp_path),
+                            "--no-refine", "--no-overlays", "--delta", delta)) == 0
+        scores[delta] = [r.score for r in load_results_csv(out / "results.csv")]
+        timing = json.loads((out / "timing.json").read_text())
+        assert timing["scoring"] == {"delta": float(delta), "use_mask": True,
+                                     "use_occlusion": True}
+    # fewer cells count at the higher threshold: every k-th best score is lower or equal
+    assert all(a >= b - 1e-6 for a, b in zip(scores["0"], scores["0.95"], strict=True))
+    assert scores["0"] != scores["0.95"]
+    for bad in ("-0.1", "1.5", "nan"):
+        out = tmp_path / "bad"
+        assert main(_single(setup, out, "--delta", bad, "--cache-dir", str(tmp_path))) == 2
+        err = capsys.readouterr().err
+        assert f"--delta {float(bad)}: Sim*'s occlusion threshold is a cosine in [0, 1)" in err
+        assert not out.exists()
+
+
 def test_refined_by_default_and_said_so(setup, tmp_path):
     out = tmp_path / "pred"
     assert main(_single(setup, out, "--cache-dir", str(tmp_path), "--no-overlays")) == 0

@@ -6,6 +6,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from matcher.search import kernels as search_kernels  # noqa: E402
+from matcher.search.scoring import SIM_STAR  # noqa: E402
 from matcher.search.search_index import SearchIndex  # noqa: E402
 from matcher.search.similarity import similarity  # noqa: E402
 
@@ -46,7 +47,7 @@ def test_scores_match_brute_force(backend, flags):
     t, m, qs = random_bank(rng)
     index = SearchIndex(t, m, np.arange(len(t)) // 10, backend=backend, batch=2,
                         unmasked=flags.get("use_mask") is False)
-    got = index.scores(qs, **flags)
+    got = index.scores(qs, scoring=SIM_STAR.replace(**flags))
     ref = brute(qs, t, m, **flags)
     tol = 1e-2 if backend == "numba" else 1e-5  # bf16 cell store
     if backend == "numba" and flags.get("use_occlusion", True):
@@ -134,7 +135,7 @@ def test_bad_input():
         index.scores(qs[:, :4])
     if index.backend == "numba":
         with pytest.raises(ValueError, match="unmasked=True"):
-            index.scores(qs, use_mask=False)
+            index.scores(qs, scoring=SIM_STAR.replace(use_mask=False))
     with pytest.raises(ValueError, match="backend"):
         SearchIndex(t, m, backend="faiss")
 
@@ -149,6 +150,7 @@ def test_cuda_search_equals_cpu_search(flags):
     unmasked = flags.get("use_mask") is False
     cpu = SearchIndex(t, m, obj, unmasked=unmasked)  # numba when installed, else torch on CPU
     gpu = SearchIndex(t, m, obj, device="cuda", backend="torch", unmasked=unmasked)
-    a, b = cpu.topk(qs, 5, **flags), gpu.topk(qs, 5, **flags)
+    sc = SIM_STAR.replace(**flags)
+    a, b = cpu.topk(qs, 5, scoring=sc), gpu.topk(qs, 5, scoring=sc)
     np.testing.assert_allclose(b.scores, a.scores, atol=2e-2)  # bf16 / fp16 stores
     assert (a.rows[:, 0] == b.rows[:, 0]).mean() >= 0.95

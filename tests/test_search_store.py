@@ -10,8 +10,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from matcher.search import kernels  # noqa: E402
+from matcher.search.scoring import SIM_STAR  # noqa: E402
 from matcher.search.search_index import SearchIndex  # noqa: E402
 from matcher.search.similarity import sim_star  # noqa: E402
+
+SIM = SIM_STAR.replace(use_occlusion=False)  # Eq. 4
 
 pytestmark = pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="the CPU kernels need numba")
 
@@ -141,12 +144,12 @@ def test_odd_grid_and_edge_cells_score_exactly(kind):
     np.testing.assert_allclose(index.scores(qs), decoded_scores(index._store, qs, 16, 63),
                                atol=exact)
     tol = 1e-5 if kind == "fp32" else 5e-3  # quantisation error (no threshold to cross)
-    sim = SearchIndex(t, m, backend="torch").scores(qs, use_occlusion=False)
-    np.testing.assert_allclose(index.scores(qs, use_occlusion=False), sim, atol=tol)
+    sim = SearchIndex(t, m, backend="torch").scores(qs, scoring=SIM)
+    np.testing.assert_allclose(index.scores(qs, scoring=SIM), sim, atol=tol)
     if kind == "fp32":
         np.testing.assert_allclose(index.scores(qs), fp32_scores(t, m, qs), atol=tol)
-    full = SearchIndex(t, np.ones_like(m), backend="torch").scores(qs, use_occlusion=False)
-    np.testing.assert_allclose(index.scores(qs, use_mask=False, use_occlusion=False), full,
+    full = SearchIndex(t, np.ones_like(m), backend="torch").scores(qs, scoring=SIM)
+    np.testing.assert_allclose(index.scores(qs, scoring=SIM.replace(use_mask=False)), full,
                                atol=tol)
 
 
@@ -279,7 +282,8 @@ def test_unmasked_and_sim_on_int8(kind):
     index = SearchIndex(t, m, backend="numba", store=kind, unmasked=True)
     torch_index = SearchIndex(t, m, backend="torch", unmasked=True)
     for flags in (dict(use_mask=False), dict(use_occlusion=False), dict(delta=0.5)):
-        err = np.abs(index.scores(qs, **flags) - torch_index.scores(qs, **flags))
+        sc = SIM_STAR.replace(**flags)
+        err = np.abs(index.scores(qs, scoring=sc) - torch_index.scores(qs, scoring=sc))
         if flags.get("delta"):  # a cosine within ~4e-3 of delta may cross it: delta / |M|
             assert (err < 5e-3).mean() >= 0.97 and err.max() < 0.52 / m.sum((1, 2)).min()
         else:

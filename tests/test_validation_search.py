@@ -5,6 +5,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from matcher.search.scoring import SIM_STAR  # noqa: E402
 from matcher.training.validation import _search_index, pair_scores  # noqa: E402
 
 
@@ -23,5 +24,6 @@ def test_validation_search_picks_the_training_scores_argmax(is_global, score):
     model = _Model(is_global)
     want = pair_scores(model, fq, tf, tm, {"score": score}).argmax(1).numpy()
     index = _search_index(model, tf, tm, "cpu")
-    got = index.topk(fq.numpy(), 1, use_occlusion=score == "sim_star")
+    got = index.topk(fq.numpy(), 1,
+                     scoring=SIM_STAR.replace(use_occlusion=score == "sim_star"))
     assert index.backend == "torch" and (got.rows[:, 0] == want).all()

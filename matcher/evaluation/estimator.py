@@ -16,7 +16,10 @@ differs from the model's input size are refused (``ValueError``) unless ``resize
 rule: ``matcher.nets.image_input.fit``). ``query_rotations=(-5, 0, 5)``: the crop is also searched
 turned in-plane by these angles (``matcher.search.query_rotation``; for banks without in-plane
 templates and rolled crops); each hypothesis records its ``query_rotation_deg`` and its
-``R_m2c`` is already turned back into the crop's frame.
+``R_m2c`` is already turned back into the crop's frame. The score: ``scoring=Scoring(...)``
+(``matcher.search.scoring``) or ``delta=`` (Sim* at that threshold); default the checkpoint's.
+``checkpoint``: a run directory, ``pretrained[:NAME]`` or a resolved
+``matcher.nets.checkpoint.Checkpoint`` (its model is shared, not loaded again).
 """
 
 from __future__ import annotations
@@ -28,9 +31,11 @@ import torch
 
 from matcher.evaluation.evaluator import Evaluation
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
-from matcher.nets.image_input import fit, size_message, to_tensor
+from matcher.nets.checkpoint import Checkpoint
+from matcher.nets.image_input import check_size, fit, size_message, to_tensor
 from matcher.search.query_rotation import rotate_images, unrotate
-from matcher.search.similarity import check_delta
+from matcher.search.scoring import Scoring, check_delta
+from template_bank import Bank
 
 RESIZE_HOW = "pass resize=True to resize"
 
@@ -50,14 +55,26 @@ class Hypothesis:
 class PoseEstimator:
     def __init__(self, checkpoint, banks, *, device: str = "cpu", objects=None,
                  resize: bool = False, progress: bool = False, precision: str = "float32",
-                 query_rotations=(0.0,), delta: float | None = None):
+                 query_rotations=(0.0,), scoring: Scoring | None = None,
+                 delta: float | None = None):
         """``progress``: a tqdm bar while a bank's missing features are computed, in
         ``precision`` (``matcher.nets.inference``; banks that have them are used as they are).
-        ``delta``: Sim*'s occlusion threshold (default: the checkpoint's, else the paper's)."""
-        self._ev = Evaluation(checkpoint, [str(b) for b in banks], device=device,
-                              progress=progress, objects=objects, resize=resize, how=RESIZE_HOW,
+        ``scoring``: how templates are scored (``matcher.search.scoring.Scoring``), or
+        ``delta``: Sim* at that occlusion threshold; default the checkpoint's Sim*."""
+        if scoring is not None and delta is not None:
+            raise ValueError("give scoring or delta, not both (Scoring holds the delta)")
+        if delta is not None:
+            scoring = Scoring(check_delta(delta, "delta"))
+        if scoring is not None and not isinstance(scoring, Scoring):
+            raise TypeError(f"scoring must be a matcher.search.scoring.Scoring, not {scoring!r}")
+        ck = Checkpoint.resolve(checkpoint)
+        banks = [str(b) for b in banks]
+        for path in banks:  # the one size check of the banks, before any feature is computed
+            with Bank(path) as bank:
+                check_size(bank, ck.input_size, resize, RESIZE_HOW)
+        self._ev = Evaluation(ck, banks, device=device, progress=progress, objects=objects,
                               precision=precision, query_rotations=query_rotations)
-        self.delta = self._ev.delta if delta is None else check_delta(delta, "delta")
+        self.scoring = self._ev.scoring if scoring is None else scoring
         self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
         self._refiner = None
@@ -87,6 +104,11 @@ class PoseEstimator:
                  box_xywh=None, k: int = 1, obj_id: int | None = None) -> list[Hypothesis]:
         """Top-``k`` pose hypotheses; ``obj_id`` restricts the search to one object."""
         return self.search(self.features(crop_rgb), K_crop, box_xywh, k, obj_id)
+
+    @property
+    def delta(self) -> float:
+        """Sim*'s occlusion threshold of the search (``scoring.delta``)."""
+        return self.scoring.delta
 
     @property
     def model(self):
@@ -131,7 +153,7 @@ class PoseEstimator:
             raise ValueError(f"features of {len(feats)} crops given, expected one per query "
                              f"rotation ({len(ev.rotations)}): pass features(crop_rgb)")
         rows = ev.index.rows_of([obj_id]) if obj_id is not None else ev.search_rows
-        hits = ev.index.topk(feats, k, rows=rows, delta=self.delta)
+        hits = ev.index.topk(feats, k, rows=rows, scoring=self.scoring)
         # the best k (template, rotation) pairs over all rotations, a template once
         order = np.argsort(-hits.scores, axis=None, kind="stable")
         best: dict[int, tuple[float, float]] = {}

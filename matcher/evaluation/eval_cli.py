@@ -16,7 +16,11 @@ nothing else; any other non-empty folder or a file is refused (``matcher/guard.p
 arguments and input files (geometry of every bank, ``--objects``, each query set's objects,
 ``--vsd`` meshes) are checked before any compute. Banks (templates or queries) whose image size
 differs from the model's input size are refused unless ``--resize`` (the rule:
-``matcher.nets.image_input.fit``).
+``matcher.nets.image_input.fit``). The checkpoint is resolved once
+(``matcher.nets.checkpoint.Checkpoint``) and the scoring is fixed before any compute
+(``matcher.search.scoring.Scoring``: Sim* at ``--delta``, else at the checkpoint's delta);
+``--ablations`` derives its rows from it (without O, without M, both at that delta, then the
+``--deltas`` sweep) and each row's scoring is recorded in ``metrics.json``.
 
 Exit codes: 0 done, 2 bad input (the message names the file or argument), 1 a failed run,
 130 interrupted (``OUT.partial`` removed).
@@ -34,7 +38,14 @@ import torch
 
 from matcher import guard
 from matcher.evaluation import input_checks as inputs
-from matcher.evaluation.evaluator import EvalError, Evaluation, Variant, ablation_variants, label_of
+from matcher.evaluation.evaluator import (
+    EvalError,
+    Evaluation,
+    Variant,
+    ablation_variants,
+    default_scoring,
+    label_of,
+)
 from matcher.evaluation.metrics import summarize
 from matcher.evaluation.refined import (
     bop_errors,
@@ -45,13 +56,13 @@ from matcher.evaluation.refined import (
 )
 from matcher.evaluation.report import _deg
 from matcher.evaluation.seen_checks import set_warnings, trained_objects
-from matcher.nets.checkpoint import CheckpointError, model_config, read_config
+from matcher.nets.checkpoint import Checkpoint, CheckpointError
 from matcher.nets.image_input import check_size
 from matcher.refine import Refiner
 from matcher.refine import make_config as make_refine_config
 from matcher.search.feature_store import RESIZE_HOW
 from matcher.search.query_rotation import parse_rotations
-from matcher.search.similarity import DEFAULT_DELTA, check_delta
+from matcher.search.scoring import DEFAULT_DELTA, Scoring
 from template_bank import BankError
 
 PROTOCOLS = {"all-objects": "search over the templates of every object of the test group",
@@ -123,15 +134,12 @@ def parse_args(argv=None):
     return ap.parse_args(argv)
 
 
-def _variants(args, is_global: bool, delta: float) -> list[Variant]:
-    """``delta``: ``--delta``, else the checkpoint's (``Evaluation.delta``)."""
+def _variants(args, is_global: bool, base: Scoring, sweep: list[float]) -> list[Variant]:
+    """The rows of the report: ``base`` (the run's Scoring), and with ``--ablations`` its
+    ablations and the ``sweep`` of ``--deltas`` (both from the preflight)."""
     if is_global:  # one cosine per pair: the mask / occlusion switches do not apply
         return [Variant("cosine (global)")]
-    delta = delta if args.delta is None else args.delta
-    if not args.ablations:
-        return [Variant(delta=delta)]
-    deltas = [float(x) for x in args.deltas.split(",") if x.strip()]
-    return ablation_variants(deltas, delta)
+    return ablation_variants(base, sweep) if args.ablations else [Variant(scoring=base)]
 
 
 def _vsd_errors(ev: Evaluation, qbank, pred: dict, models_dir: Path) -> np.ndarray:
@@ -262,18 +270,17 @@ def evaluate(args) -> Path:
         rotations = parse_rotations(args.query_rotations)
     except ValueError as err:
         raise EvalError(str(err)) from None
-    objects, qbanks = _preflight(args, out)  # every argument and input file, before compute
+    ck, (base, sweep), objects, qbanks = _preflight(args, out)  # every input, first
     refine_cfg = _refine_config(args)
     t0 = time.perf_counter()
-    ev = Evaluation(args.checkpoint, args.bank, device=args.device, reindex=args.reindex,
+    ev = Evaluation(ck, args.bank, device=args.device, reindex=args.reindex,
                     progress=not args.no_progress, batch=args.batch, objects=objects,
-                    unmasked=args.ablations, resize=args.resize, store=args.store,
+                    unmasked=args.ablations, store=args.store,
                     coarse_to_fine=args.coarse_to_fine, query_rotations=rotations)
     tmp = guard.start_report(out)
-    cfg = read_config(args.checkpoint)
     results = {"method": args.label or ev.model.config["name"], "model": ev.model.config,
                "checkpoint": str(args.checkpoint), "checkpoint_sha256": ev.sha,
-               "trained_on": cfg.get("banks", {}), "banks": [str(b) for b in args.bank],
+               "trained_on": ck.config.get("banks", {}), "banks": [str(b) for b in args.bank],
                "templates": len(ev.index), "protocol": f"{protocol}: {PROTOCOLS[protocol]}"
                + ("" if protocol == "known-object" else
                   f" ({'--objects' if objects else args.group})"),
@@ -284,7 +291,7 @@ def evaluate(args) -> Path:
                f"coarse-to-fine ({len(ev.plan.coarse)} coarse rows, keep {ev.plan.keep})",
                "query_rotations_deg": list(rotations),
                "sets": {},
-               "trained_objects": trained_objects(cfg)}
+               "trained_objects": trained_objects(ck.config)}
     predictions, figures = {}, {}
     refiner = Refiner(ev.model, ev.templates, refine_cfg) if args.refine else None
     if refiner is not None:
@@ -304,13 +311,14 @@ def evaluate(args) -> Path:
                  "warnings": set_warnings(label, q_obj, searched, protocol == "known-object",
                                           results["trained_objects"]),
                  "variants": {}}
-        for k, variant in enumerate(_variants(args, ev.model.is_global, ev.delta)):
+        for k, variant in enumerate(_variants(args, ev.model.is_global, base, sweep)):
             ts = time.perf_counter()
             pred = ev.run(qbank, rows, feats, variant, protocol == "known-object",
                           with_translation=k == 0, group=args.group)
             if k == 0 and args.vsd:
                 pred["vsd_error"] = _vsd_errors(ev, qbank, pred, Path(args.models))
             s = summarize(pred, pred["obj_id"])
+            s["scoring"] = None if ev.model.is_global else variant.scoring.as_dict()
             s["search_ms_per_query"] = 1000 * (time.perf_counter() - ts) / max(len(rows), 1)
             if k == 0:
                 s.update(_pose_scores(ev, qbank, rows, pred, models))
@@ -333,36 +341,25 @@ def evaluate(args) -> Path:
     return guard.finish_report(tmp, out, args.overwrite)
 
 
-def _check_size(bank, size, resize: bool) -> None:
-    if size is not None:  # a config without it is refused when the model is loaded
-        check_size(bank, int(size), resize, RESIZE_HOW)
-
-
 def _preflight(args, out: Path):
     """Refuse bad arguments and input files before the features and the search are computed:
-    the output folder, the checkpoint, every bank's geometry, --objects, each query set's
-    objects, the --vsd meshes."""
+    the output folder, the checkpoint (resolved here, once), --delta / --deltas, every bank's
+    geometry and image size (the one size check), --objects, each query set's objects, the
+    --vsd meshes. Returns the ``Checkpoint``, the run's ``Scoring`` (``--delta``, else the
+    checkpoint's), the ``--deltas`` sweep, the objects and the open query sets."""
     guard.check_report_out(out, args.overwrite)
-    size = model_config(args.checkpoint)["input_size"]  # a config without it: refused now
+    ck = Checkpoint.resolve(args.checkpoint)  # a bad checkpoint or config: refused now
+    size = ck.input_size
     if args.batch is not None and args.batch < 1:
         raise inputs.InputError(f"--batch {args.batch}: must be >= 1")
-    try:  # parsed again per query set; a bad token must fail now, not after the first set
-        deltas = [float(x) for x in args.deltas.split(",") if x.strip()]
-    except ValueError as err:
-        raise inputs.InputError(f"--deltas {args.deltas!r}: {err}") from None
-    try:
-        if args.delta is not None:  # named apart: a NaN is equal to nothing, not even itself
-            check_delta(args.delta, "--delta")
-        for d in deltas if args.ablations else []:
-            check_delta(d, "--deltas value")
-    except ValueError as err:
-        raise inputs.InputError(str(err)) from None
+    given, sweep = inputs.parse_scoring(args.delta, args.deltas, args.ablations)
+    base = default_scoring(ck) if given is None else given
     objects = inputs.parse_objects(args.objects)
     tbanks = inputs.open_banks(args.bank, "--bank")
     have = inputs.bank_objects(tbanks)
     try:
         for b in tbanks:
-            _check_size(b, size, args.resize)
+            check_size(b, size, args.resize, RESIZE_HOW)
     finally:
         for b in tbanks:
             b.close()  # the features may be (re)written into these files next
@@ -370,11 +367,11 @@ def _preflight(args, out: Path):
     qbanks = inputs.open_banks(args.queries, "--queries")
     for qb in qbanks:
         inputs.check_query_set(qb, have, objects)
-        _check_size(qb, size, args.resize)
+        check_size(qb, size, args.resize, RESIZE_HOW)
     if args.vsd or args.models:
         want = have if objects is None else have & set(objects)
         inputs.check_meshes(args.models, inputs.bank_objects(qbanks) & want)
-    return objects, qbanks
+    return ck, (base, sweep), objects, qbanks
 
 
 def main(argv=None) -> int:

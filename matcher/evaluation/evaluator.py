@@ -29,19 +29,19 @@ import torch
 from matcher.data.template_table import TemplateTable
 from matcher.evaluation.metrics import query_errors
 from matcher.evaluation.pose import bbox_of_mask, projective_translation
-from matcher.nets.checkpoint import load_model, read_config
-from matcher.nets.image_input import check_size, fit, to_tensor
+from matcher.nets.checkpoint import Checkpoint
+from matcher.nets.image_input import fit, to_tensor
 from matcher.nets.inference import forward_batch
 from matcher.search.coarse_fine import plan_from_poses
-from matcher.search.feature_store import RESIZE_HOW, index_bank
+from matcher.search.feature_store import index_bank
 from matcher.search.query_rotation import (
     best_rotation,
     check_rotations,
     rotate_images,
     unrotate,
 )
+from matcher.search.scoring import SIM_STAR, Scoring, checkpoint_scoring
 from matcher.search.search_index import SearchIndex
-from matcher.search.similarity import DEFAULT_DELTA, check_delta
 from template_bank import Bank, BankError
 
 
@@ -51,61 +51,48 @@ class EvalError(ValueError):
 
 @dataclass(frozen=True)
 class Variant:
-    """A scoring variant: the paper's Sim* (default) and its ablations."""
+    """A named scoring: the paper's Sim* (default) and its ablations."""
 
     name: str = "Sim* (M, O)"
-    use_mask: bool = True
-    use_occlusion: bool = True
-    delta: float = DEFAULT_DELTA
-
-    def kwargs(self) -> dict:
-        return {"use_mask": self.use_mask, "use_occlusion": self.use_occlusion,
-                "delta": self.delta}
+    scoring: Scoring = SIM_STAR
 
 
-def ablation_variants(deltas=(0.0, 0.1, 0.3, 0.4), delta: float = DEFAULT_DELTA
-                      ) -> list[Variant]:
-    """The paper's ablations: without O (Sim, Eq. 4), without M, without both (all at
-    ``delta``), and a delta sweep (its values other than ``delta``)."""
-    out = [Variant(delta=delta), Variant("no O (Sim)", use_occlusion=False, delta=delta),
-           Variant("no M", use_mask=False, delta=delta),
-           Variant("no M, no O", False, False, delta=delta)]
-    out += [Variant(f"delta={d:g}", delta=float(d)) for d in deltas if abs(d - delta) > 1e-9]
+def ablation_variants(base: Scoring, deltas=(0.0, 0.1, 0.3, 0.4)) -> list[Variant]:
+    """The paper's ablations of ``base`` (the run's scoring): Sim* itself, without O (Sim,
+    Eq. 4), without M, without both (all at ``base.delta``), and a delta sweep of Sim* (the
+    values of ``deltas`` other than ``base.delta``)."""
+    out = [Variant(scoring=base),
+           Variant("no O (Sim)", base.replace(use_occlusion=False)),
+           Variant("no M", base.replace(use_mask=False)),
+           Variant("no M, no O", base.replace(use_mask=False, use_occlusion=False))]
+    out += [Variant(f"delta={d:g}", base.replace(delta=float(d)))
+            for d in deltas if abs(d - base.delta) > 1e-9]
     return out
 
 
-def checkpoint_delta(checkpoint) -> float:
-    """Sim*'s occlusion threshold a checkpoint was chosen with (``config.json`` ``search.delta``,
-    written by ``scripts/export_frozen.py``), else the paper's ``DEFAULT_DELTA``."""
-    search = read_config(checkpoint).get("search") or {}
-    if "delta" not in search:
-        return DEFAULT_DELTA
+def default_scoring(checkpoint: Checkpoint) -> Scoring:
+    """Sim* at the delta a checkpoint was chosen with (``config.json`` ``search.delta``,
+    written by ``scripts/export_frozen.py``), else at the paper's (``matcher.search.scoring``)."""
     try:
-        return check_delta(search["delta"], "search.delta")
-    except (TypeError, ValueError) as err:
-        raise EvalError(f"{checkpoint}: config.json: {err}") from None
+        return checkpoint_scoring(checkpoint.config)
+    except ValueError as err:
+        raise EvalError(f"{checkpoint.spec}: config.json: {err}") from None
 
 
-def _features(model, sha: str, path: str, reindex: bool, progress: bool, resize: bool, how: str,
+def _features(checkpoint: Checkpoint, device: str, path: str, reindex: bool, progress: bool,
               precision: str = "float32"):
     bank = Bank(path)
     if bank.kind != "templates":
         raise EvalError(f"{path}: holds {bank.kind}; --bank needs a template bank")
     if not len(bank):
         raise EvalError(f"{path}: the template bank is empty")
-    try:  # also when the features are stored: one rule for templates and queries
-        check_size(bank, model.input_size, resize, how)
-    except ValueError:
-        bank.close()
-        raise
-    fs = bank.features
+    fs, sha = bank.features, checkpoint.sha256
     if fs is not None and fs.complete and fs.checkpoint_sha256 == sha:
         return fs
     if fs is not None and fs.checkpoint_sha256 != sha and not reindex:
         fs.require(sha)  # raises, naming the checkpoint that made them
     bank.close()  # none yet, an interrupted run of this checkpoint (resumed), or --reindex
-    return index_bank(model, sha, path, progress=progress, resize=resize, how=how,
-                      precision=precision)
+    return index_bank(checkpoint, path, device=device, progress=progress, precision=precision)
 
 
 def feature_reader(fsets):
@@ -127,28 +114,27 @@ def feature_reader(fsets):
 class Evaluation:
     def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
                  progress: bool = True, batch: int | None = None, objects=None,
-                 unmasked: bool = False, resize: bool = False, how: str = RESIZE_HOW,
-                 precision: str = "float32", store: str = "bf16",
+                 unmasked: bool = False, precision: str = "float32", store: str = "bf16",
                  coarse_to_fine: bool = False, query_rotations=(0.0,)):
-        """``store``: the search's template cells (``SearchIndex``: bf16, int8 or fp32).
+        """``checkpoint``: a ``matcher.nets.checkpoint.Checkpoint`` (or what resolves to one).
+        ``store``: the search's template cells (``SearchIndex``: bf16, int8 or fp32).
         ``coarse_to_fine``: search every object's templates coarse-to-fine
         (``matcher.search.coarse_fine.plan_from_poses``: coarse views at twice the bank's
         view spacing, every 3rd in-plane step, the best 64 refined), else exhaustively.
-        ``resize``: accept banks (templates and queries) whose image size differs from the
-        model's input and resize them (``matcher.nets.image_input.fit``); else they are refused
-        (``check_size``; ``how`` names the way to ask for it in the caller's interface)."""
+        Image sizes are the caller's to check, once, at its entry (``matcher.nets.image_input.
+        check_size``: ``matcher.eval``'s preflight, ``PoseEstimator``); images of another size
+        are resized here by the one rule (``matcher.nets.image_input.fit``)."""
         self.device = device
         self.rotations = check_rotations(list(query_rotations), "query_rotations")
-        self.resize, self.how = resize, how
-        self.model = load_model(checkpoint, map_location=device).to(device)
-        self.sha = self.model.checkpoint_sha256
-        self.delta = checkpoint_delta(checkpoint)  # the default of every search below
-        self.batch = batch or forward_batch(self.model.input_size, device)  # query crops
+        self.checkpoint = ck = Checkpoint.resolve(checkpoint)
+        self.model = ck.load(device)
+        self.sha = ck.sha256
+        self.scoring = default_scoring(ck)  # the checkpoint's: what callers start from
+        self.batch = batch or forward_batch(ck.input_size, device)  # query crops
         self.progress = progress
         maps, masks, banks, fsets = [], [], [], []
         for path in bank_paths:
-            fs = _features(self.model, self.sha, str(path), reindex, progress, resize, how,
-                           precision)
+            fs = _features(ck, device, str(path), reindex, progress, precision)
             maps.append(fs.maps())
             masks.append(fs.masks())
             fsets.append(fs)
@@ -179,7 +165,6 @@ class Evaluation:
         from tqdm import tqdm
 
         size, out = self.model.input_size, []
-        check_size(qbank, size, self.resize, self.how)
         for s in tqdm(range(0, len(rows), self.batch), desc=f"queries {qbank.path.name}",
                       disable=not self.progress):
             imgs = torch.stack([fit(to_tensor(qbank.read("rgb", int(r))), size)
@@ -254,7 +239,7 @@ class Evaluation:
         zero = np.zeros(len(feats), np.int64)
         if not known_object:
             hits = self.index.topk(feats, 1, rows=self.group_rows(q_obj, group),
-                                   plan=self.plan, **variant.kwargs())
+                                   plan=self.plan, scoring=variant.scoring)
             return hits.rows[:, 0], hits.scores[:, 0], zero
         # known object: within the query's own object; without a template of it, no prediction
         best = np.full(len(feats), -1, np.int64)
@@ -265,7 +250,7 @@ class Evaluation:
                 continue
             sel = np.flatnonzero(q_obj == obj)
             hits = self.index.topk(feats[sel], 1, rows=self.index.rows_of([obj]),
-                                   plan=self.plan, **variant.kwargs())
+                                   plan=self.plan, scoring=variant.scoring)
             best[sel], score[sel] = hits.rows[:, 0], hits.scores[:, 0]
         return best, score, zero
 

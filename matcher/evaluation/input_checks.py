@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from matcher.search.scoring import Scoring, check_delta
 from template_bank.validate import POSE_COLUMNS, pose_problems
 
 
@@ -28,6 +29,24 @@ def check_geometry(bank) -> None:
     rows = np.arange(len(bank))
     for problem in pose_problems(cols, rows, diameters, bank.kind, bank.image_size):
         raise InputError(f"{bank.path}: /{bank.kind}/{problem}")
+
+
+def parse_scoring(delta: float | None, deltas: str, ablations: bool
+                  ) -> tuple[Scoring | None, list[float]]:
+    """``--delta`` as a Scoring (None when not given: the checkpoint's applies) and the
+    ``--deltas`` sweep of ``--ablations``, each value checked and named when refused."""
+    try:
+        sweep = [float(x) for x in deltas.split(",") if x.strip()]
+    except ValueError as err:
+        raise InputError(f"--deltas {deltas!r}: {err}") from None
+    try:
+        # checked apart from Scoring's own check, to name the argument
+        given = None if delta is None else Scoring(check_delta(delta, "--delta"))
+        for d in sweep if ablations else []:
+            check_delta(d, "--deltas value")
+    except ValueError as err:
+        raise InputError(str(err)) from None
+    return given, sweep
 
 
 def parse_objects(text: str | None) -> list[int] | None:

@@ -52,14 +52,14 @@ def _topk_rows(ev, f, q_obj, k: int, variant, group: str, known_object: bool) ->
     object) within the query's own object, -1 where there are fewer."""
     if not known_object:
         return ev.index.topk(f, k, rows=ev.group_rows(q_obj, group), plan=ev.plan,
-                             **variant.kwargs()).rows
+                             scoring=variant.scoring).rows
     out = np.full((len(f), k), -1, np.int64)
     have = set(ev.templates.obj.tolist())
     for obj in np.unique(q_obj):
         sel = np.flatnonzero(q_obj == obj)
         if int(obj) in have:
             r = ev.index.topk(f[sel], k, rows=ev.index.rows_of([obj]), plan=ev.plan,
-                              **variant.kwargs()).rows
+                              scoring=variant.scoring).rows
             out[sel, :r.shape[1]] = r
     return out
 

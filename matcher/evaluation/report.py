@@ -4,8 +4,10 @@
 
 * ``metrics.json`` -- everything: for each query set and variant the summary of
   ``matcher.evaluation.metrics.summarize`` (``acc15``, ``mean_pose_error_deg``, ``recognition``
-  overall and per object, ...); the top-level ``acc15`` / ``mean_pose_error_deg`` / ``recognition``
-  are those of the first query set with the default variant (Sim*);
+  overall and per object, ...) and the variant's ``scoring`` (``delta``, ``use_mask``,
+  ``use_occlusion``: ``matcher.search.scoring.Scoring``; null for global descriptors); the
+  top-level ``acc15`` / ``mean_pose_error_deg`` / ``recognition`` are those of the first query
+  set with the default variant (Sim*);
 * ``metrics.csv`` -- one line per (query set, variant, object or "all");
 * ``predictions.csv`` -- one line per query of the default variant (retrieved template, score,
   errors, predicted translation);
@@ -144,6 +146,16 @@ def predictions_rows(qs: str, pred: dict) -> list[dict]:
     return rows
 
 
+def _scoring_name(summary: dict) -> str:
+    """``Sim*, delta = 0.2`` for the scoring a variant recorded (``metrics.json`` ``scoring``)."""
+    sc = summary.get("scoring")
+    if sc is None:  # global descriptors: one cosine per pair
+        return "cosine"
+    name = "Sim*" if sc["use_occlusion"] else "Sim"
+    name += "" if sc["use_mask"] else " without M"
+    return name + (f", delta = {sc['delta']:g}" if sc["use_occlusion"] else "")
+
+
 def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> None:
     """``results``: JSON-ready dict (see module doc); ``predictions``: set -> default-variant
     per-query arrays; ``figures``: set -> {"qualitative": path, "bars": path} (relative)."""
@@ -194,7 +206,7 @@ def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> 
         if pose := pose_table(entry):
             md += ["### Pose accuracy (rotation, translation, BOP's average recalls)", "",
                    pose, ""]
-        md += ["### Per object (default variant: Sim*, delta = 0.2)", "",
+        md += [f"### Per object (default variant: {_scoring_name(main_s)})", "",
                _per_object_table(main_s, names), ""]
         if fig.get("bars"):
             md += [f"![per-object Acc15]({fig['bars']})", ""]

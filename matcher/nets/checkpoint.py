@@ -12,7 +12,9 @@ A run directory holds
 ``--checkpoint pretrained`` (or ``pretrained:<name>``) names a checkpoint shipped inside the
 package, ``matcher/pretrained/<name>/`` (``DEFAULT_PRETRAINED`` for plain ``pretrained``; each
 with its ``MODEL_CARD.md``); ``resolve_checkpoint`` maps the name to that folder, and every
-reader below calls it, so each command that takes a checkpoint takes the name.
+reader below calls it, so each command that takes a checkpoint takes the name. Commands resolve
+their checkpoint once, as a :class:`Checkpoint` (folder, config, sha256, input size, the model
+loaded once), and pass that object down.
 
 Files are written to ``*.tmp`` and renamed, so an interrupt never leaves a half-written file;
 ``checkpoint.json`` (step, epoch, batch and the sha256 of the three files) is written and
@@ -32,6 +34,7 @@ import pickle
 import signal
 import sys
 import threading
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -227,9 +230,14 @@ def _verify_unlisted(run_dir: Path) -> str:
 
 
 def read_config(run_dir: str | os.PathLike) -> dict:
-    path = resolve_checkpoint(run_dir) / "config.json"
+    return _read_record(resolve_checkpoint(run_dir), run_dir)
+
+
+def _read_record(folder: Path, label) -> dict:
+    """``folder/config.json`` as a dict; errors name ``label`` (what the user gave) or the file."""
+    path = folder / "config.json"
     if not path.is_file():
-        raise CheckpointError(f"{run_dir}: no config.json (not a training run directory)")
+        raise CheckpointError(f"{label}: no config.json (not a training run directory)")
     try:
         record = json.loads(path.read_text())
     except ValueError as err:
@@ -241,9 +249,14 @@ def read_config(run_dir: str | os.PathLike) -> dict:
 
 def model_config(run_dir: str | os.PathLike) -> dict:
     """The architecture entry of a run's ``config.json`` (name, input_size, ...): every reader
-    of a checkpoint's architecture goes through here, so a config without it is one line."""
-    cfg = read_config(run_dir).get("model")
-    path = resolve_checkpoint(run_dir) / "config.json"
+    of a checkpoint's architecture goes through here (or :class:`Checkpoint`), so a config
+    without it is one line."""
+    folder = resolve_checkpoint(run_dir)
+    return _model_entry(_read_record(folder, run_dir), folder / "config.json")
+
+
+def _model_entry(record: dict, path: Path) -> dict:
+    cfg = record.get("model")
     if not isinstance(cfg, dict):
         raise CheckpointError(f"{path}: no 'model' entry (not a checkpoint of matcher.train)")
     missing = [k for k in ("name", "input_size") if k not in cfg]
@@ -253,40 +266,92 @@ def model_config(run_dir: str | os.PathLike) -> dict:
     return cfg
 
 
+@dataclass(frozen=True, eq=False)
+class Checkpoint:
+    """A checkpoint resolved once, at a command's entry, and passed down from there.
+
+    ``Checkpoint.resolve(spec)`` (a run directory or ``pretrained[:NAME]``; a ``Checkpoint`` is
+    returned as it is) finds the folder, reads and checks ``config.json`` (schema version, the
+    'model' entry) and hashes ``model.safetensors`` (checked against the run's manifest), so a
+    bad checkpoint is refused before any bank is read. ``load()`` builds the network once per
+    device and keeps it: every user of one command shares the same model."""
+
+    spec: str  # as the user gave it
+    path: Path  # the folder
+    config: dict  # the whole config.json (read-only by convention)
+    sha256: str  # of model.safetensors: what template features are keyed by
+    _models: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def resolve(cls, spec: str | os.PathLike | Checkpoint) -> Checkpoint:
+        if isinstance(spec, Checkpoint):
+            return spec
+        folder = resolve_checkpoint(spec)
+        record = _read_record(folder, spec)
+        version = str(record.get("schema_version", "?"))
+        if version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
+            raise CheckpointError(f"{folder}: checkpoint written for template_bank schema "
+                                  f"{version}, this code reads {SCHEMA_VERSION}")
+        _model_entry(record, folder / "config.json")
+        weights = folder / "model.safetensors"
+        if not weights.is_file():
+            raise CheckpointError(f"{weights}: missing (not a training run directory)")
+        sha = sha256_file(weights)
+        _check_weights(folder, sha)
+        return cls(str(spec), folder, record, sha)
+
+    @property
+    def model_config(self) -> dict:
+        """The architecture entry (name, input_size, feature_dim, ...)."""
+        return dict(self.config["model"])
+
+    @property
+    def name(self) -> str:
+        return str(self.config["model"]["name"])
+
+    @property
+    def input_size(self) -> int:
+        """Side in px of the images the network takes."""
+        return int(self.config["model"]["input_size"])
+
+    def load(self, device: str | torch.device = "cpu", expect: str | None = None
+             ) -> torch.nn.Module:
+        """The network (eval mode) on ``device``, built on the first call and kept.
+        ``expect``: the architecture name the caller needs; another one is refused."""
+        if expect is not None and self.name != expect:
+            raise CheckpointError(f"{self.path}: checkpoint is a {self.name!r} network, "
+                                  f"expected {expect!r}")
+        key = str(device)
+        if key not in self._models:
+            self._models[key] = self._build(device)
+        return self._models[key]
+
+    def _build(self, device) -> torch.nn.Module:
+        cfg = self.model_config
+        name = cfg.pop("name")
+        model = build_model(name, imagenet=False, **cfg)  # the file's weights replace them
+        path = self.path / "model.safetensors"
+        try:
+            weights = load_file(str(path), device=str(device))
+        except SafetensorError as err:  # truncated or corrupted file: one line, no traceback
+            raise CheckpointError(f"{path}: corrupted weights file ({err})") from err
+        try:
+            model.load_state_dict(weights)
+        except RuntimeError as err:
+            raise CheckpointError(f"{self.path}: weights do not fit a {name!r} network with "
+                                  f"{cfg}: {str(err).splitlines()[0]}") from err
+        model.checkpoint_sha256 = self.sha256  # callers need not hash again
+        return model.to(device).eval()
+
+
 def load_model(run_dir: str | os.PathLike, expect: str | None = None,
                map_location: str = "cpu") -> torch.nn.Module:
-    """Rebuild the network of a run directory from its config and weights (eval mode).
+    """Rebuild the network of a run directory from its config and weights (eval mode), a new
+    model at every call (commands resolve a :class:`Checkpoint` once and share its model).
 
     ``expect``: the architecture name the caller needs; another one is refused.
     """
-    run_dir = resolve_checkpoint(run_dir)
-    record = read_config(run_dir)
-    version = str(record.get("schema_version", "?"))
-    if version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
-        raise CheckpointError(f"{run_dir}: checkpoint written for template_bank schema "
-                              f"{version}, this code reads {SCHEMA_VERSION}")
-    cfg = dict(model_config(run_dir))
-    name = cfg.pop("name")
-    if expect is not None and name != expect:
-        raise CheckpointError(f"{run_dir}: checkpoint is a {name!r} network, expected "
-                              f"{expect!r}")
-    model = build_model(name, imagenet=False, **cfg)  # the file's weights replace them
-    path = Path(run_dir) / "model.safetensors"
-    if not path.is_file():
-        raise CheckpointError(f"{path}: missing (not a training run directory)")
-    sha = sha256_file(path)
-    _check_weights(run_dir, sha)
-    try:
-        weights = load_file(str(path), device=map_location)
-    except SafetensorError as err:  # truncated or corrupted file: one line, not a traceback
-        raise CheckpointError(f"{path}: corrupted weights file ({err})") from err
-    try:
-        model.load_state_dict(weights)
-    except RuntimeError as err:
-        raise CheckpointError(f"{run_dir}: weights do not fit a {name!r} network with "
-                              f"{cfg}: {str(err).splitlines()[0]}") from err
-    model.checkpoint_sha256 = sha  # what features are keyed by: callers need not hash again
-    return model.eval()
+    return Checkpoint.resolve(run_dir).load(map_location, expect)
 
 
 def _check_weights(run_dir: Path, sha: str) -> None:

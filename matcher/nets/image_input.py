@@ -3,8 +3,9 @@
 One rule for an image whose size differs from the network's input size, for training, indexing
 and evaluation alike (:func:`check_size`): an error naming the file, its size and the model's
 input size, unless resizing was asked for (training: config ``resize=true``; ``matcher.index``
-and ``matcher.eval``: ``--resize``; ``PoseEstimator(..., resize=True)``). How an image is
-resized is stated once, in :func:`fit`.
+and ``matcher.eval``: ``--resize``; ``PoseEstimator(..., resize=True)``). Each of these checks a
+bank once, at its entry, with the input size of the resolved checkpoint; what it calls then
+resizes by the rule, stated once, in :func:`fit`.
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from matcher import guard
-from matcher.nets.checkpoint import CheckpointError
+from matcher.nets.checkpoint import Checkpoint, CheckpointError
 from matcher.prediction.inputs import (
     Detection,
     PredictError,
@@ -44,7 +44,7 @@ from matcher.prediction.inputs import (
     read_detections,
     read_image,
 )
-from matcher.search.similarity import check_delta
+from matcher.search.scoring import DEFAULT_DELTA, Scoring, check_delta
 from template_bank import Bank, BankError
 
 TOOL = "matcher.predict"
@@ -60,7 +60,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--bank", nargs="+", required=True, help="template bank(s) (HDF5)")
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--delta", type=float, help="Sim*'s occlusion threshold, a cosine in "
-                    "[0, 1) (default: the one the checkpoint records, else 0.2)")
+                    f"[0, 1) (default: the one the checkpoint records, else {DEFAULT_DELTA})")
     one = ap.add_argument_group("one image")
     one.add_argument("--image", help="RGB photo (PNG, JPEG)")
     one.add_argument("--K", help="intrinsics fx,fy,cx,cy in px")
@@ -132,14 +132,20 @@ def _frame(split: Path, scene_id: int, im_id: int):
     return path, np.asarray(scene.frame_camera(im_id).K, np.float64)
 
 
+def scoring_of(args) -> Scoring | None:
+    """``--delta`` as a Scoring; None when not given (the checkpoint's applies)."""
+    if args.delta is None:
+        return None
+    try:
+        return Scoring(check_delta(args.delta, "--delta"))
+    except ValueError as err:
+        raise PredictError(str(err)) from None
+
+
 def plan(args) -> list[dict]:
     """Every image to process: path, K, scene / image ids and its detections (all checked)."""
     have = _bank_objects(args.bank)
-    if args.delta is not None:
-        try:
-            check_delta(args.delta, "--delta")
-        except ValueError as err:
-            raise PredictError(str(err)) from None
+    scoring_of(args)
     if args.image:
         box = parse_box(args.box)
         check_box(box, image_hw(args.image), "--box")
@@ -231,10 +237,11 @@ def predict(args) -> tuple[Path, int]:
     out = Path(args.out)
     images = plan(args)
     guard.check_report_out(out, args.overwrite, TOOL)
-    predictor = Predictor(args.checkpoint, args.bank, box_scale=args.box_scale,
+    ck = Checkpoint.resolve(args.checkpoint)  # once; the predictor and its search share it
+    predictor = Predictor(ck, args.bank, box_scale=args.box_scale,
                           cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
-                          precision=args.precision, delta=args.delta, resize=args.resize,
-                          refine=not args.no_refine)
+                          precision=args.precision, scoring=scoring_of(args),
+                          resize=args.resize, refine=not args.no_refine)
     tmp = guard.start_report(out, TOOL)
     rows, records, timings, meshes = [], [], [], {}
     for image in tqdm(images, desc="predict", unit="image", disable=args.quiet):
@@ -250,7 +257,8 @@ def predict(args) -> tuple[Path, int]:
          "refined": not args.no_refine, "refine_fallbacks": sum(
              1 for r in records if r["rank"] == 0 and not r["refined"]) if not args.no_refine
          else 0,
-         "checkpoint": str(args.checkpoint), "banks": [str(b) for b in predictor.banks]},
+         "checkpoint": str(args.checkpoint), "scoring": predictor.est.scoring.as_dict(),
+         "banks": [str(b) for b in predictor.banks]},
         indent=1) + "\n")
     return guard.finish_report(tmp, out, args.overwrite, TOOL), len(rows)
 

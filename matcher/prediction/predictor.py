@@ -35,9 +35,10 @@ import numpy as np
 from matcher.data.crop_warp import CropSampler
 from matcher.evaluation.estimator import PoseEstimator
 from matcher.evaluation.pose import edge_box, projective_translation
-from matcher.nets.checkpoint import model_config
+from matcher.nets.checkpoint import Checkpoint
 from matcher.prediction.templates import bbox_bank
 from matcher.refine import Refiner
+from matcher.search.scoring import Scoring
 from posekit.geometry.crops import bbox_crop, ray_rotation
 
 
@@ -81,22 +82,25 @@ def pose_from_template(R_tpl: np.ndarray, t_tpl: np.ndarray, K_tpl: np.ndarray, 
 class Predictor:
     def __init__(self, checkpoint, banks, *, box_scale: float = 1.0, cache_dir=None,
                  device: str = "cpu", progress: bool = True, precision: str = "float32",
-                 delta: float | None = None, resize: bool = False,
-                 refine: bool | dict = True):
+                 scoring: Scoring | None = None, delta: float | None = None,
+                 resize: bool = False, refine: bool | dict = True):
         """Box-crops (cached) and indexes (stored in the cached bank, in ``precision``: see
-        ``matcher.nets.inference``) each of ``banks``. ``delta``: Sim*'s occlusion threshold
-        (default: the checkpoint's, see ``PoseEstimator``); ``resize``: enlarge banks smaller
-        than the model's input (refused otherwise: ``matcher.prediction.templates``).
-        ``refine``: the best estimate is refined by PnP (``matcher.refine``; a dict overrides
-        its ``DEFAULTS``); False: the coarse poses of the templates alone."""
-        self.size = int(model_config(checkpoint)["input_size"])
+        ``matcher.nets.inference``) each of ``banks``. ``checkpoint``: a run directory,
+        ``pretrained[:NAME]`` or a resolved ``matcher.nets.checkpoint.Checkpoint``.
+        ``scoring`` or ``delta``: how templates are scored (default: the checkpoint's Sim*, see
+        ``PoseEstimator``); ``resize``: enlarge banks smaller than the model's input (refused
+        otherwise: ``matcher.prediction.templates``). ``refine``: the best estimate is refined
+        by PnP (``matcher.refine``; a dict overrides its ``DEFAULTS``); False: the coarse poses
+        of the templates alone."""
+        ck = Checkpoint.resolve(checkpoint)
+        self.size = ck.input_size
         self.box_scale = float(box_scale)
         if not self.box_scale > 0:
             raise ValueError(f"box_scale must be > 0, got {box_scale}")
         self.banks = [bbox_bank(b, self.size, self.box_scale, cache_dir, progress, resize)
                       for b in banks]
-        self.est = PoseEstimator(checkpoint, self.banks, device=device, progress=progress,
-                                 precision=precision, delta=delta)
+        self.est = PoseEstimator(ck, self.banks, device=device, progress=progress,
+                                 precision=precision, scoring=scoring, delta=delta)
         self.refiner = None if refine is False else Refiner(
             self.est.model, self.est.templates, None if refine is True else refine)
         self._warm_up()

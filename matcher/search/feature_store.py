@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from matcher import guard
-from matcher.nets.checkpoint import CheckpointError, load_model
+from matcher.nets.checkpoint import Checkpoint, CheckpointError
 from matcher.nets.image_input import check_size, fit, to_tensor
 from matcher.nets.inference import PRECISIONS, forward_batch, inference_forward
 from matcher.search.similarity import grid_mask
@@ -81,22 +81,22 @@ def extractor_name(model, precision: str = "float32") -> str:
     return model.config["name"] + ("" if precision == "float32" else "+bf16")
 
 
-def index_bank(model, sha: str, bank_path, *, batch: int | None = None, dtype: str = "float16",
-               device: str = "cpu", progress: bool = True, resize: bool = False,
-               how: str = RESIZE_HOW, precision: str = "float32") -> FeatureSet:
-    """Compute (or finish) the features of every template of ``bank_path``; returns them.
-    Images not at the model's input size are refused unless ``resize`` (``check_size``).
+def index_bank(checkpoint: Checkpoint, bank_path, *, batch: int | None = None,
+               dtype: str = "float16", device: str = "cpu", progress: bool = True,
+               precision: str = "float32") -> FeatureSet:
+    """Compute (or finish) the features of every template of ``bank_path`` by ``checkpoint``'s
+    model; returns them. Sizes are checked by the caller, at its entry (``check_size``).
     ``precision``: the network's arithmetic (``matcher.nets.inference``). ``batch``: templates
     per forward (default ``forward_batch``: 2 at 224 px on the CPU, 64 on a GPU)."""
     from tqdm import tqdm
 
+    model, sha = checkpoint.load(device), checkpoint.sha256
     bank = Bank(bank_path)
     if bank.kind != "templates":
         raise BankError(f"{bank_path}: holds {bank.kind}, not templates")
     n, size = len(bank), model.input_size
     batch = batch or forward_batch(size, device)
     try:
-        check_size(bank, size, resize, how)
         check_writable(bank_path)  # before the stale features are announced as replaced
     except (ValueError, BankError):
         bank.close()
@@ -197,19 +197,18 @@ def main(argv=None) -> int:
         return guard.EXIT_USAGE
 
     def work():
-        model = load_model(args.checkpoint, map_location=args.device).to(args.device)
-        sha = model.checkpoint_sha256  # of the weights just loaded and checked
+        ck = Checkpoint.resolve(args.checkpoint)  # once: config, sha256 and size from here on
         for path in args.bank:  # every bank readable and of templates before the first forward
             with Bank(path) as b:
                 if b.kind != "templates":
                     raise BankError(f"{path}: holds {b.kind}, not templates")
-                check_size(b, model.input_size, args.resize, RESIZE_HOW)
+                check_size(b, ck.input_size, args.resize, RESIZE_HOW)  # the one size check
             check_writable(path)
         for path in args.bank:
-            fs = index_bank(model, sha, path, batch=args.batch, dtype=args.dtype,
-                            device=args.device, resize=args.resize, precision=args.precision)
+            fs = index_bank(ck, path, batch=args.batch, dtype=args.dtype, device=args.device,
+                            precision=args.precision)
             print(f"{path}: features {fs.shape} {fs.dtype} of {fs.extractor} "
-                  f"(checkpoint {sha[:12]})")
+                  f"(checkpoint {ck.sha256[:12]})")
 
     return guard.run_cli("matcher.index", work, bad_input=(BankError, CheckpointError, OSError,
                                                           ValueError),

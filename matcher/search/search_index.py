@@ -8,9 +8,10 @@
 * global descriptors (``*-global`` models): ``maps (N, D)``; the score is the cosine.
 
 Queries are given in the same layout as the templates, ``(Q, C, h, w)`` (or ``(Q, D)``), any
-float dtype, unnormalised. Scores follow ``matcher.search.similarity`` exactly (Eq. 4 / Eq. 6,
-ablation switches ``use_mask``, ``use_occlusion``, ``delta``); template ids are row numbers of the
-index.
+float dtype, unnormalised. Scores follow ``matcher.search.similarity`` exactly (Eq. 4 / Eq. 6);
+``scores`` and ``topk`` take the choice as one ``matcher.search.scoring.Scoring`` (delta and the
+ablation switches ``use_mask``, ``use_occlusion``; default the paper's Sim*, ``SIM_STAR``);
+template ids are row numbers of the index.
 
 Backends: ``"numba"`` (CPU: one fused pass over a cell store, ``store="bf16"`` (default),
 ``"int8"`` (about 60 % of bf16's bytes) or ``"fp32"`` (exact); ``matcher/search/kernels.py``
@@ -40,7 +41,8 @@ import torch
 
 from matcher.search import kernels
 from matcher.search.coarse_fine import CoarseToFine
-from matcher.search.similarity import DEFAULT_DELTA, similarity
+from matcher.search.scoring import SIM_STAR, Scoring
+from matcher.search.similarity import similarity
 
 
 @dataclass
@@ -65,18 +67,17 @@ def _unit_cells(maps: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
 
 
-def _exact_scores(q: np.ndarray, t: np.ndarray, m: np.ndarray, *, use_mask: bool = True,
-                  use_occlusion: bool = True, delta: float = DEFAULT_DELTA) -> np.ndarray:
+def _exact_scores(q: np.ndarray, t: np.ndarray, m: np.ndarray, scoring: Scoring) -> np.ndarray:
     """float32 Sim* / Sim of one query's unit cells ``q (C, HW)`` against a few templates'
     ``t (R, C, HW)``, masks ``m (R, HW)``: ``matcher.search.similarity``'s rule restated in
     numpy for the re-rank's 2-4 candidates (tests/test_search_store.py holds it to the fp32
     search). Measured per single query at 21,672 templates: torch's ``similarity`` added 6 ms
     (per-call overhead, its thread pool beside the kernel's), an fp32 cell store of the
     candidates searched by the same kernel 2-3 ms (building the store), this 0.5 ms."""
-    m = m if use_mask else np.ones_like(m)
+    m = m if scoring.use_mask else np.ones_like(m)
     cos = np.einsum("ci,rci->ri", q, t)
-    if use_occlusion:
-        cos = np.where(cos > delta, cos, np.float32(0.0))
+    if scoring.use_occlusion:
+        cos = np.where(cos > scoring.delta, cos, np.float32(0.0))
     count = m.sum(1)
     return np.where(count > 0, (cos * m).sum(1) / np.maximum(count, 1), 0.0).astype(np.float32)
 
@@ -184,18 +185,16 @@ class SearchIndex:
                              f"(Q, {', '.join(map(str, want))})")
         return q
 
-    def scores(self, queries, rows=None, *, use_mask: bool = True, use_occlusion: bool = True,
-               delta: float = DEFAULT_DELTA) -> np.ndarray:
+    def scores(self, queries, rows=None, *, scoring: Scoring = SIM_STAR) -> np.ndarray:
         """``(Q, R)`` float32 scores of every query against templates ``rows`` (default all)."""
         q = self._check_queries(_np(queries))
         rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
         out = np.empty((len(q), len(rows)), np.float32)
         for s in range(0, len(q), self.batch):
-            out[s:s + self.batch] = self._score_block(q[s:s + self.batch], rows, use_mask,
-                                                      use_occlusion, delta)
+            out[s:s + self.batch] = self._score_block(q[s:s + self.batch], rows, scoring)
         return out
 
-    def _score_block(self, q, rows, use_mask, use_occlusion, delta) -> np.ndarray:
+    def _score_block(self, q, rows, scoring: Scoring) -> np.ndarray:
         if self.is_global:
             qd = torch.nn.functional.normalize(
                 torch.from_numpy(q.astype(np.float32)).to(self.device), dim=1)
@@ -203,12 +202,13 @@ class SearchIndex:
         if self.backend == "torch":
             r = torch.from_numpy(rows).to(self.device)
             qt = torch.from_numpy(q).to(self.device, self._cells.dtype)
-            s = similarity(qt, self._cells[r], self._tmask[r], use_mask=use_mask,
-                           use_occlusion=use_occlusion, delta=delta)
+            s = similarity(qt, self._cells[r], self._tmask[r], use_mask=scoring.use_mask,
+                           use_occlusion=scoring.use_occlusion, delta=scoring.delta)
             return s.float().cpu().numpy()
-        d = delta if use_occlusion else kernels.SIM_NO_THRESHOLD
+        # the fused kernel knows Sim* only: Sim is Sim* with a threshold below any cosine
+        d = scoring.delta if scoring.use_occlusion else kernels.SIM_NO_THRESHOLD
         store = self._store
-        if not use_mask:
+        if not scoring.use_mask:
             if self._full is None:
                 raise ValueError("use_mask=False needs the unmasked cells: build the index "
                                  "with unmasked=True")
@@ -224,7 +224,7 @@ class SearchIndex:
             raise ValueError(f"re-rank n must be >= 1, got {n}")
         self._rerank = (reader, int(n))
 
-    def _reranked(self, queries, hits: Hits, k: int, kw: dict) -> Hits:
+    def _reranked(self, queries, hits: Hits, k: int, scoring: Scoring) -> Hits:
         reader, _ = self._rerank
         uniq = np.unique(hits.rows)
         maps, masks = reader(uniq)
@@ -232,34 +232,35 @@ class SearchIndex:
         m = (np.asarray(masks) > 0).reshape(len(uniq), -1).astype(np.float32)
         q = _unit_cells(_np(queries))
         pos = np.searchsorted(uniq, hits.rows)  # (Q, n): each query's own candidates only
-        s = np.stack([_exact_scores(q[j], t[p], m[p], **kw) for j, p in enumerate(pos)])
+        s = np.stack([_exact_scores(q[j], t[p], m[p], scoring) for j, p in enumerate(pos)])
         order = np.argsort(-s, axis=1, kind="stable")[:, :k]
         return Hits(np.take_along_axis(hits.rows, order, 1), np.take_along_axis(s, order, 1))
 
     def topk(self, queries, k: int = 1, rows=None, *, plan: CoarseToFine | None = None,
-             **kw) -> Hits:
-        """Best ``k`` templates per query (highest score first) among ``rows`` (default all).
+             scoring: Scoring = SIM_STAR) -> Hits:
+        """Best ``k`` templates per query (highest score first) among ``rows`` (default all),
+        scored by ``scoring``.
 
         ``plan``: search coarse-to-fine (``matcher.search.coarse_fine``) instead of scoring
         every row: the best ``k`` of the coarse rows and of the refined neighbourhoods."""
         rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
         n = k if self._rerank is None else max(k, self._rerank[1])
         if plan is not None:
-            hits = self._topk_coarse_fine(queries, n, rows, plan, kw)
+            hits = self._topk_coarse_fine(queries, n, rows, plan, scoring)
         else:
-            hits = _select(self.scores(queries, rows, **kw), rows, n)
+            hits = _select(self.scores(queries, rows, scoring=scoring), rows, n)
         if self._rerank is None:
             return hits
-        return self._reranked(queries, hits, min(k, hits.rows.shape[1]), kw)
+        return self._reranked(queries, hits, min(k, hits.rows.shape[1]), scoring)
 
     def _topk_coarse_fine(self, queries, k: int, rows: np.ndarray, plan: CoarseToFine,
-                          kw: dict) -> Hits:
+                          scoring: Scoring) -> Hits:
         if len(rows) != len(self) or (rows != np.arange(len(self))).any():
             plan = plan.restricted(rows, len(self))
         if not len(plan.coarse):
             raise ValueError("the coarse-to-fine plan has no coarse row among the searched rows")
         q = self._check_queries(_np(queries))
-        coarse = self.scores(q, plan.coarse, **kw)
+        coarse = self.scores(q, plan.coarse, scoring=scoring)
         keep = min(plan.keep, len(plan.coarse))
         best = np.argpartition(-coarse, keep - 1, axis=1)[:, :keep]
         is_coarse = np.zeros(len(self), bool)
@@ -269,7 +270,7 @@ class SearchIndex:
             fine = plan.refine_rows(best[j])
             fine = fine[~is_coarse[fine]]  # scored already
             cand = np.concatenate([plan.coarse, fine])
-            s = np.concatenate([coarse[j], self.scores(q[j:j + 1], fine, **kw)[0]])
+            s = np.concatenate([coarse[j], self.scores(q[j:j + 1], fine, scoring=scoring)[0]])
             hits = _select(s[None], cand, k)
             out_rows.append(hits.rows[0])
             out_scores.append(hits.scores[0])

@@ -8,7 +8,8 @@ one rule that maps an image mask to the grid, shared by training and search).
   per-cell cosine similarity averaged over the template's mask cells.
 * ``Sim*`` (Eq. 6): ``1/|M_t| * sum_{i in M_t} 1[S_i > delta] * S_i``: cells whose similarity is
   at most ``delta`` (default 0.2; strictly greater counts) are treated as occluded and ignored,
-  still divided by the number of mask cells as in the paper.
+  still divided by the number of mask cells as in the paper. A search takes these choices as
+  one ``matcher.search.scoring.Scoring`` (delta's range and default are stated there).
 
 A template with an empty mask scores 0 (there is nothing to compare). The computations never
 materialise an ``(Q, T, C, H, W)`` tensor: ``Sim`` is one matrix product of the flattened,
@@ -22,16 +23,12 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-DEFAULT_DELTA = 0.2
+from matcher.search.scoring import DEFAULT_DELTA, check_delta
+
+__all__ = ["DEFAULT_DELTA", "check_delta", "grid_mask", "normalize", "sim", "sim_star",
+           "similarity"]  # the first two live in matcher.search.scoring; scripts import them here
+
 DEFAULT_CHUNK = 1024  # templates per block of Sim*
-
-
-def check_delta(delta: float, what: str = "delta") -> float:
-    """``delta`` if it is a usable Sim* threshold: a cosine in [0, 1) (at 1 every cell is
-    occluded and every score 0); else ValueError naming ``what``."""
-    if not 0.0 <= float(delta) < 1.0:
-        raise ValueError(f"{what} {delta}: Sim*'s occlusion threshold is a cosine in [0, 1)")
-    return float(delta)
 
 
 def normalize(features: torch.Tensor) -> torch.Tensor:

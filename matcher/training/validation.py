@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from matcher.evaluation.metrics import query_errors
 from matcher.nets.image_input import fit, to_tensor
 from matcher.search.query_rotation import best_rotation, rotate_images
+from matcher.search.scoring import SIM_STAR
 from matcher.search.search_index import SearchIndex
 from matcher.search.similarity import grid_mask, sim, sim_star
 from matcher.training.pairs import TemplateDataset
@@ -63,7 +64,7 @@ def validate(model, index, val, cfg, device, batch=64) -> dict:
     tids = val["templates"]
     tf, tm = _template_features(model, index, tids, device, batch)
     search = _search_index(model, tf, tm, device)
-    occlusion = cfg["score"] == "sim_star"
+    scoring = SIM_STAR if cfg["score"] == "sim_star" else SIM_STAR.replace(use_occlusion=False)
     best, gt_obj, gt_dir = [], [], []
     for qb, rows in val["queries"]:
         obj = qb.read("obj_id").astype(np.int64)
@@ -76,7 +77,7 @@ def validate(model, index, val, cfg, device, batch=64) -> dict:
             rows_v, scores_v = [], []
             for a in cfg.get("val_query_rotations", [0.0]):
                 fq = model(rotate_images(imgs, float(a)))
-                hits = search.topk(fq.float().cpu().numpy(), 1, use_occlusion=occlusion)
+                hits = search.topk(fq.float().cpu().numpy(), 1, scoring=scoring)
                 rows_v.append(hits.rows[:, 0])
                 scores_v.append(hits.scores[:, 0])
             pick = best_rotation(np.stack(scores_v, axis=1))
