@@ -17,8 +17,7 @@ import numpy as np
 
 from matcher.data.template_table import TemplateTable
 from matcher.nets.image_input import DataError
-from matcher.training.pairs import _circ
-from posekit.geometry.pose_error import angle_deg
+from posekit.geometry.pose_error import angle_deg, circular_diff_deg
 
 
 def neighbour_views(index: TemplateTable, positives: np.ndarray, k: int,
@@ -33,8 +32,8 @@ def neighbour_views(index: TemplateTable, positives: np.ndarray, k: int,
     for i, t in enumerate(positives):
         t = int(t)
         if t not in table:
-            cand = np.flatnonzero((index.obj == index.obj[t])
-                                  & (_circ(index.inplane_deg, index.inplane_deg[t]) < 1e-3))
+            same_roll = circular_diff_deg(index.inplane_deg, index.inplane_deg[t]) < 1e-3
+            cand = np.flatnonzero((index.obj == index.obj[t]) & same_roll)
             ang = angle_deg(index.view_dir[cand], index.view_dir[t])
             far = ang >= min_deg
             if not far.any():

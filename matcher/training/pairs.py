@@ -26,6 +26,7 @@ import torch
 from matcher.data.template_table import TemplateTable
 from matcher.nets.image_input import DataError, fit, to_tensor
 from matcher.search.query_rotation import rotate_images
+from posekit.geometry.pose_error import circular_diff_deg
 from posekit.geometry.sphere import nearest_view
 from template_bank import Bank
 
@@ -37,11 +38,6 @@ def template_table(banks: list[Bank]) -> TemplateTable:
             raise DataError(f"{bank.path}: --templates needs template banks, this one holds "
                             f"{bank.kind}")
     return TemplateTable.build(banks)
-
-
-def _circ(a, b):
-    d = np.abs(np.asarray(a) - np.asarray(b)) % 360.0
-    return np.minimum(d, 360.0 - d)
 
 
 def pair_queries(qbank: Bank, index: TemplateTable, rows: np.ndarray, max_deg: float,
@@ -66,7 +62,7 @@ def pair_queries(qbank: Bank, index: TemplateTable, rows: np.ndarray, max_deg: f
         for i in sel:
             c = cand
             if q_inp[i] == 0 or self_bank is not None:
-                same = c[_circ(index.inplane_deg[c], q_inp[i]) < 1e-3]
+                same = c[circular_diff_deg(index.inplane_deg[c], q_inp[i]) < 1e-3]
                 c = same if len(same) else c
             own = None
             if self_bank is not None:
@@ -80,7 +76,8 @@ def pair_queries(qbank: Bank, index: TemplateTable, rows: np.ndarray, max_deg: f
                     # Among templates of that view (all in-plane variants), nearest in-plane.
                     here = index.view_dir[c[j[0]]]
                     view = c[np.linalg.norm(index.view_dir[c] - here, axis=1) < 1e-6]
-                    best = int(view[np.argmin(_circ(index.inplane_deg[view], q_inp[i]))])
+                    roll = circular_diff_deg(index.inplane_deg[view], q_inp[i])
+                    best = int(view[np.argmin(roll)])
             if best < 0 and own is not None and len(own):
                 best = int(own[0])
             if best < 0:

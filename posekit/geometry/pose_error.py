@@ -249,3 +249,10 @@ def rotation_error_sym_deg(R_pred: np.ndarray, R_gt: np.ndarray, sym: dict | Non
     R_pred = np.asarray(R_pred, dtype=np.float64)
     R_gt_s = np.asarray(R_gt, dtype=np.float64)[..., None, :, :] @ S
     return geodesic_deg(R_pred[..., None, :, :], R_gt_s).min(axis=-1)
+
+
+def circular_diff_deg(a, b) -> np.ndarray:
+    """The absolute difference of angles in degrees on the circle, in [0, 180] (in-plane
+    rotations: 350 and 10 deg are 20 deg apart). Broadcasts."""
+    d = np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)) % 360.0
+    return np.minimum(d, 360.0 - d)
