@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from matcher.data import images
 from posekit.bop.io import BopFormatError, int_keys, read_json
 
 MODELS_DIRS = ("models", "models_cad", "models_eval")  # searched in this order
@@ -262,27 +263,14 @@ class BopScene:
         return (self.dir / name).is_dir()
 
 
-def _open_image(path: Path):
-    from PIL import Image, UnidentifiedImageError
-
-    if path is None or not Path(path).is_file():
-        raise BopFormatError(f"{path}: image not found")
-    try:
-        image = Image.open(path)
-        image.load()
-    except (UnidentifiedImageError, OSError) as err:
-        raise BopFormatError(f"{path}: unreadable image ({err})") from None
-    return image
-
-
 def read_rgb(path: Path) -> np.ndarray:
     """Colour image as (H, W, 3) uint8, sRGB, RGB channel order (grey images are expanded)."""
-    return np.asarray(_open_image(path).convert("RGB"), dtype=np.uint8)
+    return images.read_rgb(path, BopFormatError)
 
 
 def read_mask(path: Path) -> np.ndarray:
     """BOP mask (0 / 255 PNG) as (H, W) uint8 0/1."""
-    image = np.asarray(_open_image(path))
+    image = images.read_stored(path, BopFormatError)
     if image.ndim == 3:
         image = image[..., 0]
     return (image > 0).astype(np.uint8)
@@ -290,7 +278,7 @@ def read_mask(path: Path) -> np.ndarray:
 
 def read_depth_mm(path: Path, depth_scale_mm: float) -> np.ndarray:
     """16-bit BOP depth PNG as (H, W) float64 z-depth in mm (``value * depth_scale``); 0 = none."""
-    image = np.asarray(_open_image(path))
+    image = images.read_stored(path, BopFormatError)
     if image.ndim != 2:
         raise BopFormatError(f"{path}: depth image must have one channel, got shape {image.shape}")
     return image.astype(np.float64) * float(depth_scale_mm)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from matcher.data.bop import BopScene, model_path, read_test_targets
+from matcher.data.images import read_hw
 from matcher.data.protocols import QueryRecord, by_object, gt_records
 from matcher.data.query_rows import CropSpec, FrameCheck, check_frame
 from posekit.bop.io import BopFormatError, read_models_info
@@ -213,16 +214,6 @@ def object_table(defn: DatasetDef, models_dir: Path, obj_ids: list[int],
     return objects
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as image:
-            return image.size[1], image.size[0]
-    except (UnidentifiedImageError, OSError) as err:
-        raise PrepareError(f"{path}: unreadable image ({err})") from None
-
-
 def _mask_sources(scene: BopScene, rec: QueryRecord, models_dir: Path, sources: Counter,
                   render: set) -> None:
     if scene.mask_path(rec.im_id, rec.inst_id) is not None:
@@ -258,7 +249,8 @@ def preflight(scenes: dict[int, BopScene], records: list[QueryRecord],
                                f"{rec.scene_id})")
         if (rec.scene_id, rec.im_id) not in seen_images:
             seen_images.add((rec.scene_id, rec.im_id))
-            check_frame(_image_size(rgb), scene.frame_camera(rec.im_id).K, expected, str(rgb))
+            check_frame(read_hw(rgb, PrepareError), scene.frame_camera(rec.im_id).K, expected,
+                        str(rgb))
         _mask_sources(scene, rec, Path(models_dir), sources, render)
         if scene.depth_path(rec.im_id) is None:
             no_depth.append(rec)

@@ -93,14 +93,12 @@ class _Errors:
 
     def frame(self, sid: int, im: int):
         if (sid, im) not in self._frames:
-            from PIL import Image
-
             from matcher.data.bop import read_depth_mm
+            from matcher.data.images import read_hw
 
             scene = self.scenes[sid]
             cam = scene.frame_camera(im)
-            with Image.open(scene.rgb_path(im)) as img:
-                w, h = img.size
+            h, w = read_hw(scene.rgb_path(im), ScoreError)
             depth = None
             if self.args.vsd:
                 path = scene.depth_path(im)

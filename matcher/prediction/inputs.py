@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from matcher.data.images import read_hw, read_rgb
+
 DETECTION_KEYS = ("scene_id", "image_id", "category_id", "bbox")
 
 
@@ -74,29 +76,15 @@ def check_box(box, image_hw: tuple[int, int], what: str) -> None:
                            f"(x + w <= {width}, y + h <= {height}, x, y >= 0)")
 
 
-def _open(path, decode: bool):
-    from PIL import Image, UnidentifiedImageError
-
-    path = Path(path)
-    if not path.is_file():
-        raise PredictError(f"--image {path}: no such file")
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"), dtype=np.uint8) if decode else im.size
-    except (UnidentifiedImageError, OSError) as err:
-        raise PredictError(f"{path}: not a readable image ({err})") from None
-
-
 def read_image(path) -> np.ndarray:
     """An image file as (H, W, 3) uint8 RGB (grey and RGBA converted)."""
-    return _open(path, decode=True)
+    return read_rgb(path, PredictError)
 
 
 def image_hw(path) -> tuple[int, int]:
     """(height, width) of an image file from its header (the pixels are not decoded): the
     boxes are checked before any work, the image is read once when it is processed."""
-    width, height = _open(path, decode=False)
-    return int(height), int(width)
+    return read_hw(path, PredictError)
 
 
 def _detection(entry, i: int, path: Path) -> Detection:
