@@ -7,7 +7,7 @@ that another writer holds (nothing is left behind; every object is checked befor
 opened, but a refusal met while rendering, e.g. an empty template, after rows were committed
 keeps ``OUT.partial`` for ``--resume`` and the message says so); 130 interrupted (Ctrl-C /
 SIGINT; 143 for SIGTERM): ``OUT.partial`` is kept for ``--resume`` when it has committed rows,
-else removed.
+else removed. The codes and the runner are the project's one (``template_bank.command``).
 """
 
 
@@ -16,12 +16,13 @@ import traceback
 from pathlib import Path
 
 from template_bank import interrupt
+from template_bank.command import EXIT_FAILED, EXIT_OK, run_command
 from template_bank.exceptions import DiskFullError
 from template_bank.partial import partial_path, settle
 
 from .command import argcheck, options
 from .command.parser import build_parser
-from .errors import EXIT_OK, EXIT_RUNTIME, InputError, TemplateRenderError
+from .errors import InputError, TemplateRenderError
 
 
 def make_job(args):
@@ -70,34 +71,32 @@ def _run_options(args) -> dict:
             "overwrite": args.overwrite, "progress": not args.quiet}
 
 
-def _interrupted(out: Path) -> int:
-    print(f"interrupted: {settle(out)}", file=sys.stderr)
-    return interrupt.exit_code()  # 130 (Ctrl-C), 143 (SIGTERM)
-
-
 def _failed(out: Path, err: Exception) -> int:
     """Exit code and message of a failed job (bad input: 2, anything else: 1)."""
-    if interrupt.requested():  # e.g. Blender turned the Ctrl-C into an operator error
-        return _interrupted(out)
+    if interrupt.requested():  # e.g. Blender turned the Ctrl-C into an operator error: the
+        raise KeyboardInterrupt from err  # runner settles OUT.partial and exits 130 / 143
     if isinstance(err, TemplateRenderError):
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code
     if isinstance(err, DiskFullError):  # one line; the partial is kept only if resumable
         print(f"error: {err} ({settle(out)})", file=sys.stderr)
-        return EXIT_RUNTIME
+        return EXIT_FAILED
     traceback.print_exc()
     kept = partial_path(out).exists()  # said only when true
     print(f"error: {type(err).__name__}: {err}" + (f"\n({out}.partial kept; rerun with --resume "
           f"to continue)" if kept else ""), file=sys.stderr)
-    return EXIT_RUNTIME
+    return EXIT_FAILED
 
 
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` (without the program name), render, print the summary; exit code."""
-    return interrupt.run_command(build_parser(), _run, argv)
+    args = build_parser().parse_args(argv)  # a bad command line exits 2 here
+    return run_command("render", lambda: _run(args), on_interrupt=lambda: settle(args.out))
 
 
 def _run(args) -> int:
+    """The job; its own errors become their exit codes here (the renderer's messages, the
+    traceback of an unforeseen one), an interrupt goes on to the runner."""
     try:
         job, cfg = make_job(args)
         if args.mode == "queries" and cfg[0]["full_frame"]:
@@ -112,8 +111,6 @@ def _run(args) -> int:
             from .templates.job import run_job
 
             result = run_job(job, cfg)
-    except KeyboardInterrupt:
-        return _interrupted(args.out)
     except Exception as err:  # noqa: BLE001 - report and keep OUT.partial
         return _failed(args.out, err)
     engine = result.engine

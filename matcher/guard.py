@@ -1,8 +1,8 @@
-"""Exit codes and output guards shared by the matcher commands (train, index, eval, prepare).
+"""Output guards shared by the matcher commands (train, eval, predict, compare).
 
-One convention for every command: 0 done; 2 bad input or usage (the one-line message names the
-file or argument); 1 a run that failed after its inputs were accepted; 130 interrupted (SIGINT /
-Ctrl-C: what is resumable is kept, half-written outputs are removed).
+The commands end through the project's one runner and exit-code table,
+``template_bank.command.run_command`` (0 done, 1 failed, 2 bad input or usage, 130 / 143
+interrupted); :func:`run_report_cli` is that runner for a command that writes a report folder.
 
 Output guards: a command never deletes what it did not write. ``matcher.eval`` marks every
 report folder with ``eval_report.json`` (the list of files it wrote) and replaces, with
@@ -18,11 +18,11 @@ import sys
 from pathlib import Path
 
 from template_bank import interrupt
-from template_bank.exceptions import BankError, DiskFullError
+from template_bank.command import EXIT_FAILED, EXIT_OK, EXIT_USAGE, run_command
+from template_bank.exceptions import BankError
 from template_bank.inputs import unwritable
 from template_bank.lock import WriterLock
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 REPORT_MARKER = "eval_report.json"
 RUN_FILES = ("model.safetensors", "state.pt", "config.json", "checkpoint.json")
 METRICS = "metrics.jsonl"
@@ -53,40 +53,8 @@ def device_arg(text: str):
     return text
 
 
-def run_cli(prog: str, work, bad_input: tuple, failed: tuple = (), on_interrupt=None) -> int:
-    """Run ``work()`` under the exit-code convention; errors become one line on stderr.
-
-    SIGINT / SIGTERM go through ``template_bank.interrupt``'s recording handler: a Ctrl-C that an
-    h5py callback swallowed ("Exception ignored") still ends the command with 130 (seen in the
-    eval SIGINT test: the run went on and exited 0); ``finish_report`` checks it before the
-    report is renamed into place."""
-    with interrupt.handling():  # inside: requested() is reset when the block ends
-        try:
-            rc = work()
-            interrupt.check()
-        except KeyboardInterrupt:
-            return _interrupted(prog, on_interrupt)
-        except Exception as err:
-            if interrupt.requested():  # the Ctrl-C surfaced as another error (h5py turns
-                return _interrupted(prog, on_interrupt)  # one in its callbacks into TypeError)
-            if isinstance(err, (*failed, DiskFullError)):  # first: a DiskFullError is a BankError
-                print(f"{prog}: failed: {err}", file=sys.stderr)
-                return EXIT_FAILED
-            if isinstance(err, bad_input):
-                print(f"{prog}: error: {err}", file=sys.stderr)
-                return EXIT_USAGE
-            raise
-    return EXIT_OK if rc is None else rc
-
-
-def _interrupted(prog: str, on_interrupt) -> int:
-    note = on_interrupt() if on_interrupt else ""
-    print(f"{prog}: interrupted{': ' + note if note else ''}", file=sys.stderr)
-    return EXIT_INTERRUPTED
-
-
 def run_report_cli(prog: str, out: Path, work, bad_input: tuple) -> int:
-    """``run_cli`` for a command that writes a report folder through ``OUT.partial``
+    """``run_command`` for a command that writes a report folder through ``OUT.partial``
     (matcher.eval, matcher.predict; ``prog`` is also its marker's tool name): on any failure or
     interrupt its own partial folder goes, so nothing half-written stays."""
     def interrupted():
@@ -100,7 +68,7 @@ def run_report_cli(prog: str, out: Path, work, bad_input: tuple) -> int:
         return EXIT_USAGE
     rc = EXIT_FAILED
     try:  # an unforeseen error (a traceback) must not leave the partial folder either
-        rc = run_cli(prog, work, bad_input=bad_input, on_interrupt=interrupted)
+        rc = run_command(prog, work, bad_input=bad_input, on_interrupt=interrupted)
     finally:
         if rc != EXIT_OK:
             drop_partial(out, prog)

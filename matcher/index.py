@@ -1,6 +1,6 @@
-"""``python -m matcher.index``: the command line of :mod:`matcher.search.feature_store`."""
+"""``python -m matcher.index``: the command line of :mod:`matcher.search.cli`."""
 
-from matcher.search.feature_store import main
+from matcher.search.cli import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

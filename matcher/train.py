@@ -1,6 +1,6 @@
-"""``python -m matcher.train``: the command line of :mod:`matcher.training.loop`."""
+"""``python -m matcher.train``: the command line of :mod:`matcher.training.cli`."""
 
-from matcher.training.loop import main
+from matcher.training.cli import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,9 +1,10 @@
 """``python -m template_bank {validate,info,merge}``: inspect, check and join banks.
 
-Exit codes: 0 success (valid); 1 a bank is invalid or cannot be read, or the request was refused
-(merge of an incomplete shard set, an output that exists or is being written); 2 bad command
-line; 130 interrupted (Ctrl-C; a merge leaves no output and no OUT.partial); 141 stdout closed
-early (``info bank.h5 | head -1``), quietly, as Unix tools that die of SIGPIPE.
+Exit codes (the table of ``template_bank.command``): 0 success (valid); 1 a bank is invalid or
+cannot be read, or the request was refused (merge of an incomplete shard set, an output that
+exists or is being written); 2 bad command line; 130 interrupted (Ctrl-C; a merge leaves no
+output and no OUT.partial); 141 stdout closed early (``info bank.h5 | head -1``), quietly, as
+Unix tools that die of SIGPIPE.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import sys
 
 import numpy as np
 
-from . import interrupt
+from .command import EXIT_FAILED, EXIT_OK, run_command
 from .exceptions import BankError
 from .merge import merge_banks
 from .reader import Bank
@@ -34,11 +35,11 @@ def _positive_int(text: str) -> int:
 
 
 def _validate(args) -> int:
-    status = 0
+    status = EXIT_OK
     for path in args.files:
         problems = validate_bank(path, max_problems=args.max_problems)
         if problems:
-            status = 1
+            status = EXIT_FAILED
             capped = " (the first ones)" if len(problems) >= args.max_problems else ""
             print(f"INVALID {path}: {len(problems)} problem(s){capped}:", file=sys.stderr)
             for message in problems:
@@ -122,35 +123,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return interrupt.run_command(build_parser(), _run, argv)
-
-
-def _run(args) -> int:
-    try:
-        code = args.run(args)
-        sys.stdout.flush()  # a closed pipe shows here, not as noise at interpreter exit
-        return code
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return interrupt.exit_code()
-    except BrokenPipeError:
-        _silence_stdout()
-        return 141
-    except Exception as err:
-        # the interrupt surfaced as another error: a bank error, or the TypeError h5py makes
-        # of a Ctrl-C raised in its conversion callbacks
-        if interrupt.requested():
-            print("interrupted", file=sys.stderr)
-            return interrupt.exit_code()
-        if isinstance(err, BankError):
-            print(f"error: {err}", file=sys.stderr)
-            return 1
-        raise
-
-
-def _silence_stdout() -> None:
-    """The reader went away (``| head``): point stdout at /dev/null so that the final flush
-    does not print a second traceback."""
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, sys.stdout.fileno())
-    os.close(devnull)
+    args = build_parser().parse_args(argv)  # a bad command line exits 2 here
+    # a bank error is this command's failure (1): an invalid bank, a refused merge
+    return run_command("template_bank", lambda: args.run(args), failed=(BankError,))

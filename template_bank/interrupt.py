@@ -5,8 +5,9 @@ weakref callback or ``__del__`` (h5py and bpy run many) it is printed as "Except
 swallowed, and the job went on to exit 0. The command lines install the handler here, which
 also records the request; ``BankWriter.append``, the merge loop and the render loop call
 :func:`check`, so the interrupt takes effect there. SIGTERM is handled the same way, so that a
-cancelled job also aborts its writer (releasing ``OUT.lock``); the exit code is 128 + the signal.
-Without :func:`install` (library use) nothing changes.
+cancelled job also aborts its writer (releasing ``OUT.lock``); the exit code is 128 + the signal
+(``template_bank.command`` runs every command line under :func:`handling`). Without
+:func:`install` (library use) nothing changes.
 
 Inside :func:`deferred` (around Blender's render and import operators) the handler only records
 the signal: a ``KeyboardInterrupt`` raised in a Python callback that Blender's C code called (the
@@ -93,15 +94,6 @@ def deferred():
     finally:
         _deferring -= 1
     check()
-
-
-def run_command(parser, run, argv=None) -> int:
-    """The frame of a command line: parse ``argv`` with ``parser`` (an argparse parser; a
-    usage error exits 2 before any handler is installed), then ``run(args)`` under
-    :func:`handling`; returns its exit code."""
-    args = parser.parse_args(argv)
-    with handling():
-        return run(args)
 
 
 def requested() -> bool:

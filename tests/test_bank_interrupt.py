@@ -178,22 +178,20 @@ def _ctrl_c_turned_into(error):
 
 
 def test_an_interrupt_that_surfaces_as_another_error_still_exits_130(capsys):
-    import argparse
+    from template_bank.command import run_command
+    from template_bank.exceptions import BankError
 
-    from matcher import guard
-    from template_bank import cli, interrupt
-
-    with interrupt.handling():
-        code = cli._run(argparse.Namespace(run=_ctrl_c_turned_into(TypeError("h5py"))))
+    code = run_command("template_bank", _ctrl_c_turned_into(TypeError("h5py")),
+                       failed=(BankError,))
     assert code == 130 and "interrupted" in capsys.readouterr().err
     dropped = []
-    code = guard.run_cli("matcher.x", _ctrl_c_turned_into(ValueError("bad")), (ValueError,),
-                         on_interrupt=lambda: dropped.append(1) or "nothing written")
+    code = run_command("matcher.x", _ctrl_c_turned_into(ValueError("bad")), bad_input=(ValueError,),
+                       on_interrupt=lambda: dropped.append(1) or "nothing written")
     assert code == 130 and dropped == [1]
     assert "interrupted: nothing written" in capsys.readouterr().err
     # without an interrupt the error is what it is
-    assert guard.run_cli("matcher.x", lambda: (_ for _ in ()).throw(ValueError("bad")),
-                         (ValueError,)) == 2
+    assert run_command("matcher.x", lambda: (_ for _ in ()).throw(ValueError("bad")),
+                       bad_input=(ValueError,)) == 2
 
 
 def test_a_swallowed_interrupt_prints_no_traceback(monkeypatch):

@@ -1,8 +1,6 @@
 """What a producer may do with an interrupted OUT.partial (template_bank.partial), the writer's
 abort that discards an empty one, the command-line frame and dropping /features."""
 
-import argparse
-
 import bankgen
 import h5py
 import numpy as np
@@ -10,6 +8,7 @@ import pytest
 
 import template_bank as tb
 from template_bank import interrupt
+from template_bank.command import run_command
 from template_bank.features import drop_features
 from template_bank.partial import committed_rows, partial_path, settle
 
@@ -59,11 +58,21 @@ def test_abort_discards_only_an_empty_partial(tmp_path):
 
 
 def test_run_command_runs_under_the_recording_handler():
-    parser = argparse.ArgumentParser()
-    parser.add_argument("n", type=int)
-    assert interrupt.run_command(parser, lambda args: args.n + 1, ["41"]) == 42
-    with pytest.raises(SystemExit):
-        interrupt.run_command(parser, lambda args: 0, ["x"])
+    from template_bank.command import EXIT_FAILED, EXIT_OK, EXIT_USAGE
+
+    assert run_command("x", lambda: 42) == 42
+    assert run_command("x", lambda: None) == EXIT_OK
+    assert run_command("x", lambda: interrupt.check() or int(interrupt.requested())) == 0
+    assert run_command("x", _raise(ValueError("bad")), bad_input=(ValueError,)) == EXIT_USAGE
+    assert run_command("x", _raise(RuntimeError("boom")), failed=(RuntimeError,)) == EXIT_FAILED
+    with pytest.raises(KeyError):  # an error the command did not foresee: a traceback
+        run_command("x", _raise(KeyError("k")), bad_input=(ValueError,))
+
+
+def _raise(err):
+    def work():
+        raise err
+    return work
 
 
 def test_drop_features_keeps_everything_else(tmp_path):

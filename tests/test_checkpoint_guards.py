@@ -20,8 +20,8 @@ from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
 from matcher.prediction.cli import main as predict_main  # noqa: E402
-from matcher.search.feature_store import main as index_main  # noqa: E402
-from matcher.training.loop import main as train_main  # noqa: E402
+from matcher.search.cli import main as index_main  # noqa: E402
+from matcher.training.cli import main as train_main  # noqa: E402
 from template_bank import Bank  # noqa: E402
 
 MISMATCH = "model.safetensors does not match checkpoint.json (corrupted or replaced)"

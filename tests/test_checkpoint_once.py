@@ -21,7 +21,7 @@ from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets import image_input  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
 from matcher.prediction.cli import main as predict_main  # noqa: E402
-from matcher.search.feature_store import main as index_main  # noqa: E402
+from matcher.search.cli import main as index_main  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -72,7 +72,7 @@ def test_prepare_on_a_full_disk(tmp_path, full, capsys):
 
 
 def test_train_on_a_full_disk(tmp_path, full, capsys):
-    from matcher.training.loop import main
+    from matcher.training.cli import main
 
     t = trainbanks.write(tmp_path / "t.h5", (1, 2), 32, level=1)
     q = trainbanks.write(tmp_path / "q.h5", (1, 2), 32, level=1, queries=True, seed=3)
@@ -88,7 +88,7 @@ def test_train_on_a_full_disk(tmp_path, full, capsys):
 @pytest.mark.parametrize("tool", ["index", "eval"])
 def test_features_into_a_bank_on_a_full_disk(tmp_path, capsys, tool):
     from matcher.evaluation.eval_cli import main as eval_main
-    from matcher.search.feature_store import main as index_main
+    from matcher.search.cli import main as index_main
 
     torch.manual_seed(0)
     ckpt.save(tmp_path / "run", build_model("base", input_size=32, feature_dim=8),
@@ -111,7 +111,7 @@ def test_features_into_a_bank_on_a_full_disk(tmp_path, capsys, tool):
 
 
 def test_train_to_a_read_only_folder_names_it(tmp_path, readonly, capsys):
-    from matcher.training.loop import main
+    from matcher.training.cli import main
 
     t = trainbanks.write(tmp_path / "t.h5", (1, 2), 32, level=1)
     q = trainbanks.write(tmp_path / "q.h5", (1, 2), 32, level=1, queries=True, seed=3)

@@ -269,7 +269,7 @@ def test_missing_out_folders_are_created_and_removed_again_on_refusal(setup, tmp
 def test_unusable_device_is_a_usage_error_naming_it(setup, tmp_path, capsys, monkeypatch,
                                                     tool, device):
     from matcher.prediction.cli import main as predict_main
-    from matcher.search.feature_store import main as index_main
+    from matcher.search.cli import main as index_main
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on a CPU machine
     bank, q, _, run = setup

@@ -20,7 +20,7 @@ import trainbanks  # noqa: E402
 from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
-from matcher.search.feature_store import main as index_main  # noqa: E402
+from matcher.search.cli import main as index_main  # noqa: E402
 from template_bank import Bank, validate_bank  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,7 +76,7 @@ def test_swapping_checkpoints_reclaims_the_space_and_names_the_replaced(setup, t
 _SELF_SIGNAL = """
 import os, signal, sys
 from template_bank.features import FeatureWriter
-from matcher.search.feature_store import main
+from matcher.search.cli import main
 sig, after = getattr(signal, sys.argv[1]), int(sys.argv[2])
 write = FeatureWriter.write
 def write_then_signal(self, start, maps, masks):

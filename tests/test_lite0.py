@@ -18,7 +18,7 @@ import trainbanks  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets import efficientnet_lite as lite  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
-from matcher.training.loop import main as train_main  # noqa: E402
+from matcher.training.cli import main as train_main  # noqa: E402
 from matcher.training.pairs import PairDataset  # noqa: E402
 
 torch.set_num_threads(2)

@@ -41,7 +41,7 @@ def test_prepared_test_sets_are_marked_and_refused_by_training(mini, tmp_path, c
     with tb.load_bank(out) as b:
         assert b.config["purpose"] == "test" and b.config["test_set"] == "unseen"
     pytest.importorskip("torch")
-    from matcher.training.loop import main as train_main
+    from matcher.training.cli import main as train_main
 
     run = tmp_path / "run"
     assert train_main(["--templates", str(out), "--queries", str(out), "--out", str(run),

@@ -21,8 +21,8 @@ import trainbanks  # noqa: E402
 
 from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
-from matcher.search.feature_store import main as index_main  # noqa: E402
-from matcher.training.loop import main  # noqa: E402
+from matcher.search.cli import main as index_main  # noqa: E402
+from matcher.training.cli import main  # noqa: E402
 
 torch.set_num_threads(2)
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,7 +15,7 @@ import bankgen  # noqa: E402
 import trainbanks  # noqa: E402
 
 from matcher.nets import checkpoint as ckpt  # noqa: E402
-from matcher.training.loop import main  # noqa: E402
+from matcher.training.cli import main  # noqa: E402
 from template_bank import save_bank  # noqa: E402
 
 torch.set_num_threads(2)

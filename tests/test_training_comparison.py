@@ -99,7 +99,7 @@ def test_training_raises_acc15_on_unseen_validation_objects(demo, tmp_path):
     """The demo's rendered training scenes against the untrained network, measured on objects
     never trained on (the validation objects 1300, 1301: 40 occluded scenes): a short
     fixed-seed run. Measured: 0.075 untrained, 0.25-0.35 over the last epochs."""
-    from matcher.training.loop import main
+    from matcher.training.cli import main
 
     out, _ = demo
     run = tmp_path / "run"

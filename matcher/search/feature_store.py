@@ -1,50 +1,40 @@
-"""Feature banks: template features of a checkpoint, stored in the bank's ``/features`` group.
+"""Feature banks: template features of a checkpoint, stored in the bank's ``/features`` group
+(the command line: ``python -m matcher.index``, ``matcher.search.cli``).
 
-    python -m matcher.index --checkpoint runs/base --bank bank.h5 [--batch N] [--dtype float16]
-                            [--precision float32|bfloat16] [--resize]
-
-Writes ``/features/maps`` (N, C, h, w) float16 (default) and ``/features/masks`` (N, h, w) uint8
-(the template mask mapped to the grid by ``matcher.search.similarity.grid_mask``, mask_rule below),
-keyed by the sha256 of ``model.safetensors``: features of another checkpoint are stale and are
-replaced (the run says whose): the bank is first copied without them and the copy renamed over
-it, because HDF5 never gives a deleted group's space back (the file grew by the size of the
-features at every swap); the copy keeps the bank's mode and, for a symlinked bank, replaces the
-link's target. A read-only bank (no owner write bit) is refused, naming it: index a copy. An
-interrupted run (SIGKILL included) resumes at ``rows_committed`` and gives the same features as
-an uninterrupted one; SIGINT exits 130. Global models store their descriptor as (N, D, 1, 1)
-with mask_rule ``"global"``. Template images are fed as RGB in [0, 1]; a bank whose image size
-differs from the model's input size is refused (exit 2, naming the file and both sizes) unless
-``--resize`` (the rule: ``matcher.nets.image_input.fit``).
+``index_bank`` writes ``/features/maps`` (N, C, h, w) float16 (default) and ``/features/masks``
+(N, h, w) uint8 (the template mask mapped to the grid by ``matcher.search.similarity.grid_mask``,
+mask_rule below), keyed by the sha256 of ``model.safetensors``: features of another checkpoint
+are stale and are replaced (the run says whose): the bank is first rewritten without them
+(``template_bank.features.drop_features``: HDF5 never gives a deleted group's space back). A
+read-only bank (no owner write bit) is refused, naming it: index a copy. An interrupted run
+(SIGKILL included) resumes at ``rows_committed`` and gives the same features as an
+uninterrupted one. Global models store their descriptor as (N, D, 1, 1) with mask_rule
+``"global"``. Template images are fed as RGB in [0, 1]; a bank whose image size differs from
+the model's input size is refused by the caller (``--resize``: the rule of
+``matcher.nets.image_input.fit``).
 
 The network runs traced and frozen on the CPU (``matcher.nets.inference``: the shipped lite0
 at 43 templates/s instead of 29 on 2 cores, same features within 1e-5); ``--precision bfloat16``
 (62/s, features within about 5 %) is recorded in ``/features`` as extractor ``NAME+bf16``, so
 features of the other precision count as stale.
-
-Exit codes: 0 done, 2 bad input (named file and cause), 130 interrupted.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import os
-import shutil
 import sys
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 
-from matcher import guard
-from matcher.nets.checkpoint import Checkpoint, CheckpointError
-from matcher.nets.image_input import check_size, fit, to_tensor
-from matcher.nets.inference import PRECISIONS, forward_batch, inference_forward
+from matcher.nets.checkpoint import Checkpoint
+from matcher.nets.image_input import fit, to_tensor
+from matcher.nets.inference import forward_batch, inference_forward
 from matcher.search.similarity import grid_mask
-from template_bank import Bank, BankError, FeatureSet, check_header
-from template_bank.features import FeatureWriter, check_writable
-from template_bank.lock import WriterLock
+from template_bank import Bank, BankError, FeatureSet
+from template_bank.features import FeatureWriter, check_writable, drop_features
 
 MASK_RULE = ("image mask resized (nearest) to the model input, then area-pooled to the grid, "
              "cell kept when > 0 (matcher.search.similarity.grid_mask)")
@@ -115,7 +105,7 @@ def index_bank(checkpoint: Checkpoint, bank_path, *, batch: int | None = None,
               file=sys.stderr)
     bank.close()
     if stale:
-        drop_features(bank_path)
+        drop_features(bank_path, "matcher.index: dropping stale features")
     writer = FeatureWriter(bank_path, extractor=extractor, checkpoint_sha256=sha,
                            channels=channels, grid=grid, mask_rule=rule, dtype=dtype)
     start = writer.rows_committed
@@ -142,78 +132,3 @@ def index_bank(checkpoint: Checkpoint, bank_path, *, batch: int | None = None,
     bar.close()
     writer.close()
     return FeatureSet.from_bank(Bank(bank_path))
-
-
-def drop_features(path) -> None:
-    """Replace ``path`` by a copy without ``/features`` (under the bank's writer lock).
-
-    The copy replaces the file a symlink points to, not the link (which would become a private
-    copy, its target keeping the old features), and takes the bank's mode (a new file gets the
-    umask's)."""
-    check_writable(path)
-    real = Path(path).resolve()
-    tmp = real.with_name(f"{real.name}.repack")
-    lock = WriterLock(path, "matcher.index: dropping stale features").acquire()
-    try:
-        with h5py.File(real, "r") as src, h5py.File(tmp, "w") as dst:
-            for name in src.attrs:  # keep each attribute's stored type (strings stay strings)
-                dst.attrs.create(name, src.attrs[name], dtype=src.attrs.get_id(name).dtype)
-            for name in src:
-                if name != "features":
-                    src.copy(src[name], dst, name=name)
-        check_header(tmp)
-        shutil.copymode(real, tmp)
-        os.replace(tmp, real)
-    finally:
-        tmp.unlink(missing_ok=True)
-        lock.release()
-
-
-def parse_args(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m matcher.index", description=__doc__.split(
-        "\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True,
-                    help="training run directory, or pretrained[:NAME] (a shipped model)")
-    ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
-    ap.add_argument("--batch", type=int, help="templates per forward (default: 64 on a GPU; on "
-                                               "the CPU 2 at 224 px, 24 at 64 px: "
-                                               "matcher.nets.inference.forward_batch)")
-    ap.add_argument("--dtype", default="float16", choices=["float16", "float32"],
-                    help="storage type of the features")
-    ap.add_argument("--precision", default="float32", choices=PRECISIONS,
-                    help="the network's arithmetic: float32 (default) or bfloat16 autocast "
-                         "(1.4x faster on CPU, features within ~5 %%; matcher.nets.inference)")
-    ap.add_argument("--device", type=guard.device_arg,
-                    default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--resize", action="store_true", help="resize bank images that are not at "
-                    "the model's input size (bilinear RGB, nearest masks); else they are refused")
-    return ap.parse_args(argv)
-
-
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    if args.batch is not None and args.batch < 1:
-        print(f"matcher.index: error: --batch {args.batch}: must be >= 1", file=sys.stderr)
-        return guard.EXIT_USAGE
-
-    def work():
-        ck = Checkpoint.resolve(args.checkpoint)  # once: config, sha256 and size from here on
-        for path in args.bank:  # every bank readable and of templates before the first forward
-            with Bank(path) as b:
-                if b.kind != "templates":
-                    raise BankError(f"{path}: holds {b.kind}, not templates")
-                check_size(b, ck.input_size, args.resize, RESIZE_HOW)  # the one size check
-            check_writable(path)
-        for path in args.bank:
-            fs = index_bank(ck, path, batch=args.batch, dtype=args.dtype, device=args.device,
-                            precision=args.precision)
-            print(f"{path}: features {fs.shape} {fs.dtype} of {fs.extractor} "
-                  f"(checkpoint {ck.sha256[:12]})")
-
-    return guard.run_cli("matcher.index", work, bad_input=(BankError, CheckpointError, OSError,
-                                                          ValueError),
-                         on_interrupt=lambda: "the rows written so far are kept; rerun to resume")
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

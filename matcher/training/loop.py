@@ -17,8 +17,9 @@ Writes DIR/model.safetensors, DIR/config.json (resolved config + architecture + 
 checksums), DIR/state.pt (optimizer, scheduler, step, RNG; ``torch.load(weights_only=True)``)
 DIR/checkpoint.json (step + sha256 of those three, written last: ``--resume`` refuses files of
 different saves) and DIR/metrics.jsonl (one JSON object per log step, validation and data
-summary). A DIR holding a run is refused unless ``--resume`` or ``--overwrite``. Exit codes: 0
-done, 2 bad input (file / argument / config key named), 1 failed run, 130 interrupted.
+summary). A DIR holding a run is refused unless ``--resume`` or ``--overwrite``. The command
+line is ``matcher.training.cli``; its exit codes: 0 done, 2 bad input (file / argument / config
+key named), 1 failed run, 130 interrupted.
 
 The loop below reads top to bottom: config -> data -> model -> optimiser -> (resume) ->
 epochs of (steps, validation Acc15, checkpoint). Deviations from the paper, documented: the
@@ -34,10 +35,7 @@ between checkpoints loses the steps since the last one.
 
 from __future__ import annotations
 
-import argparse
 import math
-import re
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,7 +49,7 @@ from matcher.nets import checkpoint as ckpt
 from matcher.nets.efficientnet_lite import TrunkCache
 from matcher.nets.image_input import DataError
 from matcher.nets.models import MODEL_DEFAULTS, build_model
-from matcher.training.config import DEFAULTS, ConfigError, describe
+from matcher.training.config import DEFAULTS, ConfigError
 from matcher.training.hard_negatives import neighbour_views
 from matcher.training.losses import info_nce, triplet_pairwise
 from matcher.training.pairs import PairDataset
@@ -66,42 +64,11 @@ from matcher.training.setup import (
     start_processes,
 )
 from matcher.training.validation import pair_scores, validate
-from template_bank import BankError, interrupt
+from template_bank import interrupt
 
 
 class TrainingError(RuntimeError):
     pass
-
-
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(
-        prog="python -m matcher.train", description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=describe())
-    p.add_argument("--templates", nargs="+", required=True, metavar="BANK.h5",
-                   help="template bank(s) (kind templates)")
-    p.add_argument("--queries", nargs="+", required=True, metavar="QUERIES.h5",
-                   help="query set(s) (kind queries) or template banks (self-pairs)")
-    p.add_argument("--val-queries", nargs="+", default=[], metavar="QUERIES.h5",
-                   help="held-out query set(s) for validation (default: the unseen objects of "
-                        "--dataset/--split, or val_fraction of the queries)")
-    p.add_argument("--val-templates", nargs="+", default=[], metavar="BANK.h5",
-                   help="template bank(s) of the validation objects: searched by validation "
-                        "only, never paired for training (their objects must not be in "
-                        "--templates)")
-    p.add_argument("--out", required=True, metavar="DIR", help="run directory")
-    p.add_argument("--config", metavar="FILE.json", help="JSON config (keys as below)")
-    p.add_argument("--dataset", help="dataset definition (datasets/<name>.json), e.g. lm")
-    p.add_argument("--split", help="split of --dataset: seen objects train, unseen validate")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--overwrite", action="store_true",
-                   help="start again over the run in --out (its checkpoint and metrics go)")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
-    argv = list(sys.argv[1:] if argv is None else argv)
-    # key=value tokens may appear anywhere (also after a multi-file option such as --queries).
-    pairs = [a for a in argv if re.match(r"^[A-Za-z_][A-Za-z0-9_]*=", a)]
-    args = p.parse_args([a for a in argv if a not in pairs])
-    args.overrides = args.overrides + pairs
-    return args
 
 
 # ------------------------------------------------------------------ helpers
@@ -349,20 +316,4 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-
-    def interrupted():
-        return (f"{args.out} keeps its last checkpoint; --resume continues from it"
-                if (Path(args.out) / "state.pt").is_file() else "no checkpoint was written")
-
-    # 2: bad input (before the loop); 1: the run failed (loss not finite); 130: interrupted.
-    return guard.run_cli("matcher.train", lambda: run(args), on_interrupt=interrupted,
-                         bad_input=(ConfigError, DataError, ckpt.CheckpointError, BankError,
-                                    guard.OutputError), failed=(TrainingError,))
-
-
-__all__ = ["DEFAULTS", "main", "run"]
-
-if __name__ == "__main__":
-    sys.exit(main())
+__all__ = ["DEFAULTS", "TrainingError", "run"]
