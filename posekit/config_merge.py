@@ -14,6 +14,13 @@ defaults, or a config already merged) updated with overrides:
   type and the default; a default of ``None`` takes any value (the caller checks it).
   ``typed=False`` leaves the values to the caller's own checks (training: ``config.check``).
 
+Both command lines layer a config the same way, :func:`layer_config`: defaults <- the JSON
+object of ``--config FILE`` (:func:`read_config_file`) <- the command's own flags <-
+``KEY=VALUE`` pairs (``matcher.train lr=1e-3``, the renderer's ``--set`` / ``--set-query``).
+A pair's value is the JSON literal when it parses (``1e-3``, ``[12,12]``, ``true``, ``null``,
+``"7"``), else the bare string (``resnet18``, ``workbench``): :func:`parse_value`. Every
+error is the caller's ``error`` class and names the file or the pair.
+
 Pure Python: template_bank stays numpy + h5py only, and both sides import it.
 """
 
@@ -21,6 +28,9 @@ from __future__ import annotations
 
 import copy
 import difflib
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
 
 
 def check_type(key: str, value, default) -> object:
@@ -76,3 +86,58 @@ def merge_config(defaults: dict, overrides: dict | None, what: str = "config",
         except ValueError as err:
             raise error(f"{prefix}{what} {err}") from None
     return config
+
+
+def parse_value(text: str) -> object:
+    """The value of a ``KEY=VALUE`` pair: its JSON literal when it parses, else ``text``."""
+    try:
+        return json.loads(text)
+    except ValueError:  # json.JSONDecodeError: a bare string such as resnet18
+        return text
+
+
+def parse_pair(text: str, error: type[Exception] = ValueError,
+               form: str = "KEY=VALUE") -> tuple[str, object]:
+    """``KEY=VALUE`` -> (key without surrounding blanks, :func:`parse_value` of the value);
+    ``error`` names the pair when it has no ``=`` (``form`` spells the expected shape)."""
+    if "=" not in text:
+        raise error(f"expected {form}, got {text!r}")
+    key, value = text.split("=", 1)
+    return key.strip(), parse_value(value)
+
+
+def read_config_file(path: str | Path, error: type[Exception] = ValueError,
+                     what: str = "settings", flag: str = "--config") -> dict:
+    """The JSON object of ``FLAG PATH``; otherwise ``error`` naming the flag and the file (and
+    the line and column of a JSON error). ``what`` names the object's keys in the message."""
+    try:
+        text = Path(path).read_text()
+    except OSError as err:
+        raise error(f"{flag} {path}: cannot be read ({err.strerror or err})") from err
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise error(f"{flag} {path}: not valid JSON at line {err.lineno}, column "
+                    f"{err.colno}: {err.msg}") from err
+    if not isinstance(data, dict):
+        raise error(f"{flag} {path}: expected a JSON object of {what}, got "
+                    f"{type(data).__name__}")
+    return data
+
+
+def layer_config(defaults: dict, from_file: Mapping | None = None,
+                 pairs: Iterable[str | tuple[str, object]] = (), *,
+                 flags: Mapping | None = None, what: str = "config",
+                 error: type[Exception] = ValueError, typed: bool = True,
+                 file_source: str | None = None, pairs_source: str | None = "command line",
+                 form: str = "KEY=VALUE") -> dict:
+    """Defaults <- ``from_file`` (the object of a config file, named by ``file_source``) <-
+    ``flags`` (the command's own options that were given) <- ``pairs`` (``KEY=VALUE`` texts,
+    or pairs already split by :func:`parse_pair`; a later pair wins), each layer merged by
+    :func:`merge_config` and its errors naming where it came from."""
+    config = merge_config(defaults, dict(from_file or {}), what, error, typed=typed,
+                          source=file_source)
+    config = merge_config(defaults, dict(flags or {}), what, error, base=config, typed=typed)
+    over = dict(parse_pair(p, error, form) if isinstance(p, str) else p for p in pairs)
+    return merge_config(defaults, over, what, error, base=config, typed=typed,
+                        source=pairs_source)

@@ -3,14 +3,13 @@
 An option that does not apply used to be ignored without a word (``--full-frame --box-side-mm
 150`` rendered the 640x480 frame; ``--mode queries --preset tless`` rendered query scenes that
 have no presets). Such combinations are refused here with the flags named (exit 2). Also: the
-``--config FILE`` reader (a JSON error names the file, line and column), the refusal of an
-``--out`` that is one of the inputs, and the early refusal of an ``--out`` that a live writer
-holds (before Blender starts, instead of a misleading "will be replaced" warning).
+refusal of an ``--out`` that is one of the inputs, and the early refusal of an ``--out`` that
+a live writer holds (before Blender starts, instead of a misleading "will be replaced"
+warning).
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from template_bank.inputs import refuse_input_out
@@ -60,23 +59,6 @@ def apply_defaults(args) -> None:
     for dest, value in DEFAULTS.items():
         if getattr(args, dest) is None:
             setattr(args, dest, value)
-
-
-def load_config_file(path: Path) -> dict:
-    """The JSON object of ``--config FILE``; InputError names the file (and line) otherwise."""
-    try:
-        text = Path(path).read_text()
-    except OSError as err:
-        raise InputError(f"--config {path}: cannot be read ({err.strerror or err})") from err
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise InputError(f"--config {path}: not valid JSON at line {err.lineno}, column "
-                         f"{err.colno}: {err.msg}") from err
-    if not isinstance(data, dict):
-        raise InputError(f"--config {path}: expected a JSON object of render settings "
-                         f"(blender_templates/config.py), got {type(data).__name__}")
-    return data
 
 
 def render_inputs(sources, args) -> list[tuple[str, object]]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from posekit.config_merge import layer_config, read_config_file
 from template_bank.inputs import unwritable
 from template_bank.partial import partial_path
 
@@ -13,8 +14,9 @@ from ..errors import InputError
 from . import argcheck
 
 
-def render_overrides(args, from_file: dict) -> dict:
-    over = dict(from_file)
+def render_flags(args) -> dict:
+    """The render config keys that flags gave (between ``--config`` and ``--set``)."""
+    over = {}
     for key, value in (("size_px", args.size), ("engine", args.engine),
                        ("inplane", args.inplane), ("samples", args.samples),
                        ("denoise", args.denoise), ("threads", args.threads), ("seed", args.seed),
@@ -30,7 +32,6 @@ def render_overrides(args, from_file: dict) -> dict:
             over["full_frame_size"] = [int(v) for v in args.frame_size]
     elif args.K is not None or args.frame_size is not None:
         raise InputError("--K and --frame-size go with --full-frame")
-    over.update(dict(args.set))
     return over
 
 
@@ -55,8 +56,8 @@ def viewpoints(args):
         raise InputError(f"--preset custom: {err}") from err
 
 
-def _queryrender_overrides(args, from_file: dict | None = None) -> dict:
-    over = dict(from_file or {})
+def _query_flags(args) -> dict:
+    over = {}
     for key, value in (("crop", args.crop), ("backgrounds", args.backgrounds),
                        ("min_visib", args.min_visib), ("seed", args.scene_seed)):
         if value is not None:
@@ -65,31 +66,37 @@ def _queryrender_overrides(args, from_file: dict | None = None) -> dict:
         over["augment"] = False
     if args.test_set:
         over["purpose"] = "test"
-    over.update(dict(args.set_query))
     return over
 
 
 def configs(args) -> tuple[dict, dict | None]:
-    """(render config, query config or None) from --config, the flags and --set."""
-    from ..config import make_config
+    """(render config, query config or None): defaults <- --config <- the flags <- --set
+    (--set-query), layered by ``posekit.config_merge.layer_config``."""
+    from ..config import DEFAULT_CONFIG, make_config
 
-    from_file = argcheck.load_config_file(args.config) if args.config else {}
+    from_file = read_config_file(args.config, InputError, "render settings "
+                                 "(blender_templates/config.py)") if args.config else {}
     file_queries = from_file.pop("queries", None)
     if file_queries is not None and (args.mode != "queries" or not isinstance(file_queries,
                                                                             dict)):
         raise InputError(f"--config {args.config}: 'queries' is an object of query-scene "
                          f"settings and applies to --mode queries only")
+    source = f"--config {args.config}" if args.config else None
+    cfg = layer_config(DEFAULT_CONFIG, from_file, args.set, flags=render_flags(args),
+                       error=InputError, file_source=source, pairs_source="--set")
     try:
-        cfg = make_config(render_overrides(args, from_file))
+        cfg = make_config(cfg)  # its value checks (choices, ranges)
     except ValueError as err:
-        where = f"--config {args.config} / " if args.config else ""
-        raise InputError(f"{where}{err}") from err
+        raise InputError(f"{source + ' / ' if source else ''}{err}") from err
     argcheck.refuse_inapplicable_config(args, cfg)
     if args.mode == "queries":
-        from ..queries.config import make_query_config
+        from ..queries.config import QUERY_DEFAULTS, make_query_config
 
-        return cfg, make_query_config(_queryrender_overrides(args, file_queries))
-    if _queryrender_overrides(args) or args.num_queries != 10:
+        return cfg, make_query_config(layer_config(
+            QUERY_DEFAULTS, file_queries, args.set_query, flags=_query_flags(args),
+            what="query config", error=InputError, file_source=source,
+            pairs_source="--set-query"))
+    if _query_flags(args) or args.set_query or args.num_queries != 10:
         raise InputError("--num-queries, --crop, --backgrounds, --min-visib, --scene-seed, "
                          "--no-augment, --test-set and --set-query go with --mode queries")
     return cfg, None

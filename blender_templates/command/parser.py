@@ -4,9 +4,9 @@ help and the examples of ``--help``."""
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
+from posekit.config_merge import parse_pair
 from posekit.geometry.sphere import HEMISPHERES
 
 PRESET_CHOICES = ("lm", "lm-train", "tless", "tless-dense", "custom")
@@ -57,13 +57,9 @@ def _float_list(n: int):
 
 
 def _key_value(text: str) -> tuple[str, object]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    key, value = text.split("=", 1)
-    try:
-        return key.strip(), json.loads(value)
-    except ValueError:
-        return key.strip(), value  # a bare string, e.g. engine=workbench
+    """``--set`` / ``--set-query KEY=VALUE``: a JSON value, else a bare string (engine=workbench);
+    split here so that a pair without ``=`` is a usage error (exit 2) naming the pair."""
+    return parse_pair(text, argparse.ArgumentTypeError)
 
 
 def _add_objects_args(p: argparse.ArgumentParser) -> None:

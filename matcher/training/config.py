@@ -1,7 +1,7 @@
 """Training configuration: one commented default dict, merged with a JSON file then key=value.
 
 Unknown keys are rejected, with the closest known names (a typo never silently trains with a
-default): the merge is ``posekit.config_merge.merge_config``, the renderer's as well;
+default): the layering is ``posekit.config_merge.layer_config``, the renderer's as well;
 values are checked by :func:`check` (ranges and types, naming the key). Values given as
 ``key=value`` are parsed as JSON when they parse (``lr=1e-3``, ``grid=[12,12]``,
 ``augment=true``), else kept as strings (``model=resnet18``).
@@ -9,11 +9,10 @@ values are checked by :func:`check` (ranges and types, naming the key). Values g
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from matcher.search.query_rotation import check_rotations
-from posekit.config_merge import merge_config
+from posekit.config_merge import layer_config, read_config_file
 
 DEFAULTS: dict = {
     # ---- model (matcher.nets.models registry)
@@ -92,38 +91,19 @@ class ConfigError(ValueError):
     pass
 
 
-def parse_value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def merge(base: dict, overrides: dict, source: str) -> dict:
-    """``base`` updated with ``overrides`` (from ``source``); unknown keys raise ConfigError."""
-    return merge_config(DEFAULTS, overrides, "config", ConfigError, base=base, typed=False,
-                        source=source)
-
-
 def resolve(config_file: str | None = None, pairs: list[str] = ()) -> dict:
-    """Defaults <- JSON file <- ``key=value`` pairs."""
-    cfg = dict(DEFAULTS)
+    """Defaults <- JSON file <- ``key=value`` pairs (``posekit.config_merge.layer_config``,
+    values left to :func:`check`)."""
+    from_file = {}
     if config_file:
-        try:
-            data = json.loads(Path(config_file).read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise ConfigError(f"--config {config_file}: {err}") from err
-        if not isinstance(data, dict):
-            raise ConfigError(f"--config {config_file}: expected a JSON object")
-        data = data.get("train", data)  # a run's config.json holds {"train": ..., "model": ...}
-        cfg = merge(cfg, data, f"--config {config_file}")
-    over = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise ConfigError(f"expected key=value, got {pair!r}")
-        key, value = pair.split("=", 1)
-        over[key.strip()] = parse_value(value)
-    return merge(cfg, over, "command line")
+        from_file = read_config_file(config_file, ConfigError,
+                                     "training settings (matcher/training/config.py)")
+        from_file = from_file.get("train", from_file)  # a run's config.json: {"train": ...}
+        if not isinstance(from_file, dict):
+            raise ConfigError(f"--config {config_file}: 'train' is not a JSON object")
+    return layer_config(DEFAULTS, from_file, pairs, error=ConfigError, typed=False,
+                        file_source=f"--config {config_file}", pairs_source="command line",
+                        form="key=value")
 
 
 def describe() -> str:
