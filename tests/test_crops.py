@@ -188,7 +188,7 @@ def test_warp_points_shapes():
 
 
 def test_mask_box_is_the_bop_box_and_the_pose_box_its_pixel_edges():
-    from matcher.evaluation.pose import bbox_of_mask
+    from matcher.engine.pose import bbox_of_mask
     from posekit.geometry.crops import mask_box
 
     m = np.zeros((6, 10), np.uint8)

@@ -215,8 +215,8 @@ def test_eval_vsd_with_predicted_translation(setup, tmp_path):
 
 
 def test_pose_estimator_api_matches_eval(setup, tmp_path):
-    from matcher.evaluation.estimator import PoseEstimator
-    from matcher.evaluation.pose import bbox_of_mask
+    from matcher.engine.estimator import PoseEstimator
+    from matcher.engine.pose import bbox_of_mask
 
     d, bank, q, other, run = setup
     local = _copy(bank, tmp_path)
@@ -290,7 +290,7 @@ def _with_delta(run, tmp_path, delta) -> str:
 
 
 def test_the_checkpoints_delta_is_the_default_and_delta_overrides_it(setup, tmp_path, capsys):
-    from matcher.evaluation.estimator import PoseEstimator
+    from matcher.engine.estimator import PoseEstimator
 
     d, bank, q, other, run = setup
     local = _copy(bank, tmp_path)
@@ -349,7 +349,7 @@ def test_ablations_at_a_given_delta_report_it_in_their_rows(setup, tmp_path):
 
 
 def test_estimator_scoring_sets_the_scores(setup, tmp_path):
-    from matcher.evaluation.estimator import PoseEstimator
+    from matcher.engine.estimator import PoseEstimator
     from matcher.search.scoring import Scoring
 
     d, bank, q, other, run = setup
@@ -366,7 +366,7 @@ def test_estimator_scoring_sets_the_scores(setup, tmp_path):
     assert all(x.score >= y.score - 1e-6 for x, y in zip(a, b, strict=True))
     assert [x.score for x in a] != [y.score for y in b]
     feats = high.features(crop)
-    want = high._ev.index.scores(feats, scoring=Scoring(0.95)).max()
+    want = high._engine.index.scores(feats, scoring=Scoring(0.95)).max()
     assert b[0].score == pytest.approx(float(want), abs=1e-6)
     with pytest.raises(ValueError, match="not both"):
         PoseEstimator(ck, [local], scoring=Scoring(0.1), delta=0.1)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from matcher.engine.pose import bbox_of_mask, projective_translation
 from matcher.evaluation.metrics import query_errors, summarize
-from matcher.evaluation.pose import bbox_of_mask, projective_translation
 
 
 def _dir(deg_from_z, az=0.0):

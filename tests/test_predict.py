@@ -16,7 +16,7 @@ import bopgen  # noqa: E402
 import trainbanks  # noqa: E402
 
 from matcher.data.raster import render_silhouette  # noqa: E402
-from matcher.evaluation.pose import bbox_of_mask  # noqa: E402
+from matcher.engine.pose import bbox_of_mask  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
 from matcher.prediction.cli import main  # noqa: E402

@@ -52,7 +52,7 @@ def bank224(tmp_path_factory):
 
 
 def test_index_and_estimator_take_pretrained(bank224):
-    from matcher.evaluation.estimator import PoseEstimator
+    from matcher.engine.estimator import PoseEstimator
     from template_bank import Bank
 
     proc = subprocess.run([sys.executable, "-m", "matcher.index", "--checkpoint", "pretrained",

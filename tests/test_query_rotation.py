@@ -198,7 +198,7 @@ def test_training_validation_searches_under_the_rotations(tmp_path):
 def test_pose_estimator_takes_the_same_rotations(tmp_path):
     """PoseEstimator(query_rotations=...) agrees with the evaluation's choice, query by query,
     and returns each template once with its rotation."""
-    from matcher.evaluation.estimator import PoseEstimator
+    from matcher.engine.estimator import PoseEstimator
     from matcher.evaluation.evaluator import Evaluation, Variant, open_query_bank
 
     bank, qpath, run = _rolled_setup(tmp_path, with_run=True)

@@ -19,7 +19,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("cv2")
 
 from matcher.data.template_table import TemplateTable  # noqa: E402
-from matcher.evaluation.pose import bbox_of_mask, projective_translation  # noqa: E402
+from matcher.engine.pose import bbox_of_mask, projective_translation  # noqa: E402
 from matcher.nets.checkpoint import load_model  # noqa: E402
 from matcher.refine import Refiner, make_config  # noqa: E402
 from posekit.geometry.pose_error import geodesic_deg  # noqa: E402

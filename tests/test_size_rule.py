@@ -82,7 +82,7 @@ def test_eval_refuses_another_size_unless_resize(sizes, tmp_path, capsys, which)
 
 
 def test_estimator_refuses_another_size_unless_resize(sizes, tmp_path):
-    from matcher.evaluation.estimator import PoseEstimator
+    from matcher.engine.estimator import PoseEstimator
 
     t40 = _copy(sizes["t40"], tmp_path / "t40.h5")
     with pytest.raises(ValueError, match=r"t40\.h5: images are 40x40 but the model takes 32x32"):

@@ -1,16 +1,17 @@
 """Evaluation core: features of banks and queries, search, poses, per-query errors.
 
-``Evaluation`` loads one checkpoint and one or more template banks (their ``/features``, computed
-by ``matcher.index`` when absent), then ``run(query_bank, variant)`` retrieves the best template
-of every query and returns per-query predictions and errors. Used by ``python -m matcher.eval``
-(``matcher/evaluation/eval_cli.py``), which writes the reports.
+``Evaluation`` is the inference engine (``matcher.engine.engine.Engine``: one checkpoint, the
+``/features`` of one or more template banks, the search index) with query sets on top:
+``run(query_bank, variant)`` retrieves the best template of every query and returns per-query
+predictions and errors. Used by ``python -m matcher.eval`` (``matcher.evaluation.evaluate``),
+which writes the reports.
 
 Search protocol (paper Sec. 4): over the templates of all objects of the test group, so
 recognition is part of the task; the group is, by default, the objects of the query set (a
 protocol's test set holds every object of its group), or every object of the banks
 (``group="banks"``), or ``objects``; ``known_object=True`` restricts the
 search to the query's own object (the T-LESS protocol of the paper). Rotation = the retrieved
-template's ``R_m2c``; translation by projective distance (``matcher.evaluation.pose``) from the
+template's ``R_m2c``; translation by projective distance (``matcher.engine.pose``) from the
 query's ground-truth box (its full mask, as the paper's GT-box protocol) and the template's mask
 box. ``query_rotations``: the query is also searched rotated by these in-plane angles
 (``matcher.search.query_rotation``, a deviation from the paper); the best-scoring rotation wins
@@ -26,23 +27,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from matcher.data.template_table import TemplateTable
+from matcher.engine.engine import Engine, default_scoring, feature_reader
+from matcher.engine.pose import bbox_of_mask, projective_translation
 from matcher.evaluation.metrics import query_errors
-from matcher.evaluation.pose import bbox_of_mask, projective_translation
-from matcher.nets.checkpoint import Checkpoint
 from matcher.nets.image_input import fit, to_tensor
 from matcher.nets.inference import forward_batch
-from matcher.search.coarse_fine import plan_from_poses
-from matcher.search.feature_store import index_bank
-from matcher.search.query_rotation import (
-    best_rotation,
-    check_rotations,
-    rotate_images,
-    unrotate,
-)
-from matcher.search.scoring import SIM_STAR, Scoring, checkpoint_scoring
-from matcher.search.search_index import SearchIndex
+from matcher.search.query_rotation import best_rotation, rotate_images, unrotate
+from matcher.search.scoring import SIM_STAR, Scoring
 from template_bank import Bank, BankError
+
+# the engine's, named here too: the report's callers and benchmarks/search.py import them so
+__all__ = ["EvalError", "Evaluation", "Variant", "ablation_variants", "default_scoring",
+           "feature_reader", "label_of", "open_query_bank"]
 
 
 class EvalError(ValueError):
@@ -70,92 +66,15 @@ def ablation_variants(base: Scoring, deltas=(0.0, 0.1, 0.3, 0.4)) -> list[Varian
     return out
 
 
-def default_scoring(checkpoint: Checkpoint) -> Scoring:
-    """Sim* at the delta a checkpoint was chosen with (``config.json`` ``search.delta``,
-    written by ``scripts/export_frozen.py``), else at the paper's (``matcher.search.scoring``)."""
-    try:
-        return checkpoint_scoring(checkpoint.config)
-    except ValueError as err:
-        raise EvalError(f"{checkpoint.spec}: config.json: {err}") from None
-
-
-def _features(checkpoint: Checkpoint, device: str, path: str, reindex: bool, progress: bool,
-              precision: str = "float32"):
-    bank = Bank(path)
-    if bank.kind != "templates":
-        raise EvalError(f"{path}: holds {bank.kind}; --bank needs a template bank")
-    if not len(bank):
-        raise EvalError(f"{path}: the template bank is empty")
-    fs, sha = bank.features, checkpoint.sha256
-    if fs is not None and fs.complete and fs.checkpoint_sha256 == sha:
-        return fs
-    if fs is not None and fs.checkpoint_sha256 != sha and not reindex:
-        fs.require(sha)  # raises, naming the checkpoint that made them
-    bank.close()  # none yet, an interrupted run of this checkpoint (resumed), or --reindex
-    return index_bank(checkpoint, path, device=device, progress=progress, precision=precision)
-
-
-def feature_reader(fsets):
-    """rows (sorted, unique, of the banks concatenated) -> (maps, masks) read from the files."""
-    ends = np.cumsum([fs.shape[0] for fs in fsets])
-    starts = ends - [fs.shape[0] for fs in fsets]
-
-    def read(rows: np.ndarray):
-        maps, masks = [], []
-        for fs, lo, hi in zip(fsets, starts, ends, strict=True):
-            sel = rows[(rows >= lo) & (rows < hi)] - lo
-            if len(sel):
-                maps.append(fs.maps(sel))
-                masks.append(fs.masks(sel))
-        return np.concatenate(maps), np.concatenate(masks)
-    return read
-
-
-class Evaluation:
-    def __init__(self, checkpoint, bank_paths, *, device: str = "cpu", reindex: bool = False,
-                 progress: bool = True, batch: int | None = None, objects=None,
-                 unmasked: bool = False, precision: str = "float32", store: str = "bf16",
-                 coarse_to_fine: bool = False, query_rotations=(0.0,)):
-        """``checkpoint``: a ``matcher.nets.checkpoint.Checkpoint`` (or what resolves to one).
-        ``store``: the search's template cells (``SearchIndex``: bf16, int8 or fp32).
-        ``coarse_to_fine``: search every object's templates coarse-to-fine
-        (``matcher.search.coarse_fine.plan_from_poses``: coarse views at twice the bank's
-        view spacing, every 3rd in-plane step, the best 64 refined), else exhaustively.
-        Image sizes are the caller's to check, once, at its entry (``matcher.nets.image_input.
-        check_size``: ``matcher.eval``'s preflight, ``PoseEstimator``); images of another size
-        are resized here by the one rule (``matcher.nets.image_input.fit``)."""
-        self.device = device
-        self.rotations = check_rotations(list(query_rotations), "query_rotations")
-        self.checkpoint = ck = Checkpoint.resolve(checkpoint)
-        self.model = ck.load(device)
-        self.sha = ck.sha256
-        self.scoring = default_scoring(ck)  # the checkpoint's: what callers start from
-        self.batch = batch or forward_batch(ck.input_size, device)  # query crops
-        self.progress = progress
-        maps, masks, banks, fsets = [], [], [], []
-        for path in bank_paths:
-            fs = _features(ck, device, str(path), reindex, progress, precision)
-            maps.append(fs.maps())
-            masks.append(fs.masks())
-            fsets.append(fs)
-            banks.append(Bank(path))
-        self.templates = TemplateTable.build(banks)
-        cat = np.concatenate(maps)
-        if self.model.is_global:
-            self.index = SearchIndex(cat[:, :, 0, 0], None, self.templates.obj, device=device,
-                                     store=store)
-        else:
-            self.index = SearchIndex(cat, np.concatenate(masks), self.templates.obj,
-                                     device=device, unmasked=unmasked, store=store)
-            if store == "int8":  # the best 2 re-scored from the banks' float16 features
-                self.index.set_rerank(feature_reader(fsets), 2)
-        self.plan = None
-        if coarse_to_fine and not self.model.is_global:
-            t = self.templates
-            self.plan = plan_from_poses(t.obj, t.view_dir, t.inplane_deg, inplane_step=3,
-                                        view_factor=2)
-        # --objects: the test group; queries and searched templates are those objects only.
-        self.search_rows = None if objects is None else self.index.rows_of(objects)
+class Evaluation(Engine):
+    def __init__(self, checkpoint, bank_paths, *, batch: int | None = None, **options):
+        """The engine (``matcher.engine.engine.Engine``: ``options`` are its keywords) over
+        the template banks, and query sets searched ``batch`` crops per forward (default
+        ``matcher.nets.inference.forward_batch``). ``objects`` (one of ``options``) is the
+        test group: queries and searched templates are those objects only."""
+        super().__init__(checkpoint, bank_paths, **options)
+        self.progress = options.get("progress", True)
+        self.batch = batch or forward_batch(self.checkpoint.input_size, self.device)
 
     # ------------------------------------------------------------------ queries
     @torch.no_grad()

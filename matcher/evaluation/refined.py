@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from matcher.engine.pose import bbox_of_mask, projective_translation
 from matcher.evaluation.bop_metrics import (
     VSD_DELTA_MM,
     VSD_TAUS,
@@ -26,7 +27,6 @@ from matcher.evaluation.bop_metrics import (
     mssd,
 )
 from matcher.evaluation.metrics import query_errors
-from matcher.evaluation.pose import bbox_of_mask, projective_translation
 from matcher.evaluation.vsd import pose_vsd_taus
 from matcher.search.query_rotation import unrotate
 from posekit.geometry.pose_error import rotation_error_sym_deg, view_dir_from_pose

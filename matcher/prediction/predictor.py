@@ -13,7 +13,7 @@ The method (paper Sec. 3, with the T-LESS crop of Sec. 4.4 for both sides): the 
 square of side ``max(w, h) * box_scale`` around the box, resized to the model's input; the
 templates are cropped by the same rule (``matcher.prediction.templates``); the best templates by
 Sim* give the rotation, the projective distance between the template's and the detection's box
-the translation (``matcher.evaluation.pose``, supplementary Eqs. 8-10). Box crops do not rotate
+the translation (``matcher.engine.pose``, supplementary Eqs. 8-10). Box crops do not rotate
 the camera, so for an object off the optical axis the template's rotation is corrected by the
 rotation that turns the template's viewing ray onto the detection's
 (``posekit.geometry.crops.ray_rotation``): ``R_m2c = R_ray(t).T @ R_ray(t_tpl) @ R_tpl``. The paper
@@ -33,8 +33,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from matcher.data.crop_warp import CropSampler
-from matcher.evaluation.estimator import PoseEstimator
-from matcher.evaluation.pose import edge_box, projective_translation
+from matcher.engine.estimator import PoseEstimator
+from matcher.engine.pose import edge_box, projective_translation
 from matcher.nets.checkpoint import Checkpoint
 from matcher.prediction.templates import bbox_bank
 from matcher.refine import Refiner

@@ -1,6 +1,6 @@
 """Pose of an object in one image crop: the programmatic entry point for applications.
 
-    from matcher.evaluation.estimator import PoseEstimator
+    from matcher.engine.estimator import PoseEstimator
     est = PoseEstimator("runs/base", ["bank.h5"])          # features from the banks (or computed)
     hyps = est.estimate(crop_rgb, K_crop, box_xywh, k=5)    # best first
     hyps[0].obj_id, hyps[0].R_m2c, hyps[0].t_m2c, hyps[0].score
@@ -9,7 +9,7 @@
 Input: ``crop_rgb`` uint8 (H, W, 3) RGB (or float in [0, 1]), the query crop made with the same
 geometry as the templates (``posekit.geometry.crops``: virtual box or box crop); ``K_crop`` (3, 3)
 its intrinsics in px; ``box_xywh`` the object's box in the crop in px (integer pixel centres;
-e.g. from a detector's mask via ``matcher.evaluation.pose.bbox_of_mask``). Output: ``Hypothesis``
+e.g. from a detector's mask via ``matcher.engine.pose.bbox_of_mask``). Output: ``Hypothesis``
 list, ``R_m2c`` (3, 3) and ``t_m2c`` (3,) mm in the crop camera (OpenCV), object to camera;
 ``t_m2c`` by projective distance (supplementary Eqs. 8-10). Banks and crops whose image size
 differs from the model's input size are refused (``ValueError``) unless ``resize=True`` (the
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from matcher.evaluation.evaluator import Evaluation
-from matcher.evaluation.pose import bbox_of_mask, projective_translation
+from matcher.engine.engine import Engine
+from matcher.engine.pose import bbox_of_mask, projective_translation
 from matcher.nets.checkpoint import Checkpoint
 from matcher.nets.image_input import check_size, fit, size_message, to_tensor
 from matcher.search.query_rotation import rotate_images, unrotate
@@ -72,32 +72,32 @@ class PoseEstimator:
         for path in banks:  # the one size check of the banks, before any feature is computed
             with Bank(path) as bank:
                 check_size(bank, ck.input_size, resize, RESIZE_HOW)
-        self._ev = Evaluation(ck, banks, device=device, progress=progress, objects=objects,
+        self._engine = Engine(ck, banks, device=device, progress=progress, objects=objects,
                               precision=precision, query_rotations=query_rotations)
-        self.scoring = self._ev.scoring if scoring is None else scoring
+        self.scoring = self._engine.scoring if scoring is None else scoring
         self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
         self._refiner = None
-        self._obj_ids = sorted(int(o) for o in np.unique(self._ev.templates.obj))
+        self._obj_ids = sorted(int(o) for o in np.unique(self._engine.templates.obj))
 
     def features(self, crop_rgb: np.ndarray) -> np.ndarray:
         """Float32 features ``(V, C, h, w)`` of the crop, one per query rotation (V = 1
         without ``query_rotations``)."""
-        model = self._ev.model
+        model = self._engine.model
         if crop_rgb.ndim != 3 or crop_rgb.shape[2] != 3:
             raise ValueError(f"crop_rgb must be (H, W, 3) RGB, got {crop_rgb.shape}")
         size = model.input_size
         if crop_rgb.shape[:2] != (size, size) and not self.resize:
             raise ValueError(size_message("crop_rgb", crop_rgb.shape[:2], size, RESIZE_HOW))
         with torch.no_grad():
-            x = fit(to_tensor(crop_rgb), size)[None].to(self._ev.device)
-            x = torch.cat([rotate_images(x, a) for a in self._ev.rotations])
+            x = fit(to_tensor(crop_rgb), size)[None].to(self._engine.device)
+            x = torch.cat([rotate_images(x, a) for a in self._engine.rotations])
             return model(x).float().cpu().numpy()
 
     def template_box(self, row: int) -> np.ndarray:
         """Pixel-edge box (x, y, w, h) of template ``row``'s mask (``bbox_of_mask``), cached."""
         if row not in self._box_cache:
-            self._box_cache[row] = bbox_of_mask(self._ev.templates.image(row, "mask"))
+            self._box_cache[row] = bbox_of_mask(self._engine.templates.image(row, "mask"))
         return self._box_cache[row]
 
     def estimate(self, crop_rgb: np.ndarray, K_crop: np.ndarray | None = None,
@@ -113,7 +113,7 @@ class PoseEstimator:
     @property
     def model(self):
         """The network (``matcher.nets.feature_net.FeatureNet``)."""
-        return self._ev.model
+        return self._engine.model
 
     def refine(self, crop_rgb: np.ndarray, K_crop: np.ndarray, hyps: list[Hypothesis],
                config: dict | None = None) -> Hypothesis:
@@ -141,19 +141,19 @@ class PoseEstimator:
     @property
     def templates(self):
         """The banks' rows (``matcher.data.template_table.TemplateTable``), in search order."""
-        return self._ev.templates
+        return self._engine.templates
 
     def search(self, feats: np.ndarray, K_crop: np.ndarray | None = None, box_xywh=None,
                k: int = 1, obj_id: int | None = None) -> list[Hypothesis]:
         """:meth:`estimate` from the crop's features (``features(crop_rgb)``, (1, ...))."""
-        ev = self._ev
+        engine = self._engine
         if obj_id is not None and obj_id not in self._obj_ids:
             raise ValueError(f"object {obj_id} is not in the banks (objects {self.obj_ids})")
-        if len(feats) != len(ev.rotations):
+        if len(feats) != len(engine.rotations):
             raise ValueError(f"features of {len(feats)} crops given, expected one per query "
-                             f"rotation ({len(ev.rotations)}): pass features(crop_rgb)")
-        rows = ev.index.rows_of([obj_id]) if obj_id is not None else ev.search_rows
-        hits = ev.index.topk(feats, k, rows=rows, scoring=self.scoring)
+                             f"rotation ({len(engine.rotations)}): pass features(crop_rgb)")
+        rows = engine.index.rows_of([obj_id]) if obj_id is not None else engine.search_rows
+        hits = engine.index.topk(feats, k, rows=rows, scoring=self.scoring)
         # the best k (template, rotation) pairs over all rotations, a template once
         order = np.argsort(-hits.scores, axis=None, kind="stable")
         best: dict[int, tuple[float, float]] = {}
@@ -161,8 +161,8 @@ class PoseEstimator:
             v, j = np.unravel_index(flat, hits.scores.shape)
             row = int(hits.rows[v, j])
             if row not in best and len(best) < k:
-                best[row] = (float(hits.scores[v, j]), ev.rotations[v])
-        t = ev.templates
+                best[row] = (float(hits.scores[v, j]), engine.rotations[v])
+        t = engine.templates
         out = []
         for row, (score, rot) in best.items():
             trans = None
