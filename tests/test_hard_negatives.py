@@ -15,8 +15,8 @@ import trainbanks  # noqa: E402
 
 from matcher.data.template_table import TemplateTable  # noqa: E402
 from matcher.nets.image_input import DataError  # noqa: E402
-from matcher.training.hard_negatives import neighbour_views  # noqa: E402
 from matcher.training.cli import main  # noqa: E402
+from matcher.training.hard_negatives import neighbour_views  # noqa: E402
 from matcher.training.losses import info_nce  # noqa: E402
 from matcher.training.sampler import negatives_to_ignore  # noqa: E402
 

@@ -19,8 +19,8 @@ import trainbanks  # noqa: E402
 
 from matcher.data.template_table import TemplateTable  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
-from matcher.training.config import ConfigError, resolve  # noqa: E402
 from matcher.training.cli import main  # noqa: E402
+from matcher.training.config import ConfigError, resolve  # noqa: E402
 from matcher.training.pairs import pair_queries  # noqa: E402
 from template_bank import Bank, save_bank  # noqa: E402
 

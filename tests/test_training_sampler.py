@@ -8,9 +8,9 @@ torch = pytest.importorskip("torch")
 import trainbanks  # noqa: E402
 
 from matcher.nets import checkpoint as ckpt  # noqa: E402
+from matcher.training.cli import main  # noqa: E402
 from matcher.training.config import ConfigError, resolve  # noqa: E402
 from matcher.training.config import check as check_config  # noqa: E402
-from matcher.training.cli import main  # noqa: E402
 from matcher.training.losses import info_nce  # noqa: E402
 from matcher.training.sampler import ObjectBatchSampler, negatives_to_ignore  # noqa: E402
 
