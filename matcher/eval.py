@@ -1,6 +1,6 @@
-"""``python -m matcher.eval``: the command line of :mod:`matcher.evaluation.eval_cli`."""
+"""``python -m matcher.eval``: the command line of :mod:`matcher.evaluation.cli`."""
 
-from matcher.evaluation.eval_cli import main
+from matcher.evaluation.cli import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,6 +1,6 @@
-"""``python -m matcher.prepare``: the command line of :mod:`matcher.data.prepare`."""
+"""``python -m matcher.prepare``: the command line of :mod:`matcher.data.cli`."""
 
-from matcher.data.prepare import main
+from matcher.data.cli import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,6 +1,6 @@
-"""``python -m matcher.recrop``: the command line of :mod:`matcher.data.recrop`."""
+"""``python -m matcher.recrop``: the command line of :mod:`matcher.data.cli`."""
 
-from matcher.data.recrop import main
+from matcher.data.cli import recrop_main as main
 
 if __name__ == "__main__":
     raise SystemExit(main())

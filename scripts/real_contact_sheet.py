@@ -27,7 +27,7 @@ import template_bank as tb
 
 def build_queries(bop: Path, size: int, out: Path) -> list[Path]:
     """The real query sets of bop_mini (written with ``python -m matcher.prepare``)."""
-    from matcher.data.prepare import main as prepare
+    from matcher.data.cli import main as prepare
 
     jobs = {
         "lm_cat.h5": ["--dataset", "lm", "--root", str(bop / "lm"), "--split", "split2",

@@ -11,7 +11,7 @@ pytest.importorskip("tqdm")
 
 import trainbanks  # noqa: E402
 
-from matcher.data.recrop import main as recrop_main  # noqa: E402
+from matcher.data.cli import recrop_main  # noqa: E402
 from template_bank.cli import main as bank_main  # noqa: E402
 
 

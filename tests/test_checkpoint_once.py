@@ -16,7 +16,7 @@ pytest.importorskip("tqdm")
 import bopgen  # noqa: E402
 import trainbanks  # noqa: E402
 
-from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
+from matcher.evaluation.cli import main as eval_main  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets import image_input  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from matcher.evaluation.compare import main as compare_main
+from matcher.evaluation.cli import compare_main
 
 
 def _metrics(path: Path, method: str) -> Path:

@@ -60,7 +60,7 @@ def test_merge_on_a_full_disk(tmp_path, full, capsys):
 
 
 def test_prepare_on_a_full_disk(tmp_path, full, capsys):
-    from matcher.data.prepare import main
+    from matcher.data.cli import main
 
     root = make_bop(tmp_path / "bop")
     out = full / "q.h5"
@@ -87,7 +87,7 @@ def test_train_on_a_full_disk(tmp_path, full, capsys):
 
 @pytest.mark.parametrize("tool", ["index", "eval"])
 def test_features_into_a_bank_on_a_full_disk(tmp_path, capsys, tool):
-    from matcher.evaluation.eval_cli import main as eval_main
+    from matcher.evaluation.cli import main as eval_main
     from matcher.search.cli import main as index_main
 
     torch.manual_seed(0)

@@ -13,7 +13,7 @@ pytest.importorskip("PIL")
 
 import trainbanks  # noqa: E402
 
-from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
+from matcher.evaluation.cli import main as eval_main  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
 from matcher.search.cli import main as index_main  # noqa: E402
@@ -155,7 +155,7 @@ def test_eval_bad_input(setup, tmp_path, capsys):
 
 
 def test_compare_local_and_global_reports(setup, tmp_path):
-    from matcher.evaluation.compare import main as compare_main
+    from matcher.evaluation.cli import compare_main
 
     d, bank, q, other, run = setup
     local = _copy(bank, tmp_path)

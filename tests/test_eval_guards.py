@@ -19,7 +19,7 @@ pytest.importorskip("safetensors")
 
 import trainbanks  # noqa: E402
 
-from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
+from matcher.evaluation.cli import main as eval_main  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
 from template_bank import Bank  # noqa: E402
@@ -87,7 +87,7 @@ def test_previous_report_replaced_only_with_overwrite_and_only_its_files(setup, 
     assert (out / "metrics.json").read_text() == before
     assert eval_main(_args(run, local, [q], out, "--overwrite")) == 0
     assert (out / "metrics.json").is_file() and not (tmp_path / "ev.partial").exists()
-    from matcher.evaluation.compare import main as compare_main
+    from matcher.evaluation.cli import compare_main
 
     # matcher.compare's files are derived (recorded in the marker): --overwrite replaces them
     assert compare_main([str(out / "metrics.json"), "--append-to", str(out / "report.md")]) == 0

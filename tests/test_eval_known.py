@@ -19,7 +19,7 @@ pytest.importorskip("numba")
 import bankgen  # noqa: E402
 import trainbanks  # noqa: E402
 
-from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
+from matcher.evaluation.cli import main as eval_main  # noqa: E402
 from matcher.evaluation.metrics import summarize  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402

@@ -17,7 +17,7 @@ pytest.importorskip("safetensors")
 
 import trainbanks  # noqa: E402
 
-from matcher.evaluation.eval_cli import main as eval_main  # noqa: E402
+from matcher.evaluation.cli import main as eval_main  # noqa: E402
 from matcher.nets import checkpoint as ckpt  # noqa: E402
 from matcher.nets.models import build_model  # noqa: E402
 from matcher.search.cli import main as index_main  # noqa: E402

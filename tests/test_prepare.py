@@ -15,8 +15,8 @@ from bopgen import write_models_info, write_png, write_scene
 
 import template_bank as tb
 from matcher.data.bop import BopScene, read_depth_mm, read_mask
+from matcher.data.cli import main
 from matcher.data.crop_warp import CropSampler
-from matcher.data.prepare import main
 from matcher.data.query_rows import bop_silhouette
 from matcher.data.raster import render_silhouette
 from posekit.bop.io import read_ply

@@ -12,7 +12,7 @@ import pytest
 from bopgen import K_LM, R_FRONT, write_models_info, write_png, write_scene
 
 import template_bank as tb
-from matcher.data.prepare import main
+from matcher.data.cli import main
 from posekit.datasets import definitions_dir, load_definition_file
 from posekit.geometry.crops import bbox_crop, virtual_box_crop, warp_points
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from test_prepare_bop import make_bop
 
-from matcher.data.prepare import main
+from matcher.data.cli import main
 
 
 @pytest.fixture(scope="module")

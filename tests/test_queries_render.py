@@ -204,7 +204,7 @@ def test_vsd_refuses_a_synthetic_query_set_with_target_only_depth(tmp_path, tiny
     import h5py
 
     from blender_templates.objects.procedural import make
-    from matcher.evaluation.eval_cli import EvalError, _vsd_errors
+    from matcher.evaluation.evaluate import EvalError, vsd_errors
     from template_bank.h5util import read_json, write_json
 
     out = tmp_path / "q.h5"
@@ -222,7 +222,7 @@ def test_vsd_refuses_a_synthetic_query_set_with_target_only_depth(tmp_path, tiny
     with Bank(out) as bank:
         pred = {"row": np.arange(2), "obj_id": bank.read("obj_id"),
                 "pred_R_m2c": bank.read("R_m2c"), "pred_t_m2c": bank.read("t_m2c")}
-        assert (_vsd_errors(None, bank, pred, models) < 0.05).all()
+        assert (vsd_errors(None, bank, pred, models) < 0.05).all()
     old = tmp_path / "old.h5"
     shutil.copy(out, old)
     with h5py.File(old, "r+") as h5:  # the config of a file rendered before the marker
@@ -230,7 +230,7 @@ def test_vsd_refuses_a_synthetic_query_set_with_target_only_depth(tmp_path, tiny
         del cfg["queries"]["depth"]
         write_json(h5["meta"], "config", cfg)
     with Bank(old) as bank, pytest.raises(EvalError, match="target rendered alone"):
-        _vsd_errors(None, bank, pred, models)
+        vsd_errors(None, bank, pred, models)
 
 
 @pytest.mark.skipif(importlib.util.find_spec("skimage") is None, reason="no scikit-image")

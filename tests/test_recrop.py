@@ -7,7 +7,7 @@ pytest.importorskip("tqdm")
 
 import trainbanks  # noqa: E402
 
-from matcher.data.recrop import main  # noqa: E402
+from matcher.data.cli import recrop_main as main  # noqa: E402
 from posekit.geometry.crops import warp_points  # noqa: E402
 from template_bank import Bank, validate_bank  # noqa: E402
 

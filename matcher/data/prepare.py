@@ -60,9 +60,7 @@ interrupted.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
-import sys
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,7 +69,6 @@ import numpy as np
 
 from matcher.data.bop import BopScene, find_models_dir, model_path
 from matcher.data.bop_plan import (
-    CROPS,
     PrepareError,
     Selection,
     bop_selection,
@@ -89,10 +86,9 @@ from matcher.data.protocols import (
     split_dir_of,
 )
 from matcher.data.query_rows import CropSpec, FrameCheck, make_query_row
-from posekit.bop.io import BopFormatError, PlyError, read_ply
+from posekit.bop.io import read_ply
 from posekit.datasets import DatasetDef, load_dataset_def, load_definition_file
 from template_bank import BankWriter, ObjectInfo
-from template_bank.exceptions import BankError, DiskFullError
 from template_bank.h5util import sha256_file
 from template_bank.inputs import refuse_input_out
 from template_bank.writer import partial_path
@@ -100,7 +96,7 @@ from template_bank.writer import partial_path
 PRODUCER = "matcher.prepare 0.1.0"
 DATASETS = ("lm", "lmo", "tless", "bop")
 PROTOCOLS = ("lm", "lmo", "tless")
-__all__ = ["PrepareError", "Plan", "build_parser", "make_plan", "write_plan", "main"]
+__all__ = ["PrepareError", "Plan", "make_plan", "prepare", "summary", "write_plan"]
 
 
 @dataclass
@@ -117,60 +113,6 @@ class Plan:
     with_depth: bool
     config: dict
     meshes_needed: set = field(default_factory=set)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m matcher.prepare",
-        description="Convert a BOP dataset folder (download: https://bop.felk.cvut.cz/datasets/) "
-                    "into a query-set bank of one protocol's test set, or of any BOP dataset.")
-    which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--dataset", "--protocol", dest="dataset", choices=DATASETS,
-                       help="dataset definition and protocol: lm (LINEMOD), lmo (Occlusion-"
-                            "LINEMOD, test only), tless (T-LESS BOP'19 test list), or bop (any "
-                            "BOP dataset: every instance of the split folder, no protocol)")
-    which.add_argument("--definition", type=Path,
-                       help="a dataset definition file of your own, in the datasets/*.json "
-                            "format (posekit/datasets/__init__.py), instead of --dataset")
-    p.add_argument("--root", required=True, type=Path,
-                   help="the BOP dataset folder, e.g. /data/bop/lm")
-    p.add_argument("--split", help="split1, split2 or split3 (lm, lmo), a definition's split; "
-                                   "T-LESS has one split, bop none")
-    p.add_argument("--test-set", choices=("seen", "unseen", "all"), default=None,
-                   help="seen objects (LM: the 109-frame holdout per object), unseen objects, or "
-                        "both (default: unseen; all for a definition without splits)")
-    p.add_argument("--train", action="store_true",
-                   help="lm (or a definition with seen_holdout): write the training side "
-                        "instead, the real frames of the "
-                        "split's seen objects that are not in the 109-frame holdout (marked "
-                        "purpose=training; every other output is a test set, which "
-                        "matcher.train refuses)")
-    p.add_argument("--size", type=int, default=224, help="crop side in pixels (64, 224)")
-    p.add_argument("--out", required=True, type=Path, help="output bank (.h5)")
-    p.add_argument("--obj-ids", help="comma-separated object ids to keep, e.g. 5,6")
-    p.add_argument("--crop", help=f"bop only: {' or '.join(CROPS)} (default virtual): the "
-                                  f"LINEMOD virtual-box crop or the T-LESS square of the "
-                                  f"ground-truth box")
-    p.add_argument("--box-side-mm", type=float,
-                   help="virtual box side in mm (lm, lmo, bop --crop virtual; default: the "
-                        "definition's, 200)")
-    p.add_argument("--split-dir", help="split folder inside ROOT (default: test, or "
-                                       "test_primesense for tless)")
-    p.add_argument("--models", type=Path, help="folder with models_info.json and obj_*.ply "
-                                               "(default: ROOT/models, models_cad or models_eval)")
-    p.add_argument("--targets", type=Path,
-                   help=f"BOP target list ({TARGETS_FILE} form): tless default "
-                        f"ROOT/{TARGETS_FILE}; for lmo and definitions it restricts the frames "
-                        f"(e.g. the 200 BOP'19 images); for bop, the instances")
-    p.add_argument("--min-visib", type=float, default=None,
-                   help="tless: keep instances with visib_fract >= this (default: the "
-                        "definition's, 0.1 as BOP'19 and the paper; 0 keeps all)")
-    p.add_argument("--depth", choices=("auto", "yes", "no"), default="auto",
-                   help="store cropped depth: auto = when every frame has depth/ (default)")
-    p.add_argument("--batch", type=int, default=32, help="rows per write batch")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p
 
 
 def _parse_ids(text: str | None) -> list[int] | None:
@@ -366,38 +308,29 @@ def plan_inputs(args, plan: Plan) -> list[tuple[str, Path | None]]:
             *[(f"scene {s}", plan.split_path / f"{s:06d}") for s in scenes]]
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Exit 0 done, 2 bad input or usage (the message names the file), 130 interrupted (the
-    partial file is removed by ``write_plan``); the matcher commands' convention (guard.py)."""
-    args = build_parser().parse_args(argv)
-    try:
-        if args.out.exists() and not args.overwrite:
-            raise PrepareError(f"{args.out}: exists; pass --overwrite to replace it")
-        if not args.out.parent.is_dir():
-            raise PrepareError(f"{args.out}: output folder {args.out.parent} does not exist")
-        plan = make_plan(args)
-        refuse_input_out(args.out, plan_inputs(args, plan), PrepareError)
-        path = write_plan(plan, args.out, overwrite=args.overwrite, batch=max(args.batch, 1),
-                          progress=not args.quiet)
-    except DiskFullError as err:  # a runtime failure (exit 1); write_plan removed the partial
-        print(f"matcher.prepare: failed: {err}", file=sys.stderr)
-        return 1
-    except (PrepareError, BopFormatError, PlyError, BankError, ValueError, KeyError) as err:
-        print(f"matcher.prepare: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"matcher.prepare: interrupted: nothing written to {args.out}", file=sys.stderr)
-        return 130
+def prepare(args) -> tuple[Path, Plan]:
+    """The query bank of the parsed ``matcher.prepare`` arguments (``matcher.data.cli``):
+    every input checked (``PrepareError`` and the readers' errors name the file), then
+    written; returns its path and the plan."""
+    if args.out.exists() and not args.overwrite:
+        raise PrepareError(f"{args.out}: exists; pass --overwrite to replace it")
+    if not args.out.parent.is_dir():
+        raise PrepareError(f"{args.out}: output folder {args.out.parent} does not exist")
+    plan = make_plan(args)
+    refuse_input_out(args.out, plan_inputs(args, plan), PrepareError)
+    path = write_plan(plan, args.out, overwrite=args.overwrite, batch=max(args.batch, 1),
+                      progress=not args.quiet)
+    return path, plan
+
+
+def summary(path: Path, plan: Plan) -> str:
+    """What was written, as the command prints it."""
     counts = Counter(r.obj_id for r in plan.records)
-    print(f"wrote {path}: {len(plan.records)} queries "
-          f"({', '.join(f'obj {k}: {v}' for k, v in sorted(counts.items()))}), "
-          f"{plan.spec.size_px}x{plan.spec.size_px}, depth {'yes' if plan.with_depth else 'no'}, "
-          f"purpose {plan.config['purpose']}")
+    lines = [f"wrote {path}: {len(plan.records)} queries "
+             f"({', '.join(f'obj {k}: {v}' for k, v in sorted(counts.items()))}), "
+             f"{plan.spec.size_px}x{plan.spec.size_px}, depth "
+             f"{'yes' if plan.with_depth else 'no'}, purpose {plan.config['purpose']}"]
     if plan.config["min_visib_fract"]:
-        print(f"visibility rule: {plan.config['visib_filtered']} target instances with "
-              f"visib_fract < {plan.config['min_visib_fract']:g} are not evaluated")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+        lines.append(f"visibility rule: {plan.config['visib_filtered']} target instances with "
+                     f"visib_fract < {plan.config['min_visib_fract']:g} are not evaluated")
+    return "\n".join(lines)

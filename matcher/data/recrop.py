@@ -10,11 +10,11 @@ variant gets its own box): colour bilinear, mask and depth nearest (``matcher.da
 the same sampler as the query crops), ``K`` becomes ``H @ K``; the camera does not move, so
 ``R_m2c``, ``t_m2c`` and the z-depth values stay. Render the input at about twice ``--size``
 so that the crop downsamples. The output is written and validated atomically (BankWriter).
+The command line: ``matcher.data.cli``.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -117,28 +117,3 @@ def check_args(args) -> None:
     refuse_input_out(args.dst, [("the source bank", args.src)], ValueError, flag="output")
     if Path(args.dst).exists() and not args.overwrite:
         raise ValueError(f"{args.dst}: exists; pass --overwrite to replace it")
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m matcher.recrop",
-                                 description=__doc__.split("\n\n")[0])
-    ap.add_argument("src", help="rendered template bank")
-    ap.add_argument("dst", help="output bank (bbox crops)")
-    ap.add_argument("--size", type=int, required=True, help="crop side in px")
-    ap.add_argument("--scale", type=float, default=1.0, help="square side = max(w, h) * this")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing output")
-    ap.add_argument("--quiet", action="store_true")
-    args = ap.parse_args(argv)
-    try:
-        check_args(args)
-        path = recrop(args.src, args.dst, args.size, args.scale, progress=not args.quiet,
-                      overwrite=args.overwrite)
-    except (BankError, OSError, ValueError) as err:
-        print(f"matcher.recrop: error: {err}", file=sys.stderr)
-        return 2
-    print(f"{path}: bbox-cropped templates at {args.size} px")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

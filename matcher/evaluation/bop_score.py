@@ -22,11 +22,8 @@ targets and of estimates, per object and overall, printed and written to ``--out
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 
@@ -43,26 +40,9 @@ from matcher.evaluation.bop_metrics import (
 )
 from matcher.evaluation.vsd import pose_vsd_taus
 
-EXIT_OK, EXIT_BAD_INPUT = 0, 2
-
 
 class ScoreError(ValueError):
     """Bad input; the message names the file or the argument."""
-
-
-def parse_args(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m matcher.bop_score",
-                                 description=__doc__.split("\n\n")[0])
-    ap.add_argument("results", type=Path, help="BOP results CSV")
-    ap.add_argument("--root", type=Path, required=True, help="BOP dataset folder")
-    ap.add_argument("--split", default="test", help="split folder inside ROOT (default test)")
-    ap.add_argument("--models", type=Path, help="models folder (default ROOT/models)")
-    ap.add_argument("--targets", type=Path, help="BOP target list (default: every instance "
-                                                 "with visib_fract >= --visib-gt-min)")
-    ap.add_argument("--visib-gt-min", type=float, default=0.1)
-    ap.add_argument("--vsd", action="store_true", help="also AR_VSD (needs depth/) and AR")
-    ap.add_argument("--out", type=Path, help="write the scores as JSON here")
-    return ap.parse_args(argv)
 
 
 def _targets(args, scenes) -> dict:
@@ -190,26 +170,17 @@ def _summary(hits, n_targets, n_results: int, names: list[str]) -> dict:
             "estimates": n_results}
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    from posekit.bop.io import BopFormatError, PlyError
-
-    try:
-        if not 0 <= args.visib_gt_min <= 1:
-            raise ScoreError(f"--visib-gt-min must be in [0, 1], got {args.visib_gt_min}")
-        if not args.results.is_file():
-            raise ScoreError(f"{args.results}: results file not found")
-        s = score(args)
-    except (ScoreError, BopFormatError, PlyError, ValueError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+def run(args) -> dict:
+    """The scores of the parsed ``matcher.bop_score`` arguments, printed and, with ``--out``,
+    written as JSON; bad input raises ``ScoreError`` (or the readers' errors)."""
+    if not 0 <= args.visib_gt_min <= 1:
+        raise ScoreError(f"--visib-gt-min must be in [0, 1], got {args.visib_gt_min}")
+    if not args.results.is_file():
+        raise ScoreError(f"{args.results}: results file not found")
+    s = score(args)
     o = s["overall"]
     print(f"{args.results}: {o['targets']} targets, {s['estimates']} estimates: " + ", ".join(
         f"{k} {o[k]:.3f}" for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD") if k in o))
     if args.out:
         args.out.write_text(json.dumps(s, indent=1) + "\n")
-    return EXIT_OK
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return s

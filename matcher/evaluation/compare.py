@@ -8,14 +8,13 @@ comparison when the reports are local features (with / without M and O) and the 
 baseline on the same unseen-object test set. Writes ``comparison.md`` (next to the first report
 unless ``--out``) and ``figures/comparison.png`` beside it; ``--append-to`` adds the table and
 the figure to a report.md. An existing ``--out`` (or chart) is replaced only with
-``--overwrite``; exit 2 for a bad report or output, the message names the file.
+``--overwrite``; exit 2 for a bad report or output, the message names the file (the command
+line: ``matcher.evaluation.cli``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 from matcher import guard
@@ -67,25 +66,16 @@ def check_outputs(args, out: Path, fig: Path) -> None:
             raise ValueError(f"{what} {path}: exists; pass --overwrite to replace it")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m matcher.compare",
-                                 description=__doc__.split("\n\n")[0])
-    ap.add_argument("reports", nargs="+", help="metrics.json files of matcher.eval")
-    ap.add_argument("--out", help="comparison.md path (default: beside the first report)")
-    ap.add_argument("--append-to", help="a report.md to which the comparison is appended")
-    ap.add_argument("--overwrite", action="store_true",
-                    help="replace an existing --out (and its figures/comparison.png)")
-    args = ap.parse_args(argv)
-    out = Path(args.out) if args.out else Path(args.reports[0]).with_name("comparison.md")
-    fig = out.parent / "figures" / "comparison.png"
-    try:
-        reports = load(args.reports)
-        check_outputs(args, out, fig)
-    except ValueError as err:
-        print(f"matcher.compare: error: {err}", file=sys.stderr)
-        return guard.EXIT_USAGE
+def compare(args) -> str:
+    """Write the comparison of ``args.reports`` (the parsed ``matcher.compare`` arguments);
+    returns the table. Bad reports and outputs raise ``ValueError`` before anything is
+    written."""
     from matcher.evaluation.figures import bar_chart
 
+    out = Path(args.out) if args.out else Path(args.reports[0]).with_name("comparison.md")
+    fig = out.parent / "figures" / "comparison.png"
+    reports = load(args.reports)
+    check_outputs(args, out, fig)
     text, bars = table(reports)
     bar_chart(bars, fig, title="Acc15 on the test set: local vs global, ablations")
     md = ("## Local vs global features, with and without M and O\n\n" + text + "\n"
@@ -95,9 +85,4 @@ def main(argv=None) -> int:
             f.write("\n" + md)
     out.write_text(md)
     guard.add_to_report(out.parent, [out, fig])  # derived files: eval --overwrite may replace
-    print(text)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return text

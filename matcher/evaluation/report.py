@@ -32,7 +32,9 @@ def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
 
-def _deg(x) -> str:
+def one_decimal(x) -> str:
+    """A value of the tables and the console line (degrees, mm): one decimal, "-" when
+    missing."""
     return "-" if x is None else f"{x:.1f}"
 
 
@@ -67,7 +69,8 @@ def _per_object_table(summary: dict, names: dict) -> str:
         rec = s["recognition"] if obj != "all" else s["recognition"]["overall"]
         n = s["queries"]
         line = (f"| {label} | {n} | {pm(s['acc15'], n)} | {pm(rec, n)} | "
-                f"{_deg(s['mean_pose_error_deg'])} | {_deg(s['median_pose_error_deg'])} |")
+                f"{one_decimal(s['mean_pose_error_deg'])} | "
+                f"{one_decimal(s['median_pose_error_deg'])} |")
         if "vsd_recall" in summary:
             line += f" {pm(s.get('vsd_recall'), n)} |"
         lines.append(line)
@@ -89,8 +92,8 @@ def pose_table(entry: dict) -> str:
     for v, s in rows:
         ar = [f"{s[k]:.3f}" if k in s else "-" for k in POSE_KEYS[2:]]
         lines.append(f"| {v} | {_pm(s['acc15'], s['queries'])} | "
-                     f"{_deg(s['median_rotation_error_deg'])} | "
-                     f"{_deg(s['median_translation_error_mm'])} | " + " | ".join(ar) + " |")
+                     f"{one_decimal(s['median_rotation_error_deg'])} | "
+                     f"{one_decimal(s['median_translation_error_mm'])} | " + " | ".join(ar) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -182,7 +185,7 @@ def write_report(results: dict, out: Path, predictions: dict, figures: dict) -> 
     md += [f"**{first_set}: Acc15 {_pct(main['acc15'])} +- {_pct(main.get('acc15_se'))} %, "
            f"recognition {_pct(main['recognition']['overall'])} +- "
            f"{_pct(main.get('recognition_se'))} %, mean pose error "
-           f"{_deg(main['mean_pose_error_deg'])} deg** ({main['queries']} queries; "
+           f"{one_decimal(main['mean_pose_error_deg'])} deg** ({main['queries']} queries; "
            f"{next(iter(first))}; +- one binomial standard error).", "",
            f"- checkpoint: `{results['checkpoint']}` (sha256 {results['checkpoint_sha256'][:12]}, "
            f"model `{arch.get('name')}`, input {arch.get('input_size')} px, C = "

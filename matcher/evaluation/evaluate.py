@@ -1,4 +1,6 @@
-"""Evaluate a checkpoint: retrieval over template banks, the paper's metrics, a report folder.
+"""Evaluate a checkpoint: retrieval over template banks, the paper's metrics, a report folder
+(``evaluate(args)``: the run of ``python -m matcher.eval``, whose flags are in
+``matcher.evaluation.cli``).
 
     python -m matcher.eval --checkpoint runs/base --bank bank.h5 --queries q.h5 --out eval/
     python -m matcher.eval --checkpoint runs/base --bank lm_bank.h5 \\
@@ -28,22 +30,20 @@ Exit codes: 0 done, 2 bad input (the message names the file or argument), 1 a fa
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from matcher import guard
+from matcher.engine.engine import default_scoring
 from matcher.evaluation import input_checks as inputs
 from matcher.evaluation.evaluator import (
     EvalError,
     Evaluation,
     Variant,
     ablation_variants,
-    default_scoring,
     label_of,
 )
 from matcher.evaluation.metrics import summarize
@@ -54,84 +54,18 @@ from matcher.evaluation.refined import (
     pose_summary,
     refine_predictions,
 )
-from matcher.evaluation.report import _deg
+from matcher.evaluation.report import one_decimal
 from matcher.evaluation.seen_checks import set_warnings, trained_objects
-from matcher.nets.checkpoint import Checkpoint, CheckpointError
+from matcher.nets.checkpoint import Checkpoint
 from matcher.nets.image_input import check_size
 from matcher.refine import Refiner
 from matcher.refine import make_config as make_refine_config
 from matcher.search.feature_store import RESIZE_HOW
 from matcher.search.query_rotation import parse_rotations
-from matcher.search.scoring import DEFAULT_DELTA, Scoring
-from template_bank import BankError
+from matcher.search.scoring import Scoring
 
 PROTOCOLS = {"all-objects": "search over the templates of every object of the test group",
              "known-object": "search over the templates of the query's object only"}
-
-
-def parse_args(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m matcher.eval", description=__doc__.split(
-        "\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True,
-                    help="training run directory, or pretrained[:NAME] (a shipped model)")
-    ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
-    ap.add_argument("--queries", required=True, nargs="+", help="query set(s) (.h5)")
-    ap.add_argument("--out", required=True, help="report folder, new or empty (a previous "
-                                                 "report: see --overwrite)")
-    ap.add_argument("--overwrite", action="store_true",
-                    help="replace a previous report of matcher.eval in --out (never a folder "
-                         "holding files eval did not write)")
-    ap.add_argument("--objects", help="comma-separated object ids: the test group (queries "
-                                      "of and search over these objects; default: all objects "
-                                      "of the banks)")
-    ap.add_argument("--protocol", default="all-objects", help=f"one of {sorted(PROTOCOLS)}")
-    ap.add_argument("--known-object", action="store_true", help="= --protocol known-object")
-    ap.add_argument("--group", default="queries", choices=["queries", "banks"],
-                    help="all-objects test group: the objects of each query set (default; a "
-                         "protocol test set holds its whole group) or every object of the banks")
-    ap.add_argument("--ablations", action="store_true",
-                    help="also without M, without O, both, and a delta sweep")
-    ap.add_argument("--deltas", default="0,0.1,0.3,0.4", help="delta sweep of --ablations")
-    ap.add_argument("--delta", type=float, default=None,
-                    help="occlusion threshold of Sim*, a cosine in [0, 1) (default: the one "
-                         f"the checkpoint records, else {DEFAULT_DELTA})")
-    ap.add_argument("--figures", type=int, default=8, help="rows of the qualitative grid")
-    ap.add_argument("--vsd", action="store_true", help="VSD error per query (T-LESS metric; "
-                                                       "needs --models)")
-    ap.add_argument("--models", help="BOP models folder (obj_XXXXXX.ply + models_info.json): "
-                                     "--vsd, and BOP's MSSD / MSPD and average recalls (AR) "
-                                     "of every pose")
-    ap.add_argument("--refine", action="store_true",
-                    help="also refine each query's pose by PnP on local-feature matches "
-                         "(matcher.refine) and report it as the variant 'refined'")
-    ap.add_argument("--set-refine", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a key of matcher.refine.DEFAULTS (JSON value), e.g. "
-                         "--set-refine top_k=3")
-    ap.add_argument("--label", help="name of the method in the tables (default: model name)")
-    ap.add_argument("--reindex", action="store_true",
-                    help="recompute features made by another checkpoint")
-    ap.add_argument("--device", type=guard.device_arg,
-                    default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--batch", type=int, help="query crops per forward (default: "
-                                               "matcher.nets.inference.forward_batch)")
-    ap.add_argument("--store", default="bf16", choices=["bf16", "int8", "fp32"],
-                    help="template cells of the CPU search (matcher.search.SearchIndex): bf16 "
-                         "(default), int8 (40 %% less memory; its best 2 re-scored exactly "
-                         "from the bank's float16 features), fp32")
-    ap.add_argument("--coarse-to-fine", action="store_true",
-                    help="search coarse-to-fine (coarse views at twice the view spacing, every "
-                         "3rd in-plane step, the best 64 refined: matcher.search.coarse_fine) "
-                         "instead of scoring every template; for large banks")
-    ap.add_argument("--query-rotations", metavar="DEG,...",
-                    help="also search each query rotated by these in-plane angles and keep the "
-                         "best-scoring one (matcher.search.query_rotation), e.g. "
-                         "--query-rotations=-5,0,5 (with '=': the value starts with '-') for "
-                         "banks without in-plane templates; default: the query as it is")
-    ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--resize", action="store_true", help="resize bank and query images that are "
-                    "not at the model's input size (bilinear RGB, nearest masks); else refused")
-    return ap.parse_args(argv)
 
 
 def _variants(args, is_global: bool, base: Scoring, sweep: list[float]) -> list[Variant]:
@@ -142,7 +76,7 @@ def _variants(args, is_global: bool, base: Scoring, sweep: list[float]) -> list[
     return ablation_variants(base, sweep) if args.ablations else [Variant(scoring=base)]
 
 
-def _vsd_errors(ev: Evaluation, qbank, pred: dict, models_dir: Path) -> np.ndarray:
+def vsd_errors(ev: Evaluation, qbank, pred: dict, models_dir: Path) -> np.ndarray:
     from matcher.data.bop import model_path
     from matcher.evaluation.vsd import pose_vsd
     from posekit.bop.io import read_ply
@@ -250,9 +184,9 @@ def _print_line(label: str, name: str, s: dict) -> None:
     extra = f", {s['refine_fallbacks']} fallbacks" if "refine_fallbacks" in s else ""
     print(f"{label} [{name}]: Acc15 {100 * s['acc15']:.1f} +- {100 * s['acc15_se']:.1f} %, "
           f"recognition {100 * s['recognition']['overall']:.1f} %, mean pose error "
-          f"{_deg(s['mean_pose_error_deg'])} deg, median rotation error "
-          f"{_deg(s.get('median_rotation_error_deg'))} deg, median translation error "
-          f"{_deg(s.get('median_translation_error_mm'))} mm{ar} ({s['queries']} queries, "
+          f"{one_decimal(s['mean_pose_error_deg'])} deg, median rotation error "
+          f"{one_decimal(s.get('median_rotation_error_deg'))} deg, median translation error "
+          f"{one_decimal(s.get('median_translation_error_mm'))} mm{ar} ({s['queries']} queries, "
           f"{s['failures']} without a prediction{extra})")
 
 
@@ -316,7 +250,7 @@ def evaluate(args) -> Path:
             pred = ev.run(qbank, rows, feats, variant, protocol == "known-object",
                           with_translation=k == 0, group=args.group)
             if k == 0 and args.vsd:
-                pred["vsd_error"] = _vsd_errors(ev, qbank, pred, Path(args.models))
+                pred["vsd_error"] = vsd_errors(ev, qbank, pred, Path(args.models))
             s = summarize(pred, pred["obj_id"])
             s["scoring"] = None if ev.model.is_global else variant.scoring.as_dict()
             s["search_ms_per_query"] = 1000 * (time.perf_counter() - ts) / max(len(rows), 1)
@@ -372,22 +306,3 @@ def _preflight(args, out: Path):
         want = have if objects is None else have & set(objects)
         inputs.check_meshes(args.models, inputs.bank_objects(qbanks) & want)
     return ck, (base, sweep), objects, qbanks
-
-
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    done = {}
-
-    def work():
-        done["out"] = evaluate(args)
-
-    rc = guard.run_report_cli("matcher.eval", Path(args.out), work, bad_input=(
-        EvalError, BankError, CheckpointError, guard.OutputError, inputs.InputError, OSError,
-        ValueError))
-    if rc == 0:
-        print(f"report: {done['out'] / 'report.md'}")
-    return rc
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
