@@ -234,12 +234,8 @@ def bench_size(n: int, args, rng) -> dict:
 def eval_sets(checkpoint: str, banks: list[str], query_files: list[str], args) -> dict:
     """Real features: each store (and the int8 store coarse-to-fine) against the fp32 torch
     search on evaluation query sets (all-objects protocol, Sim*): top-1 agreement and Acc15."""
-    from matcher.evaluation.evaluator import (
-        Evaluation,
-        Variant,
-        feature_reader,
-        open_query_bank,
-    )
+    from matcher.engine.engine import feature_reader
+    from matcher.evaluation.evaluator import Evaluation, Variant, open_query_bank
     from matcher.evaluation.metrics import query_errors
     from matcher.search.coarse_fine import plan_from_poses
     from template_bank import Bank, FeatureSet

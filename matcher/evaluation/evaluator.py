@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from matcher.engine.engine import Engine, default_scoring, feature_reader
+from matcher.engine.engine import Engine
 from matcher.engine.pose import bbox_of_mask, projective_translation
 from matcher.evaluation.metrics import query_errors
 from matcher.nets.image_input import fit, to_tensor
@@ -36,9 +36,8 @@ from matcher.search.query_rotation import best_rotation, rotate_images, unrotate
 from matcher.search.scoring import SIM_STAR, Scoring
 from template_bank import Bank, BankError
 
-# the engine's, named here too: the report's callers and benchmarks/search.py import them so
-__all__ = ["EvalError", "Evaluation", "Variant", "ablation_variants", "default_scoring",
-           "feature_reader", "label_of", "open_query_bank"]
+__all__ = ["EvalError", "Evaluation", "Variant", "ablation_variants", "label_of",
+           "open_query_bank"]
 
 
 class EvalError(ValueError):
