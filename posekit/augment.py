@@ -1,6 +1,11 @@
-"""Pillow augmentations of the final RGB query crop, as in the paper (T-LESS training: blur,
-contrast, brightness, colour, sharpness) plus Gaussian noise and, on request, JPEG compression
-(``jpeg_quality``: [low, high] or [] for none); seeded by the caller's RNG."""
+"""The one image augmentation of the project: Pillow's filters as in the paper (T-LESS training:
+blur, contrast, brightness, colour, sharpness) plus Gaussian noise and, on request, JPEG
+compression (``jpeg_quality``: [low, high] or [] for none); seeded by the caller's RNG.
+
+Used by the renderer on every query crop it writes (``blender_templates.queries``: its
+``augment_params`` override ``DEFAULTS``) and by training on the queries of its pairs
+(``matcher.training.pairs``: ``augment_p``, ``noise_std``). Pillow is imported inside the
+functions, so the rest of ``posekit`` stays numpy-only."""
 
 from __future__ import annotations
 
@@ -38,11 +43,11 @@ def augment(rgb: np.ndarray, rng: np.random.Generator, params: dict | None = Non
     if p["jpeg_quality"]:  # drawn after the others, so the other draws do not move
         low, high = (int(q) for q in p["jpeg_quality"])
         if rng.random() < p["p"]:
-            out = _jpeg(out, int(rng.integers(low, high + 1)))
+            out = jpeg(out, int(rng.integers(low, high + 1)))
     return out
 
 
-def _jpeg(rgb: np.ndarray, quality: int) -> np.ndarray:
+def jpeg(rgb: np.ndarray, quality: int) -> np.ndarray:
     """The image through a JPEG encode / decode at ``quality`` (1-95, Pillow's scale)."""
     import io
 

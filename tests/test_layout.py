@@ -27,6 +27,11 @@ ALLOWED = {
 }
 
 
+# posekit.augment runs Pillow's filters, imported inside its functions (importing the module
+# loads no Pillow: test_the_shared_kernel_needs_numpy_alone)
+ALSO = {"posekit/augment.py": {"PIL"}}
+
+
 def imported_roots(path: Path) -> set[str]:
     roots = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
@@ -43,7 +48,8 @@ def test_imports_respect_the_layout(package):
     if not files:
         pytest.skip(f"{package} has no modules yet")
     for path in files:
-        extra = imported_roots(path) - ALLOWED[package]
+        extra = imported_roots(path) - ALLOWED[package] - ALSO.get(
+            path.relative_to(ROOT).as_posix(), set())
         assert not extra, f"{path.relative_to(ROOT)} imports {sorted(extra)}"
 
 
@@ -60,7 +66,7 @@ def test_core_import_pulls_in_nothing_else():
 def test_the_shared_kernel_needs_numpy_alone():
     code = ("import sys, posekit.geometry.poses, posekit.geometry.sphere, posekit.geometry.crops, "
             "posekit.geometry.pose_error, posekit.geometry.symmetry, posekit.bop.io, "
-            "posekit.bop.write, posekit.datasets, posekit.config_merge; "
+            "posekit.bop.write, posekit.datasets, posekit.config_merge, posekit.augment; "
             "bad = {'h5py', 'template_bank', 'torch', 'bpy', 'matcher', 'blender_templates', "
             "'cv2', 'PIL'} & set(sys.modules); print(sorted(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)

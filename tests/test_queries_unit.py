@@ -141,32 +141,6 @@ def test_procedural_shapes_are_deterministic_and_centred():
         parse("proc:sphere:0")
 
 
-def test_augmentations_are_seeded():
-    from blender_templates.queries.augment import augment
-
-    rgb = np.random.default_rng(0).integers(0, 255, (32, 32, 3), dtype=np.uint8)
-    a = augment(rgb, np.random.default_rng(5))
-    b = augment(rgb, np.random.default_rng(5))
-    assert np.array_equal(a, b) and a.shape == rgb.shape and a.dtype == np.uint8
-    assert not np.array_equal(a, augment(rgb, np.random.default_rng(6)))
-
-
-def test_jpeg_augmentation_is_opt_in_and_leaves_the_other_draws_alone():
-    from blender_templates.queries.augment import _jpeg, augment
-
-    y, x = np.mgrid[0:64, 0:64]
-    rgb = np.stack([x * 4, y * 4, (x + y) * 2], -1).astype(np.uint8)  # smooth: JPEG-friendly
-    off = augment(rgb, np.random.default_rng(5), {"p": 1.0})
-    on = augment(rgb, np.random.default_rng(5), {"p": 1.0, "jpeg_quality": [10, 10]})
-    # the same draws up to the JPEG step: the JPEG of the plain result at quality 10
-    assert np.array_equal(on, _jpeg(off, 10)) and not np.array_equal(on, off)
-    assert np.array_equal(augment(rgb, np.random.default_rng(5), {"p": 1.0, "jpeg_quality": []}),
-                          off)
-    # quality 10 costs detail (8x8 blocks): a larger error than quality 90's
-    err = {q: np.abs(_jpeg(off, q).astype(int) - off).mean() for q in (10, 90)}
-    assert err[10] > 2 * err[90]
-
-
 def test_unreadable_backgrounds_are_named(tmp_path, capsys):
     from PIL import Image
 

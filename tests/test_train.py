@@ -259,20 +259,6 @@ def test_torchrun_two_processes(tmp_path, tiny):
     ckpt.load_model(out)
 
 
-def test_augment_seeded_and_in_range():
-    from matcher.training.augment import augment_rgb
-
-    rgb = np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8)
-    a = augment_rgb(rgb, np.random.default_rng([1, 2, 3]), p=1.0)
-    b = augment_rgb(rgb, np.random.default_rng([1, 2, 3]), p=1.0)
-    c = augment_rgb(rgb, np.random.default_rng([1, 2, 4]), p=1.0)
-    assert a.dtype == np.float32 and a.shape == (32, 32, 3)
-    assert np.array_equal(a, b) and not np.array_equal(a, c)
-    assert a.min() >= 0 and a.max() <= 1
-    plain = augment_rgb(rgb, np.random.default_rng(0), p=0.0, noise_std=0.0)
-    assert np.allclose(plain, rgb / 255.0)
-
-
 def test_resume_refuses_other_architecture_and_missing_state(tmp_path, tiny, capsys):
     _, t, q = tiny
     out = tmp_path / "o"

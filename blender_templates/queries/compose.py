@@ -135,7 +135,7 @@ def render_scene(qs, bgs: Backgrounds, loaded, q: dict, cfg: dict, size: int,
     ``frame = (K_src, width, height)`` renders the scene whole by its source camera instead of
     the ``size`` crop camera (``frames``: full-frame scenes); the draws are the same, so the
     scene of a seed is the same in both."""
-    from .augment import augment
+    from posekit.augment import augment
 
     # background and augmentation draw from their own streams: the geometry of a scene does
     # not depend on which backgrounds are installed

@@ -64,7 +64,7 @@ QUERY_DEFAULTS: dict = {
     # name: backgrounds.PHOTO_POOLS), "all"; "auto": "train" for purpose "training", "test"
     # for purpose "test"; validation scenes take photo_pool=val
     "augment": True,  # Pillow augmentations of the final crop
-    "augment_params": {},  # overrides of augment.DEFAULTS
+    "augment_params": {},  # overrides of posekit.augment.DEFAULTS
     "min_visib": 0.3,  # re-sample scenes whose target is less visible
     "min_mask_frac": 0.01,  # re-sample scenes whose target mask covers less of the crop
     "max_tries": 25,  # per scene; then the job fails

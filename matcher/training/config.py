@@ -37,9 +37,9 @@ DEFAULTS: dict = {
     "align_inplane": False,     # turn the positive template by the query's residual in-plane
     #                             angle (query minus template, deg) so that their cells align
     #                             (banks without in-plane templates; rolled query crops)
-    "augment": False,           # Pillow-style query augmentations (blur, contrast, brightness,
-    "augment_p": 0.5,           #   colour, sharpness; each with probability augment_p) + noise
-    "noise_std": 0.02,          # std of the additive Gaussian noise (in [0, 1] units) when augment
+    "augment": False,           # query augmentations (posekit.augment: Pillow blur, contrast,
+    "augment_p": 0.5,           #   brightness, colour, sharpness, each with probability
+    "noise_std": 0.02,          #   augment_p) + Gaussian noise, std in [0, noise_std] (0-1 units)
     "augment_versions": 0,      # > 0: epoch e re-uses the augmentations of epoch e % N (so a
     #                             trunk cache holds N versions per query); 0: new every epoch
     "workers": 0,               # DataLoader worker processes (each opens its own Bank handles)

@@ -26,6 +26,7 @@ import torch
 from matcher.data.template_table import TemplateTable
 from matcher.nets.image_input import DataError, fit, to_tensor
 from matcher.search.query_rotation import rotate_images
+from posekit.augment import augment
 from posekit.geometry.pose_error import circular_diff_deg
 from posekit.geometry.sphere import nearest_view
 from template_bank import Bank
@@ -100,6 +101,15 @@ def read_template(index: TemplateTable, t: int, size: int) -> tuple[torch.Tensor
     return img, mask
 
 
+def training_augment_params(augment_p: float, noise_std: float) -> dict:
+    """``posekit.augment`` parameters of the training queries: each filter with probability
+    ``augment_p``, blur radius up to 1.5 px, enhance factors in [0.5, 1.5] (stronger than the
+    rendered scenes' defaults: the queries are augmented again at every epoch version), noise
+    std drawn in [0, ``noise_std``] (``noise_std`` in [0, 1] image units)."""
+    return {"p": float(augment_p), "blur_max_px": 1.5, "enhance": 0.5,
+            "noise_max": 255.0 * float(noise_std), "jpeg_quality": []}
+
+
 class PairDataset(torch.utils.data.Dataset):
     """(query image, template image, template mask, template id) per pair, and with ``hard``
     its hard negatives' images ``(k, 3, S, S)``, masks ``(k, S, S)`` and ids ``(k,)``
@@ -114,7 +124,7 @@ class PairDataset(torch.utils.data.Dataset):
         self.align_inplane = align_inplane
         self.versions = int(augment_versions)  # > 0: epoch e augments as epoch e % versions
         self.augment, self.seed = augment, seed
-        self.augment_p, self.noise_std = augment_p, noise_std
+        self.augment_params = training_augment_params(augment_p, noise_std)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -127,11 +137,9 @@ class PairDataset(torch.utils.data.Dataset):
         qb, qrow, t = (int(v) for v in self.pairs[i])
         rgb = self.qbanks[qb].read("rgb", qrow)
         if self.augment:
-            from matcher.training.augment import augment_rgb
-
             epoch = self.epoch % self.versions if self.versions else self.epoch
             rng = np.random.default_rng([self.seed, epoch, i])
-            rgb = augment_rgb(rgb, rng, self.augment_p, self.noise_std)
+            rgb = augment(rgb, rng, self.augment_params)
         q = fit(to_tensor(rgb), self.size)
         timg, tmask = self.template(t)
         if self.align_inplane:
