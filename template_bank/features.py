@@ -45,16 +45,16 @@ class FeatureSet:
 
     @classmethod
     def from_bank(cls, bank: Bank) -> FeatureSet:
-        group = bank._file()["features"]
+        group = bank.h5()["features"]
         return cls(bank, attr_str(group, "extractor", ""), attr_str(group, "checkpoint_sha256", ""),
                    attr_str(group, "mask_rule", ""), bool(group.attrs.get("complete", False)),
                    tuple(group["maps"].shape), str(group["maps"].dtype))
 
     def maps(self, index=slice(None)) -> np.ndarray:
-        return self.bank._file()["features"]["maps"][index]
+        return self.bank.h5()["features"]["maps"][index]
 
     def masks(self, index=slice(None)) -> np.ndarray:
-        return self.bank._file()["features"]["masks"][index]
+        return self.bank.h5()["features"]["masks"][index]
 
     def require(self, checkpoint_sha256: str) -> None:
         """Raise unless the features are complete and come from ``checkpoint_sha256``."""

@@ -36,7 +36,7 @@ class Bank:
         self._num_rows = header.num_rows
         self._h5: h5py.File | None = None
         self._pid = -1
-        h5 = self._file()
+        h5 = self.h5()
         self.objects, self._row_start, self._row_count = self._tables(h5)
         self.fields = tuple(h5[self.kind].keys())
         self.producer = attr_str(h5, "producer", "")
@@ -62,7 +62,8 @@ class Bank:
         return tables
 
     # ------------------------------------------------------------ handle per process
-    def _file(self) -> h5py.File:
+    def h5(self) -> h5py.File:
+        """The open HDF5 file of this process (reopened after a fork), read-only."""
         if self._h5 is None or self._pid != os.getpid():
             # After fork the inherited handle belongs to the parent: never use or close it here.
             self._h5 = open_h5(self.path)
@@ -114,7 +115,7 @@ class Bank:
             return self.read("depth", index).astype(np.float32) * np.float32(self.depth_scale_mm)
         if name not in self.fields:
             raise BankError(f"{self.path}: no field {name!r}; fields are {list(self.fields)}")
-        dataset = self._file()[self.kind][name]
+        dataset = self.h5()[self.kind][name]
         if isinstance(index, (int, np.integer, slice)):
             return dataset[index]
         index = np.asarray(index, dtype=np.int64)
@@ -134,7 +135,7 @@ class Bank:
     @property
     def features(self):
         """The optional features group as a ``FeatureSet``, or None when absent."""
-        return FeatureSet.from_bank(self) if "features" in self._file() else None
+        return FeatureSet.from_bank(self) if "features" in self.h5() else None
 
 
 def load_bank(path: str | os.PathLike) -> Bank:

@@ -102,7 +102,7 @@ def test_killed_mid_way_and_rerun_gives_bit_identical_features(setup, tmp_path, 
     proc = _index_signalled("SIGKILL", 40, a, killed, 4)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-400:]
     with Bank(killed) as kb:
-        done = int(kb._file()["features"].attrs["rows_committed"])
+        done = int(kb.h5()["features"].attrs["rows_committed"])
         assert done == 40 and not kb.features.complete
     capsys.readouterr()
     assert index_main(["--checkpoint", a, "--bank", str(killed), "--batch", "4"]) == 0
@@ -123,7 +123,7 @@ def test_sigint_exits_130_keeping_the_committed_rows(setup, tmp_path):
     assert not Path(f"{local}.lock").exists()  # the writer lock was given back
     with Bank(local) as b:
         # the signal lands right after row 20's commit, at most one more row (batch 1) follows
-        assert 20 <= int(b._file()["features"].attrs["rows_committed"]) <= 21
+        assert 20 <= int(b.h5()["features"].attrs["rows_committed"]) <= 21
 
 
 @pytest.fixture(scope="module")

@@ -223,7 +223,7 @@ class QueryScene:
         if self.samples:
             scene.cycles.samples = int(mask_samples)
             scene.cycles.use_denoising = False
-        self.r._set_region(R, t)
+        self.r.set_region(R, t)
         try:
             return self._render()
         finally:

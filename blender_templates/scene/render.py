@@ -138,7 +138,7 @@ class Renderer:
             scn.place_lights(self.lights, self.cfg["lights"], light_roll_deg)
             self._light_roll = light_roll_deg
         if self.cfg["render_region"]:
-            self._set_region(R_m2c, t_m2c)
+            self.set_region(R_m2c, t_m2c)
         channels = self.render_scene(self.loaded.source.label)
         rgba, depth = rgba_depth(channels)
         if rgba.shape[:2] != self.size:
@@ -161,7 +161,7 @@ class Renderer:
             raise RenderError(f"Blender wrote no image for {what} (expected {self._path})")
         return read_exr(self._path)
 
-    def _set_region(self, R_m2c: np.ndarray, t_m2c: np.ndarray) -> None:
+    def set_region(self, R_m2c: np.ndarray, t_m2c: np.ndarray) -> None:
         """Render only the projected bounding box of the mesh (+ margin); the rest stays 0.
 
         Exact: pixels are rendered independently, and every pixel the object can cover is
