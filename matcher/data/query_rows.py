@@ -142,6 +142,48 @@ def _truncated(H: np.ndarray, mask: np.ndarray, size: int) -> bool:
     return bool(((uv < -0.5) | (uv > size - 0.5)).any())
 
 
+def _source_frame(scene: BopScene, rec: QueryRecord, expected: FrameCheck | None, where: str):
+    """(gt, camera, rgb) of the instance's source image, its object and size checked."""
+    gt = scene.instance(rec.im_id, rec.inst_id)
+    if gt.obj_id != rec.obj_id:
+        raise BopFormatError(f"{where}: scene_gt.json has object {gt.obj_id} at this instance")
+    cam = scene.frame_camera(rec.im_id)
+    rgb_path = scene.rgb_path(rec.im_id)
+    if rgb_path is None:
+        raise BopFormatError(f"{where}: no image {rec.im_id:06d}.png/.jpg in {scene.dir / 'rgb'}")
+    rgb = read_rgb(rgb_path)
+    check_frame(rgb.shape, cam.K, expected, f"{rgb_path}")
+    return gt, cam, rgb
+
+
+def _visib_fract(info: dict | None, mask: np.ndarray, visib: np.ndarray) -> float:
+    """BOP's ``visib_fract`` where ``scene_gt_info`` has it, else measured on the masks."""
+    if info and "visib_fract" in info:
+        return float(info["visib_fract"])
+    return float(visib.sum()) / max(int(mask.sum()), 1)
+
+
+def _crop_flags(sampler: CropSampler, H: np.ndarray, mask: np.ndarray, size: int) -> np.uint8:
+    flags = CROP_PADDED if sampler.padded else 0
+    flags |= CROP_TRUNCATED if _truncated(H, mask, size) else 0
+    return np.uint8(flags)
+
+
+def _crop_depth(scene: BopScene, rec: QueryRecord, cam, hw: tuple, sampler: CropSampler,
+                R_c2v, where: str) -> np.ndarray:
+    """The crop of the source image's sensor depth (mm), in the crop camera."""
+    depth_path = scene.depth_path(rec.im_id)
+    if depth_path is None:
+        raise BopFormatError(f"{where}: no depth image in {scene.dir / 'depth'}")
+    depth = read_depth_mm(depth_path, cam.depth_scale_mm)
+    if depth.shape != hw:
+        raise BopFormatError(f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]}, "
+                             f"the RGB image {hw[1]}x{hw[0]}")
+    # the whole crop of the sensor depth, as the camera saw the scene (occluders included):
+    # VSD's visibility test needs the depth in front of the occluded object pixels
+    return crop_depth_mm(depth, sampler, cam.K, R_c2v)
+
+
 def make_query_row(scene: BopScene, rec: QueryRecord, spec: CropSpec, *,
                    expected: FrameCheck | None = None, with_depth: bool = False,
                    mesh: Mesh | None = None) -> dict[str, np.ndarray]:
@@ -171,22 +213,11 @@ def make_query_row(scene: BopScene, rec: QueryRecord, spec: CropSpec, *,
         ``inst_id`` (int), ``visib_fract`` (float), ``crop_flags`` (uint8 bits).
     """
     where = _where(scene, rec)
-    gt = scene.instance(rec.im_id, rec.inst_id)
-    if gt.obj_id != rec.obj_id:
-        raise BopFormatError(f"{where}: scene_gt.json has object {gt.obj_id} at this instance")
-    cam = scene.frame_camera(rec.im_id)
-    rgb_path = scene.rgb_path(rec.im_id)
-    if rgb_path is None:
-        raise BopFormatError(f"{where}: no image {rec.im_id:06d}.png/.jpg in {scene.dir / 'rgb'}")
-    rgb = read_rgb(rgb_path)
-    check_frame(rgb.shape, cam.K, expected, f"{rgb_path}")
+    gt, cam, rgb = _source_frame(scene, rec, expected, where)
     hw = rgb.shape[:2]
     mask, visib = load_masks(scene, rec, hw, gt, cam.K, mesh)
     info = scene.instance_info(rec.im_id, rec.inst_id)
-    if info and "visib_fract" in info:
-        visib_fract = float(info["visib_fract"])
-    else:
-        visib_fract = float(visib.sum()) / max(int(mask.sum()), 1)
+    visib_fract = _visib_fract(info, mask, visib)
     H, K_crop, R, t, R_c2v = _crop_geometry(spec, cam.K, gt, mask, info, where)
     sampler = CropSampler(H, spec.size_px, hw)
     row = {"rgb": sampler.bilinear(rgb), "mask": sampler.nearest(mask),
@@ -194,18 +225,7 @@ def make_query_row(scene: BopScene, rec: QueryRecord, spec: CropSpec, *,
            "view_dir": view_dir_from_pose(R, t), "obj_id": rec.obj_id,
            "scene_id": rec.scene_id, "im_id": rec.im_id, "inst_id": rec.inst_id,
            "visib_fract": min(max(visib_fract, 0.0), 1.0)}
-    flags = CROP_PADDED if sampler.padded else 0
-    flags |= CROP_TRUNCATED if _truncated(H, mask, spec.size_px) else 0
-    row["crop_flags"] = np.uint8(flags)
+    row["crop_flags"] = _crop_flags(sampler, H, mask, spec.size_px)
     if with_depth:
-        depth_path = scene.depth_path(rec.im_id)
-        if depth_path is None:
-            raise BopFormatError(f"{where}: no depth image in {scene.dir / 'depth'}")
-        depth = read_depth_mm(depth_path, cam.depth_scale_mm)
-        if depth.shape != hw:
-            raise BopFormatError(f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]}, "
-                                 f"the RGB image {hw[1]}x{hw[0]}")
-        # the whole crop of the sensor depth, as the camera saw the scene (occluders included):
-        # VSD's visibility test needs the depth in front of the occluded object pixels
-        row["depth_mm"] = crop_depth_mm(depth, sampler, cam.K, R_c2v)
+        row["depth_mm"] = _crop_depth(scene, rec, cam, hw, sampler, R_c2v, where)
     return row

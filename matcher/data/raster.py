@@ -80,6 +80,38 @@ def _rasterise(tri: np.ndarray, inv_z: np.ndarray, px: np.ndarray,
     return inside, 1.0 / inv
 
 
+def _mesh_arrays(vertices_mm, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (N, 3) float64 and faces (M, 3) int64, checked (shapes, index range)."""
+    V = np.asarray(vertices_mm, dtype=np.float64)
+    if V.ndim != 2 or V.shape[1] != 3:
+        raise ValueError(f"vertices_mm: expected shape (N, 3), got {V.shape}")
+    F = np.asarray(faces)
+    if F.ndim != 2 or F.shape[1] != 3 or (F.size and not np.issubdtype(F.dtype, np.integer)):
+        raise ValueError(f"faces: expected integer shape (M, 3), got {F.dtype} {F.shape}")
+    if F.size and (F.min() < 0 or F.max() >= len(V)):
+        raise ValueError(f"faces: indices must lie in [0, {len(V)})")
+    return V, F.astype(np.int64)
+
+
+def _zbuffer_faces(zbuf: np.ndarray, tri: np.ndarray, inv_z: np.ndarray, h: int, w: int) -> None:
+    """Rasterise the projected triangles ``tri`` (M, 3, 2), 1/z ``inv_z`` (M, 3), into the
+    flat z-buffer ``zbuf`` (h * w), in passes of at most about ``_CHUNK`` box pixels."""
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    x0 = np.maximum(np.ceil(lo[:, 0]), 0).astype(np.int64)
+    y0 = np.maximum(np.ceil(lo[:, 1]), 0).astype(np.int64)
+    nx = np.minimum(np.floor(hi[:, 0]), w - 1).astype(np.int64) - x0 + 1
+    ny = np.minimum(np.floor(hi[:, 1]), h - 1).astype(np.int64) - y0 + 1
+    d1, d2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    keep = (nx > 0) & (ny > 0) & (np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) > 1e-12)
+    j = np.flatnonzero(keep)
+    ends = np.cumsum(nx[j] * ny[j])
+    cuts = np.searchsorted(ends, np.arange(_CHUNK, ends[-1] if len(j) else 0, _CHUNK))
+    for sel in np.split(j, cuts):
+        t_c, px, py = _candidates(tri[sel], x0[sel], y0[sel], nx[sel], ny[sel])
+        inside, z = _rasterise(tri[sel][t_c], inv_z[sel][t_c], px, py)
+        np.minimum.at(zbuf, py[inside] * w + px[inside], z)
+
+
 def render_depth_mm(vertices_mm: np.ndarray, faces: np.ndarray, K: np.ndarray,
                     R_m2c: np.ndarray, t_m2c: np.ndarray,
                     image_hw: tuple[int, int]) -> np.ndarray:
@@ -108,15 +140,7 @@ def render_depth_mm(vertices_mm: np.ndarray, faces: np.ndarray, K: np.ndarray,
     h, w = (int(v) for v in image_hw)
     if h <= 0 or w <= 0:
         raise ValueError(f"image_hw: expected positive (height, width), got {tuple(image_hw)}")
-    V = np.asarray(vertices_mm, dtype=np.float64)
-    if V.ndim != 2 or V.shape[1] != 3:
-        raise ValueError(f"vertices_mm: expected shape (N, 3), got {V.shape}")
-    F = np.asarray(faces)
-    if F.ndim != 2 or F.shape[1] != 3 or (F.size and not np.issubdtype(F.dtype, np.integer)):
-        raise ValueError(f"faces: expected integer shape (M, 3), got {F.dtype} {F.shape}")
-    if F.size and (F.min() < 0 or F.max() >= len(V)):
-        raise ValueError(f"faces: indices must lie in [0, {len(V)})")
-    F = F.astype(np.int64)
+    V, F = _mesh_arrays(vertices_mm, faces)
     K = as_float("K", K, (3, 3))
     R = as_float("R_m2c", R_m2c, (3, 3))
     t = as_float("t_m2c", np.asarray(t_m2c, dtype=np.float64).reshape(-1), (3,))
@@ -124,22 +148,7 @@ def render_depth_mm(vertices_mm: np.ndarray, faces: np.ndarray, K: np.ndarray,
     X = transform(R, t, V)
     F = F[(X[:, 2][F] > 1e-6).all(axis=1)]
     if len(F):
-        tri = project(K, X)[F]  # (M, 3, 2)
-        inv_z = 1.0 / X[:, 2][F]  # (M, 3)
-        lo, hi = tri.min(axis=1), tri.max(axis=1)
-        x0 = np.maximum(np.ceil(lo[:, 0]), 0).astype(np.int64)
-        y0 = np.maximum(np.ceil(lo[:, 1]), 0).astype(np.int64)
-        nx = np.minimum(np.floor(hi[:, 0]), w - 1).astype(np.int64) - x0 + 1
-        ny = np.minimum(np.floor(hi[:, 1]), h - 1).astype(np.int64) - y0 + 1
-        d1, d2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-        keep = (nx > 0) & (ny > 0) & (np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) > 1e-12)
-        j = np.flatnonzero(keep)
-        ends = np.cumsum(nx[j] * ny[j])
-        cuts = np.searchsorted(ends, np.arange(_CHUNK, ends[-1] if len(j) else 0, _CHUNK))
-        for sel in np.split(j, cuts):
-            t_c, px, py = _candidates(tri[sel], x0[sel], y0[sel], nx[sel], ny[sel])
-            inside, z = _rasterise(tri[sel][t_c], inv_z[sel][t_c], px, py)
-            np.minimum.at(zbuf, py[inside] * w + px[inside], z)
+        _zbuffer_faces(zbuf, project(K, X)[F], 1.0 / X[:, 2][F], h, w)
     zbuf[~np.isfinite(zbuf)] = 0.0
     return zbuf.reshape(h, w)
 

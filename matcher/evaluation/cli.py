@@ -30,11 +30,8 @@ from template_bank.command import run_command
 
 
 # ------------------------------------------------------------------ matcher.eval
-def parse_args(argv=None):
-    doc = evaluate.__doc__
-    ap = argparse.ArgumentParser(prog="python -m matcher.eval", description=doc.split(
-        "\n\n")[0], epilog=doc.split("\n\n", 1)[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+def _add_io_args(ap: argparse.ArgumentParser) -> None:
+    """The checkpoint, the banks, the query sets and the report folder."""
     ap.add_argument("--checkpoint", required=True,
                     help="training run directory, or pretrained[:NAME] (a shipped model)")
     ap.add_argument("--bank", required=True, nargs="+", help="template bank(s) (.h5)")
@@ -44,6 +41,10 @@ def parse_args(argv=None):
     ap.add_argument("--overwrite", action="store_true",
                     help="replace a previous report of matcher.eval in --out (never a folder "
                          "holding files eval did not write)")
+
+
+def _add_protocol_args(ap: argparse.ArgumentParser) -> None:
+    """The test group and protocol, the scoring and its ablations, the size of the figures."""
     ap.add_argument("--objects", help="comma-separated object ids: the test group (queries "
                                       "of and search over these objects; default: all objects "
                                       "of the banks)")
@@ -59,6 +60,10 @@ def parse_args(argv=None):
                     help="occlusion threshold of Sim*, a cosine in [0, 1) (default: the one "
                          f"the checkpoint records, else {DEFAULT_DELTA})")
     ap.add_argument("--figures", type=int, default=8, help="rows of the qualitative grid")
+
+
+def _add_metric_args(ap: argparse.ArgumentParser) -> None:
+    """The extra metrics: VSD, BOP's pose errors, refinement."""
     ap.add_argument("--vsd", action="store_true", help="VSD error per query (T-LESS metric; "
                                                        "needs --models)")
     ap.add_argument("--models", help="BOP models folder (obj_XXXXXX.ply + models_info.json): "
@@ -70,6 +75,10 @@ def parse_args(argv=None):
     ap.add_argument("--set-refine", action="append", default=[], metavar="KEY=VALUE",
                     help="override a key of matcher.refine.DEFAULTS (JSON value), e.g. "
                          "--set-refine top_k=3")
+
+
+def _add_run_args(ap: argparse.ArgumentParser) -> None:
+    """How the run computes: label, device, batch, search store and plan, input sizes."""
     ap.add_argument("--label", help="name of the method in the tables (default: model name)")
     ap.add_argument("--reindex", action="store_true",
                     help="recompute features made by another checkpoint")
@@ -93,6 +102,18 @@ def parse_args(argv=None):
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--resize", action="store_true", help="resize bank and query images that are "
                     "not at the model's input size (bilinear RGB, nearest masks); else refused")
+
+
+def parse_args(argv=None):
+    doc = evaluate.__doc__
+    ap = argparse.ArgumentParser(prog="python -m matcher.eval", description=doc.split(
+        "\n\n")[0], epilog=doc.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    # the groups in this order: the order of --help
+    _add_io_args(ap)
+    _add_protocol_args(ap)
+    _add_metric_args(ap)
+    _add_run_args(ap)
     return ap.parse_args(argv)
 
 

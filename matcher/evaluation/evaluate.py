@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -190,9 +191,9 @@ def _print_line(label: str, name: str, s: dict) -> None:
           f"{s['failures']} without a prediction{extra})")
 
 
-def evaluate(args) -> Path:
-    from matcher.evaluation.report import write_report
-
+def _check_run_args(args) -> tuple[str, Path, tuple]:
+    """The protocol, the report folder and the query rotations: the arguments refused before
+    the preflight opens any file."""
     protocol = "known-object" if args.known_object else args.protocol
     if protocol not in PROTOCOLS:
         raise EvalError(f"--protocol {protocol!r} does not exist; choose one of "
@@ -204,6 +205,111 @@ def evaluate(args) -> Path:
         rotations = parse_rotations(args.query_rotations)
     except ValueError as err:
         raise EvalError(str(err)) from None
+    return protocol, out, rotations
+
+
+def _results_header(args, ck: Checkpoint, ev: Evaluation, protocol: str, objects,
+                    rotations) -> dict:
+    """What ``metrics.json`` records of the run itself; the query sets fill ``sets``."""
+    return {"method": args.label or ev.model.config["name"], "model": ev.model.config,
+            "checkpoint": str(args.checkpoint), "checkpoint_sha256": ev.sha,
+            "trained_on": ck.config.get("banks", {}), "banks": [str(b) for b in args.bank],
+            "templates": len(ev.index), "protocol": f"{protocol}: {PROTOCOLS[protocol]}"
+            + ("" if protocol == "known-object" else
+               f" ({'--objects' if objects else args.group})"),
+            "template_objects": sorted(set(ev.templates.obj.tolist())),
+            "object_names": {str(k): v for k, v in ev.templates.names.items()},
+            "search_backend": ev.index.backend, "search_store": ev.index.store,
+            "search_plan": "exhaustive" if ev.plan is None else
+            f"coarse-to-fine ({len(ev.plan.coarse)} coarse rows, keep {ev.plan.keep})",
+            "query_rotations_deg": list(rotations),
+            "sets": {},
+            "trained_objects": trained_objects(ck.config)}
+
+
+def _pose_models(args, ev: Evaluation, qbanks):
+    """The ``--models`` meshes of the objects both templates and query sets hold (None
+    without ``--models``); diameters and symmetries come from the banks' objects tables."""
+    wanted = sorted(set(ev.templates.obj.tolist()) & inputs.bank_objects(qbanks))
+    t = ev.templates
+    return load_models(args.models, wanted, {o: {"diameter": t.diameter_mm[o],
+                                                 **t.symmetry.get(o, {})} for o in wanted}
+                       ) if args.models else None
+
+
+@dataclass(frozen=True)
+class _Run:
+    """What every query set of one run shares."""
+
+    args: object
+    ev: Evaluation
+    known: bool  # the known-object protocol
+    objects: object  # --objects, parsed (None: the group of each set)
+    base: Scoring
+    sweep: list[float]
+    refiner: Refiner | None
+    models: dict | None
+    tmp: Path  # the OUT.partial folder the figures go to
+
+
+def _run_variant(run: _Run, qbank, rows, feats, variant: Variant,
+                 first: bool) -> tuple[dict, dict]:
+    """Predictions and summary of one variant; the first one (the run's scoring) also gets
+    translations, VSD (inside its timing) and the pose errors."""
+    ev = run.ev
+    ts = time.perf_counter()
+    pred = ev.run(qbank, rows, feats, variant, run.known, with_translation=first,
+                  group=run.args.group)
+    if first and run.args.vsd:
+        pred["vsd_error"] = vsd_errors(ev, qbank, pred, Path(run.args.models))
+    s = summarize(pred, pred["obj_id"])
+    s["scoring"] = None if ev.model.is_global else variant.scoring.as_dict()
+    s["search_ms_per_query"] = 1000 * (time.perf_counter() - ts) / max(len(rows), 1)
+    if first:
+        s.update(_pose_scores(ev, qbank, rows, pred, run.models))
+    return pred, s
+
+
+def _add_refined(run: _Run, qbank, rows, feats, pred: dict, variant: Variant, label: str,
+                 entry: dict, predictions: dict) -> None:
+    """The variant 'refined': ``pred`` (the run's scoring) refined by ``run.refiner``."""
+    ref = refine_predictions(run.ev, run.refiner, qbank, rows, feats, pred, variant,
+                             run.args.group, run.known)
+    rs = summarize(ref, ref["obj_id"])
+    rs.update(_pose_scores(run.ev, qbank, rows, ref, run.models))
+    entry["variants"]["refined"] = rs
+    predictions[f"{label}_refined"] = ref
+    _print_line(label, "refined", rs)
+
+
+def _evaluate_set(run: _Run, qbank, label: str, trained, predictions: dict,
+                  figures: dict) -> dict:
+    """One query set's entry of ``metrics.json``; its predictions (the run's scoring, and
+    refined) go to ``predictions``, its figures to ``figures``."""
+    ev, args = run.ev, run.args
+    rows, counts = ev.select_queries(qbank, run.objects)
+    q_obj = qbank.read("obj_id").astype(np.int64)[rows]
+    searched = ev.searched_objects(q_obj, run.known, args.group)
+    feats = ev.query_features(qbank, rows)
+    entry = {"file": str(qbank.path), "counts": counts, "searched_objects": searched,
+             "warnings": set_warnings(label, q_obj, searched, run.known, trained),
+             "variants": {}}
+    for k, variant in enumerate(_variants(args, ev.model.is_global, run.base, run.sweep)):
+        pred, s = _run_variant(run, qbank, rows, feats, variant, k == 0)
+        entry["variants"][variant.name] = s
+        if k == 0:
+            predictions[label] = pred
+            figures[label] = _figures(ev, qbank, feats, pred, run.tmp, label, args.figures)
+        _print_line(label, variant.name, s)
+        if k == 0 and run.refiner is not None:
+            _add_refined(run, qbank, rows, feats, pred, variant, label, entry, predictions)
+    return entry
+
+
+def evaluate(args) -> Path:
+    from matcher.evaluation.report import write_report
+
+    protocol, out, rotations = _check_run_args(args)
     ck, (base, sweep), objects, qbanks = _preflight(args, out)  # every input, first
     refine_cfg = _refine_config(args)
     t0 = time.perf_counter()
@@ -212,64 +318,17 @@ def evaluate(args) -> Path:
                     unmasked=args.ablations, store=args.store,
                     coarse_to_fine=args.coarse_to_fine, query_rotations=rotations)
     tmp = guard.start_report(out)
-    results = {"method": args.label or ev.model.config["name"], "model": ev.model.config,
-               "checkpoint": str(args.checkpoint), "checkpoint_sha256": ev.sha,
-               "trained_on": ck.config.get("banks", {}), "banks": [str(b) for b in args.bank],
-               "templates": len(ev.index), "protocol": f"{protocol}: {PROTOCOLS[protocol]}"
-               + ("" if protocol == "known-object" else
-                  f" ({'--objects' if objects else args.group})"),
-               "template_objects": sorted(set(ev.templates.obj.tolist())),
-               "object_names": {str(k): v for k, v in ev.templates.names.items()},
-               "search_backend": ev.index.backend, "search_store": ev.index.store,
-               "search_plan": "exhaustive" if ev.plan is None else
-               f"coarse-to-fine ({len(ev.plan.coarse)} coarse rows, keep {ev.plan.keep})",
-               "query_rotations_deg": list(rotations),
-               "sets": {},
-               "trained_objects": trained_objects(ck.config)}
+    results = _results_header(args, ck, ev, protocol, objects, rotations)
     predictions, figures = {}, {}
     refiner = Refiner(ev.model, ev.templates, refine_cfg) if args.refine else None
     if refiner is not None:
         results["refine"] = refiner.cfg
-    wanted = sorted(set(ev.templates.obj.tolist()) & inputs.bank_objects(qbanks))
-    t = ev.templates  # diameters and symmetries: the banks' objects tables
-    models = load_models(args.models, wanted, {o: {"diameter": t.diameter_mm[o],
-                                                   **t.symmetry.get(o, {})} for o in wanted}
-                         ) if args.models else None
+    run = _Run(args, ev, protocol == "known-object", objects, base, sweep, refiner,
+               _pose_models(args, ev, qbanks), tmp)
     for qbank in qbanks:
         label = label_of(qbank.path)
-        rows, counts = ev.select_queries(qbank, objects)
-        q_obj = qbank.read("obj_id").astype(np.int64)[rows]
-        searched = ev.searched_objects(q_obj, protocol == "known-object", args.group)
-        feats = ev.query_features(qbank, rows)
-        entry = {"file": str(qbank.path), "counts": counts, "searched_objects": searched,
-                 "warnings": set_warnings(label, q_obj, searched, protocol == "known-object",
-                                          results["trained_objects"]),
-                 "variants": {}}
-        for k, variant in enumerate(_variants(args, ev.model.is_global, base, sweep)):
-            ts = time.perf_counter()
-            pred = ev.run(qbank, rows, feats, variant, protocol == "known-object",
-                          with_translation=k == 0, group=args.group)
-            if k == 0 and args.vsd:
-                pred["vsd_error"] = vsd_errors(ev, qbank, pred, Path(args.models))
-            s = summarize(pred, pred["obj_id"])
-            s["scoring"] = None if ev.model.is_global else variant.scoring.as_dict()
-            s["search_ms_per_query"] = 1000 * (time.perf_counter() - ts) / max(len(rows), 1)
-            if k == 0:
-                s.update(_pose_scores(ev, qbank, rows, pred, models))
-            entry["variants"][variant.name] = s
-            if k == 0:
-                predictions[label] = pred
-                figures[label] = _figures(ev, qbank, feats, pred, tmp, label, args.figures)
-            _print_line(label, variant.name, s)
-            if k == 0 and refiner is not None:
-                ref = refine_predictions(ev, refiner, qbank, rows, feats, pred, variant,
-                                         args.group, protocol == "known-object")
-                rs = summarize(ref, ref["obj_id"])
-                rs.update(_pose_scores(ev, qbank, rows, ref, models))
-                entry["variants"]["refined"] = rs
-                predictions[f"{label}_refined"] = ref
-                _print_line(label, "refined", rs)
-        results["sets"][label] = entry
+        results["sets"][label] = _evaluate_set(run, qbank, label, results["trained_objects"],
+                                               predictions, figures)
     results["seconds"] = time.perf_counter() - t0
     write_report(results, tmp, predictions, figures)
     return guard.finish_report(tmp, out, args.overwrite)

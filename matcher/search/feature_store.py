@@ -71,6 +71,22 @@ def extractor_name(model, precision: str = "float32") -> str:
     return model.config["name"] + ("" if precision == "float32" else "+bf16")
 
 
+def _stale_features(bank: Bank, bank_path, sha: str, dtype: str, shape: tuple,
+                    extractor: str) -> bool:
+    """Whether the bank holds features other than these (checkpoint, dtype, (C, h, w) shape,
+    extractor); announced on stderr, since they are about to be dropped."""
+    old = bank.features
+    stale = old is not None and (old.checkpoint_sha256 != sha or str(old.dtype) != dtype
+                                 or tuple(old.shape[1:]) != shape
+                                 or old.extractor != extractor)
+    if stale:
+        print(f"{bank_path}: replacing the features of checkpoint {old.checkpoint_sha256[:12]} "
+              f"({old.extractor}, {old.shape}) by those of {sha[:12]} (the bank, "
+              f"{os.path.getsize(bank_path) / 2**20:.1f} MB, is rewritten without them first)",
+              file=sys.stderr)
+    return stale
+
+
 def index_bank(checkpoint: Checkpoint, bank_path, *, batch: int | None = None,
                dtype: str = "float16", device: str = "cpu", progress: bool = True,
                precision: str = "float32") -> FeatureSet:
@@ -94,15 +110,8 @@ def index_bank(checkpoint: Checkpoint, bank_path, *, batch: int | None = None,
     probe, _ = features_of(model, torch.zeros(1, 3, size, size, device=device), None)
     channels, grid = probe.shape[1], tuple(probe.shape[2:])
     rule = "global" if model.is_global else MASK_RULE
-    old, extractor = bank.features, extractor_name(model, precision)
-    stale = old is not None and (old.checkpoint_sha256 != sha or str(old.dtype) != dtype
-                                 or tuple(old.shape[1:]) != (channels, *grid)
-                                 or old.extractor != extractor)
-    if stale:
-        print(f"{bank_path}: replacing the features of checkpoint {old.checkpoint_sha256[:12]} "
-              f"({old.extractor}, {old.shape}) by those of {sha[:12]} (the bank, "
-              f"{os.path.getsize(bank_path) / 2**20:.1f} MB, is rewritten without them first)",
-              file=sys.stderr)
+    extractor = extractor_name(model, precision)
+    stale = _stale_features(bank, bank_path, sha, dtype, (channels, *grid), extractor)
     bank.close()
     if stale:
         drop_features(bank_path, "matcher.index: dropping stale features")
