@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from test_render_util import write_box
 
-from blender_templates import inplane
 from blender_templates.config import DEFAULT_CONFIG, make_config, sampling_plan
 from blender_templates.errors import InputError
 from blender_templates.objects.geometry import check_fit, diameter
 from blender_templates.objects.sources import discover, resolve_units
+from blender_templates.scene import inplane
 from blender_templates.scene.camera import BlenderIntrinsics, intrinsics_from_K
 from blender_templates.templates.plan import remaining, row_keys, shard_groups
 from posekit.geometry.crops import template_K

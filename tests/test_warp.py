@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from blender_templates import inplane
+from blender_templates.scene import inplane
 from matcher.data.crop_warp import CropSampler, crop_depth_mm
 from posekit.geometry.crops import template_K, virtual_box_crop
 from posekit.geometry.poses import inplane_image_rotation_2x3
