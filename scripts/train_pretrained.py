@@ -127,12 +127,12 @@ def train_stages(args, out: Path, f: dict, jobs: Stages) -> dict:
     suffix = {"lite0": "", "lite0-global": "", "lite0-raw": "_s8", "lite0-ft16": "_ft16",
               "lite0-res": "_res"}
     cache = {m: f"trunk_cache_file={out}/trunk_cache{x}.safetensors" for m, x in suffix.items()}
-    jobs = [("local", name, *LOCAL[name], lr) for name in args.local.split(",")
+    plan = [("local", name, *LOCAL[name], lr) for name in args.local.split(",")
             for lr in args.lrs.split(",")]
-    jobs += [("global", "global", "lite0-global", [], lr)
+    plan += [("global", "global", "lite0-global", [], lr)
              for lr in args.global_lrs.split(",") if lr]
     runs: dict = {}
-    for kind, name, model, extra, lr in jobs:
+    for kind, name, model, extra, lr in plan:
         run = out / f"run_{name}_lr{lr}"
         jobs.run(f"train {name} ({model}), lr {lr}",
                  [*train, "--out", run, f"model={model}", f"epochs={args.epochs}", f"lr={lr}",
