@@ -53,25 +53,30 @@ def test_imports_respect_the_layout(package):
         assert not extra, f"{path.relative_to(ROOT)} imports {sorted(extra)}"
 
 
-def test_core_import_pulls_in_nothing_else():
-    code = ("import sys, template_bank, template_bank.cli, posekit.geometry.sphere, "
-            "posekit.geometry.crops, posekit.geometry.pose_error, posekit.datasets; "
-            "bad = {'torch', 'bpy', 'tqdm', 'matcher', 'blender_templates', 'cv2', 'PIL'} "
-            "& set(sys.modules); print(sorted(bad))")
+def _loaded_after(modules: str, forbidden: set[str]) -> list[str]:
+    """The forbidden top-level modules that importing ``modules`` (comma-separated) loads, in a
+    fresh interpreter."""
+    code = (f"import sys; import {modules}; "
+            f"print(sorted(set({sorted(forbidden)!r}) & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[]"
+    return ast.literal_eval(out.stdout.strip())
+
+
+def test_core_import_pulls_in_nothing_else():
+    assert _loaded_after(
+        "template_bank, template_bank.cli, posekit.geometry.sphere, posekit.geometry.crops, "
+        "posekit.geometry.pose_error, posekit.datasets",
+        {"torch", "bpy", "tqdm", "matcher", "blender_templates", "cv2", "PIL"}) == []
 
 
 def test_the_shared_kernel_needs_numpy_alone():
-    code = ("import sys, posekit.geometry.poses, posekit.geometry.sphere, posekit.geometry.crops, "
-            "posekit.geometry.pose_error, posekit.geometry.symmetry, posekit.bop.io, "
-            "posekit.bop.write, posekit.datasets, posekit.config_merge, posekit.augment; "
-            "bad = {'h5py', 'template_bank', 'torch', 'bpy', 'matcher', 'blender_templates', "
-            "'cv2', 'PIL'} & set(sys.modules); print(sorted(bad))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[]"
+    assert _loaded_after(
+        "posekit.geometry.poses, posekit.geometry.sphere, posekit.geometry.crops, "
+        "posekit.geometry.pose_error, posekit.geometry.symmetry, posekit.bop.io, "
+        "posekit.bop.write, posekit.datasets, posekit.config_merge, posekit.augment",
+        {"h5py", "template_bank", "torch", "bpy", "matcher", "blender_templates", "cv2",
+         "PIL"}) == []
 
 
 def test_dataset_files_are_package_data():
