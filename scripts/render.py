@@ -37,7 +37,7 @@ def _blender_binary() -> str:
 # What the renderer imports besides bpy: module -> (Debian package, pip requirement); the OpenCV
 # pin is pyproject.toml's (4.11+ wheels need numpy 2, bpy 5.0 pins numpy < 2).
 NEEDED = {"numpy": ("python3-numpy", "numpy"), "h5py": ("python3-h5py", "h5py"),
-          "cv2": ("python3-opencv", "opencv-python-headless==4.10.0.84")}
+          "cv2": ("python3-opencv", "opencv-contrib-python-headless==4.10.0.84")}
 
 
 def _missing_modules() -> int:

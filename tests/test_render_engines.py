@@ -94,7 +94,7 @@ def test_blender_binary_without_h5py_says_how_to_install_it(tmp_path):
 
 
 @pytest.mark.parametrize("module, pip", [("h5py", "h5py"),
-                                         ("cv2", "opencv-python-headless==4.10.0.84")])
+                                         ("cv2", "opencv-contrib-python-headless==4.10.0.84")])
 def test_python_without_a_module_says_how_to_install_it(tmp_path, module, pip):
     env = {**os.environ, "PYTHONPATH": str(_fake_module(tmp_path, module))}
     proc = subprocess.run([sys.executable, str(SCRIPT), "--models", "builtin:torus", "--out",

@@ -94,6 +94,24 @@ class PoseEstimator:
             x = torch.cat([rotate_images(x, a) for a in self._engine.rotations])
             return model(x).float().cpu().numpy()
 
+    def features_many(self, crops: np.ndarray, batch: int = 16) -> np.ndarray:
+        """Float32 features ``(N, V, C, h, w)`` of crops ``(N, S, S, 3)`` uint8 RGB at the
+        model's input size, in batches of ``batch`` (one network call each)."""
+        crops = np.asarray(crops)
+        size = self._engine.model.input_size
+        if crops.ndim != 4 or crops.shape[1:] != (size, size, 3):
+            raise ValueError(f"crops must be (N, {size}, {size}, 3) RGB, got {crops.shape}")
+        out = []
+        with torch.no_grad():
+            for i in range(0, len(crops), batch):
+                x = torch.stack([to_tensor(c) for c in crops[i:i + batch]]).to(
+                    self._engine.device)
+                v = len(self._engine.rotations)
+                x = torch.cat([rotate_images(x, a) for a in self._engine.rotations])
+                f = self._engine.model(x).float().cpu().numpy()
+                out.append(f.reshape(v, -1, *f.shape[1:]).swapaxes(0, 1))
+        return np.concatenate(out) if out else np.zeros((0,), np.float32)
+
     def template_box(self, row: int) -> np.ndarray:
         """Pixel-edge box (x, y, w, h) of template ``row``'s mask (``bbox_of_mask``), cached."""
         if row not in self._box_cache:

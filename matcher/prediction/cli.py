@@ -6,6 +6,10 @@
     # a BOP split folder and BOP default detections (CNOS, the BOP challenge's)
     python -m matcher.predict --checkpoint pretrained --bank bank.h5 --bop /data/lmo/test \\
         --detections dets.json --topk 5 --out out/pred_lmo
+    # no box, no detections: the objects are found first (matcher.detection.detector)
+    python -m matcher.predict --bank cat_bank.h5 --image rgb.png --K 572.41,573.57,325.26,242.05 \\
+        --distance-mm 600,1400 --out out/pred_found
+    python -m matcher.predict --bank bank.h5 --bop /data/lmo/test --out out/pred_lmo_found
 
 Writes ``OUT/results.csv`` (BOP results format, ``matcher.prediction.results``: top-k per
 detection, score = Sim*, time = seconds for the image: ours plus the detection's), ``poses.json``
@@ -13,7 +17,12 @@ detection, score = Sim*, time = seconds for the image: ours plus the detection's
 ``overlays/SSSSSS_IIIIII.png`` per image (``matcher.prediction.overlay``) and ``timing.json``
 (medians of the split: crop, network, search, pose). With ``--obj-id`` / a detection's
 ``category_id`` the search is within that object; ``--any-object`` searches all objects of the
-banks (recognition). The banks are box-cropped and indexed once (``matcher.prediction.templates``).
+banks (recognition). The banks are box-cropped and indexed once (``matcher.data.bbox_banks``).
+Without ``--box`` (one image) or ``--detections`` (a BOP folder) the bank's objects (or
+``--obj-id``'s) are detected in each photo first, with the same network and banks
+(``matcher.detection``; ``--distance-mm``, ``--det-threshold``, ``--max-per-object``), and each
+detection is posed; an image where nothing is found adds no line and is counted in
+``timing.json``.
 
 Everything is written to ``OUT.partial`` and renamed at the end; bad input (a missing image, a
 K that is not 4 numbers, a box of zero size or outside the image, detections in another format,
@@ -33,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from matcher import guard
+from matcher.detection.cli import add_detector_args, detector_config
 from matcher.nets.checkpoint import Checkpoint, CheckpointError
 from matcher.prediction.inputs import (
     Detection,
@@ -64,13 +74,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     one = ap.add_argument_group("one image")
     one.add_argument("--image", help="RGB photo (PNG, JPEG)")
     one.add_argument("--K", help="intrinsics fx,fy,cx,cy in px")
-    one.add_argument("--box", help="the object's box x,y,w,h in px (BOP convention)")
-    one.add_argument("--obj-id", type=int, help="search only this object's templates")
+    one.add_argument("--box", help="the object's box x,y,w,h in px (BOP convention); "
+                     "without it the objects are detected first")
+    one.add_argument("--obj-id", type=int, help="search (and detect) only this object")
     one.add_argument("--scene-id", type=int, default=0, help="scene_id written to the results")
     one.add_argument("--im-id", type=int, default=0, help="im_id written to the results")
     bop = ap.add_argument_group("a BOP split folder")
     bop.add_argument("--bop", help="split folder (e.g. lmo/test) with SSSSSS/rgb, scene_camera")
-    bop.add_argument("--detections", help="BOP default-detections JSON")
+    bop.add_argument("--detections", help="BOP default-detections JSON (without it: every "
+                     "image of the folder, its objects detected first)")
     bop.add_argument("--min-score", type=float, default=0.0, help="skip weaker detections")
     ap.add_argument("--any-object", action="store_true",
                     help="search every object of the banks, not the detection's category")
@@ -95,15 +107,17 @@ def parse_args(argv=None) -> argparse.Namespace:
                          "it: render banks at about twice the model's size)")
     ap.add_argument("--overwrite", action="store_true", help="replace a previous prediction")
     ap.add_argument("--quiet", action="store_true")
+    add_detector_args(ap)
     args = ap.parse_args(argv)
     single = [a for a in ("image", "K", "box") if getattr(args, a) is not None]
     if args.bop or args.detections:
         if single or args.obj_id is not None:
             ap.error("--bop/--detections exclude --image/--K/--box/--obj-id")
-        if not (args.bop and args.detections):
-            ap.error("--bop and --detections go together")
-    elif len(single) != 3:
-        ap.error("give --image, --K and --box (one image) or --bop and --detections")
+        if not args.bop:
+            ap.error("--detections needs --bop")
+    elif not (args.image and args.K):
+        ap.error("give --image and --K (with --box, or detected) or --bop (with --detections, "
+                 "or detected)")
     if args.topk < 1:
         ap.error(f"--topk must be >= 1, got {args.topk}")
     return args
@@ -146,6 +160,8 @@ def plan(args) -> list[dict]:
     """Every image to process: path, K, scene / image ids and its detections (all checked)."""
     have = _bank_objects(args.bank)
     scoring_of(args)
+    if detecting(args):
+        return _detection_plan(args, have)
     if args.image:
         box = parse_box(args.box)
         check_box(box, image_hw(args.image), "--box")
@@ -178,6 +194,36 @@ def plan(args) -> list[dict]:
     return images
 
 
+def detecting(args) -> bool:
+    """No box and no detections given: the objects are detected first."""
+    return (args.image and args.box is None) or (args.bop and not args.detections)
+
+
+def _detection_plan(args, have: set[int]) -> list[dict]:
+    """The images of the detect-first path, checked (``matcher.detection.inputs``); ``dets``
+    None: found when the image is processed."""
+    from matcher.detection.inputs import DetectError, detection_images
+
+    args.detector_config = detector_config(args)  # checked before any work
+    try:
+        images, obj_ids = detection_images(argparse.Namespace(
+            bank=args.bank, obj_id=[args.obj_id] if args.obj_id is not None else None,
+            bop=args.bop, image=args.image, K=args.K, scene_id=args.scene_id,
+            im_id=args.im_id))
+    except DetectError as err:
+        raise PredictError(str(err)) from None
+    return [{"path": im["path"], "K": im["K"], "dets": None, "obj_ids": obj_ids,
+             "scene_id": im["scene_id"], "im_id": im["im_id"]} for im in images]
+
+
+def _detected(image: dict, rgb: np.ndarray, detector) -> list[Detection]:
+    t0 = time.perf_counter()
+    found = detector.detect(rgb, image["K"], image["obj_ids"])
+    dt = time.perf_counter() - t0
+    return [Detection(image["scene_id"], image["im_id"], d.obj_id, d.bbox, d.score, dt)
+            for d in found]
+
+
 # ------------------------------------------------------------------ the work
 def _overlay_items(pred, det, predictor, meshes, args) -> dict:
     from matcher.prediction.overlay import find_mesh
@@ -195,12 +241,14 @@ def _overlay_items(pred, det, predictor, meshes, args) -> dict:
             "t_m2c": top.t_m2c, "mesh": mesh, "diameter_mm": diameter}
 
 
-def _one_image(image: dict, predictor, args, tmp: Path, meshes: dict):
+def _one_image(image: dict, predictor, args, tmp: Path, meshes: dict, detector=None):
     from matcher.prediction.overlay import overlay_image, save_png
     from matcher.prediction.results import ResultRow
 
-    t0 = time.perf_counter()
     rgb = read_image(image["path"])
+    if image["dets"] is None:
+        image = {**image, "dets": _detected(image, rgb, detector)}
+    t0 = time.perf_counter()
     preds = [predictor.predict(rgb, image["K"], d.bbox, k=args.topk,
                                obj_id=None if args.any_object else d.obj_id)
              for d in image["dets"]]
@@ -218,7 +266,7 @@ def _one_image(image: dict, predictor, args, tmp: Path, meshes: dict):
                             "template_bank": e.bank, "template_row": e.bank_row,
                             "inplane_deg": e.inplane_deg, "refined": e.refined,
                             "refine_inliers": e.inliers, "timing_s": pred.timing})
-    if not args.no_overlays:
+    if not args.no_overlays and image["dets"]:
         d0 = image["dets"][0]
         items = [_overlay_items(p, d, predictor, meshes, args)
                  for d, p in zip(image["dets"], preds, strict=True)]
@@ -242,13 +290,20 @@ def predict(args) -> tuple[Path, int]:
                           cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
                           precision=args.precision, scoring=scoring_of(args),
                           resize=args.resize, refine=not args.no_refine)
+    detector = None
+    if detecting(args):
+        from matcher.detection.detector import Detector
+
+        detector = Detector(predictor.est, args.bank, box_scale=args.box_scale,
+                            config=args.detector_config, cache_dir=args.cache_dir)
     tmp = guard.start_report(out, TOOL)
-    rows, records, timings, meshes = [], [], [], {}
+    rows, records, timings, meshes, empty = [], [], [], {}, 0
     for image in tqdm(images, desc="predict", unit="image", disable=args.quiet):
-        r, rec, tim = _one_image(image, predictor, args, tmp, meshes)
+        r, rec, tim = _one_image(image, predictor, args, tmp, meshes, detector)
         rows += r
         records += rec
         timings += tim
+        empty += not r
     save_results_csv(tmp / "results.csv", rows)
     save_poses_json(tmp / "poses.json", records)
     split = {k: float(np.median([t[k] for t in timings])) for k in (timings or [{}])[0]}
@@ -257,6 +312,8 @@ def predict(args) -> tuple[Path, int]:
          "refined": not args.no_refine, "refine_fallbacks": sum(
              1 for r in records if r["rank"] == 0 and not r["refined"]) if not args.no_refine
          else 0,
+         "detected": detector is not None, "images": len(images),
+         "images_without_detection": empty,
          "checkpoint": str(args.checkpoint), "scoring": predictor.est.scoring.as_dict(),
          "banks": [str(b) for b in predictor.banks]},
         indent=1) + "\n")
@@ -274,7 +331,11 @@ def main(argv=None) -> int:
         PredictError, BankError, CheckpointError, guard.OutputError, OSError, ValueError))
     if rc == 0:
         out, n = done["out"]
-        print(f"{out / 'results.csv'}: {n} estimates; overlays in {out / 'overlays'}")
+        if n == 0 and detecting(args):
+            print(f"{out / 'results.csv'}: no object detected above the threshold: no "
+                  f"estimate (the file has its header only)")
+        else:
+            print(f"{out / 'results.csv'}: {n} estimates; overlays in {out / 'overlays'}")
     return rc
 
 

@@ -11,7 +11,7 @@ w, h)`` px in BOP convention (``posekit.geometry.crops``), e.g. a detector's. Ou
 
 The method (paper Sec. 3, with the T-LESS crop of Sec. 4.4 for both sides): the query is the
 square of side ``max(w, h) * box_scale`` around the box, resized to the model's input; the
-templates are cropped by the same rule (``matcher.prediction.templates``); the best templates by
+templates are cropped by the same rule (``matcher.data.bbox_banks``); the best templates by
 Sim* give the rotation, the projective distance between the template's and the detection's box
 the translation (``matcher.engine.pose``, supplementary Eqs. 8-10). Box crops do not rotate
 the camera, so for an object off the optical axis the template's rotation is corrected by the
@@ -32,11 +32,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from matcher.data.bbox_banks import bbox_bank
 from matcher.data.crop_warp import CropSampler
 from matcher.engine.estimator import PoseEstimator
 from matcher.engine.pose import edge_box, projective_translation
 from matcher.nets.checkpoint import Checkpoint
-from matcher.prediction.templates import bbox_bank
 from matcher.refine import Refiner
 from matcher.search.scoring import Scoring
 from posekit.geometry.crops import bbox_crop, ray_rotation
@@ -89,7 +89,7 @@ class Predictor:
         ``pretrained[:NAME]`` or a resolved ``matcher.nets.checkpoint.Checkpoint``.
         ``scoring`` or ``delta``: how templates are scored (default: the checkpoint's Sim*, see
         ``PoseEstimator``); ``resize``: enlarge banks smaller than the model's input (refused
-        otherwise: ``matcher.prediction.templates``). ``refine``: the best estimate is refined
+        otherwise: ``matcher.data.bbox_banks``). ``refine``: the best estimate is refined
         by PnP (``matcher.refine``; a dict overrides its ``DEFAULTS``); False: the coarse poses
         of the templates alone."""
         ck = Checkpoint.resolve(checkpoint)

@@ -1,0 +1,188 @@
+"""Objects in a whole photo: LINE-2D proposals, verified by the pose search's own Sim*.
+
+    from matcher.detection.detector import Detector
+    det = Detector(estimator, ["bank.h5"])              # estimator: a PoseEstimator over the
+    found = det.detect(rgb, K)                          # banks' box crops (matcher.predict's)
+    found[0].obj_id, found[0].bbox, found[0].score      # best first
+
+Input: ``rgb`` (H, W, 3) uint8 RGB, ``K`` (3, 3) px. Output: ``Detection2D`` list, best first,
+boxes ``(x, y, w, h)`` px in BOP convention, ``score`` in [0, 1].
+
+The method (no training; the bank is all it needs):
+
+1. **Proposals** (``matcher.detection.line2d``): LINE-2D templates made from the bank's renders
+   at the scales the distance range implies, matched over the photo; the best
+   ``proposals`` boxes per object after non-maximum suppression.
+2. **Verification**: each proposal box is cropped as ``matcher.predict`` crops a detection
+   (the square of its longer side, ``posekit.geometry.crops.bbox_crop``), its features are
+   computed by the pose network and searched among the object's box-cropped templates; the
+   best template's Sim* is the evidence that the box holds the object.
+3. **Score**: ``score = sim_star * (similarity / 100) ** line2d_power``, then non-maximum
+   suppression across each object's verified boxes, at most ``max_per_object`` per object and
+   none under ``score_threshold``.
+
+Deviation: the paper takes ground-truth crops and has no detector; CNOS-style detectors need
+SAM and DINOv2 on a GPU. This one reuses what a template bank holds. The configuration
+(``DEFAULTS``, merged with overrides by ``posekit.config_merge``; unknown keys refused) was
+chosen on the out-of-family validation frames (docs/detection.md).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from matcher.data.crop_warp import CropSampler
+from matcher.detection.boxes import nms
+from matcher.detection.line2d import Line2DTemplates, Proposal
+from posekit.config_merge import merge_config
+from posekit.geometry.crops import bbox_crop
+
+DEFAULTS = {
+    # -- LINE-2D proposals (matcher.detection.line2d)
+    "view_level": 1,  # views on icosphere levels <= 1 (level 1: 30 deg apart)
+    "inplane_step_deg": 30.0,  # each view turned in the image plane every 30 deg
+    "distance_mm": [300.0, 1500.0],  # object distances the photos may show (sets the scales)
+    "scale_step": 1.2,  # ratio between neighbouring template scales
+    "line2d_threshold": 75.0,  # LINE-2D similarity [0, 100] a proposal needs
+    "line2d_T": [5, 8],  # px, LINE-2D's spreading per pyramid level (OpenCV's default LINE)
+    "line2d_features": 63,  # gradient features per template (OpenCV's default)
+    "pool": 200,  # per object: the best LINE-2D boxes after NMS, ranked by colour
+    "colour_power": 1.0,  # weight of the colour agreement in that ranking
+    "proposals": 20,  # per object: the best of the pool, each verified by the pose search
+    # -- verification and output
+    "line2d_power": 1.0,  # weight of LINE-2D's similarity in the score
+    "score_colour_power": 0.0,  # weight of the colour agreement in the score
+    "nms_iou": 0.5,  # boxes overlapping more are the same detection
+    "score_threshold": 0.3,  # detections under it are dropped
+    "max_per_object": 5,  # detections kept per object and image
+}
+
+
+@dataclass(frozen=True)
+class Detection2D:
+    """One detection: object, box ``(x, y, w, h)`` px, score in [0, 1] and its two parts."""
+
+    obj_id: int
+    bbox: tuple[float, float, float, float]
+    score: float
+    line2d: float  # LINE-2D similarity of the proposal, [0, 100]
+    sim_star: float  # Sim* of the best template of the box crop, [0, 1]
+    template: int  # that template's row in the estimator's search table
+    colour: float = 1.0  # colour agreement of the proposal, [0, 1] (line2d.colour_histogram)
+
+
+@dataclass
+class DetectorTiming:
+    """Seconds spent per stage of the last image."""
+
+    line2d_s: float = 0.0
+    verify_s: float = 0.0
+    counts: dict = field(default_factory=dict)
+
+
+class Detector:
+    def __init__(self, estimator, banks, *, box_scale: float = 1.0, config: dict | None = None,
+                 cache_dir=None):
+        """``estimator``: a ``matcher.engine.estimator.PoseEstimator`` over the box-cropped
+        banks (``matcher.data.bbox_banks``); ``banks``: the source banks (their renders make the
+        LINE-2D templates, cached beside them or in ``cache_dir``). ``config`` overrides
+        ``DEFAULTS``."""
+        self.cache_dir = cache_dir
+        self.cfg = merge_config(DEFAULTS, config or {}, "detector config")
+        self.est = estimator
+        self.banks = [str(b) for b in banks]
+        self.box_scale = float(box_scale)
+        self.size = estimator.model.input_size
+        self._line2d: dict[tuple[str, int, float], Line2DTemplates] = {}
+        self.timing = DetectorTiming()
+
+    def line2d(self, bank: str, obj_id: int, f_photo: float) -> Line2DTemplates:
+        """The LINE-2D templates of one object of one bank at one focal length (built once,
+        cached beside the bank or in ``cache_dir``)."""
+        key = (bank, int(obj_id), round(float(f_photo), 3))
+        if key not in self._line2d:
+            self._line2d[key] = Line2DTemplates(bank, obj_id, f_photo, self.cfg, self.cache_dir)
+        return self._line2d[key]
+
+    def _bank_of(self, obj_id: int) -> str:
+        from template_bank import Bank
+
+        for path in self.banks:
+            with Bank(path) as bank:
+                if obj_id in bank.object_ids:
+                    return path
+        raise ValueError(f"object {obj_id} is not in the banks {self.banks}")
+
+    def proposals(self, rgb: np.ndarray, K: np.ndarray, obj_id: int) -> list[Proposal]:
+        """LINE-2D's best boxes of ``obj_id``, at most ``proposals`` after NMS."""
+        f_photo = float(np.sqrt(K[0, 0] * K[1, 1]))
+        tpl = self.line2d(self._bank_of(obj_id), obj_id, f_photo)
+        found = tpl.match(pad_to(rgb, 16), self.cfg["line2d_threshold"])
+        if not found:
+            return []
+        keep = nms(np.array([p.box for p in found]), np.array([p.similarity for p in found]),
+                   self.cfg["nms_iou"], self.cfg["pool"])
+        pool = [found[i] for i in keep]
+        colour = tpl.colour(rgb, pool)
+        rank = (np.array([p.similarity for p in pool]) / 100.0
+                * colour ** self.cfg["colour_power"])
+        best = np.argsort(-rank, kind="stable")[:self.cfg["proposals"]]
+        return [replace(pool[i], colour=float(colour[i])) for i in best]
+
+    def _crops(self, rgb: np.ndarray, K: np.ndarray, boxes) -> np.ndarray:
+        out = np.empty((len(boxes), self.size, self.size, 3), np.uint8)
+        for i, box in enumerate(boxes):
+            c = bbox_crop(K, np.asarray(box, np.float64), self.size, self.box_scale)
+            out[i] = CropSampler(c.H, self.size, rgb.shape[:2]).bilinear(rgb)
+        return out
+
+    def verify(self, rgb: np.ndarray, K: np.ndarray, props: list[Proposal]
+               ) -> list[Detection2D]:
+        """Each proposal scored by the Sim* of its box crop against its object's templates."""
+        if not props:
+            return []
+        feats = self.est.features_many(self._crops(rgb, K, [p.box for p in props]))
+        out = []
+        for p, f in zip(props, feats, strict=True):
+            hyp = self.est.search(f, k=1, obj_id=p.obj_id)[0]
+            score = (hyp.score * (p.similarity / 100.0) ** self.cfg["line2d_power"]
+                     * p.colour ** self.cfg["score_colour_power"])
+            out.append(Detection2D(p.obj_id, tuple(p.box), float(score), p.similarity,
+                                   float(hyp.score), int(hyp.template), p.colour))
+        return out
+
+    def detect(self, rgb: np.ndarray, K: np.ndarray, obj_ids=None) -> list[Detection2D]:
+        """Detections of ``obj_ids`` (default: every object of the banks), best first."""
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        K = np.asarray(K, np.float64)
+        obj_ids = self.est.obj_ids if obj_ids is None else [int(o) for o in obj_ids]
+        t0 = time.perf_counter()
+        props = {o: self.proposals(rgb, K, o) for o in obj_ids}
+        t1 = time.perf_counter()
+        found = []
+        for o in obj_ids:
+            dets = self.verify(rgb, K, props[o])
+            dets = [d for d in dets if d.score >= self.cfg["score_threshold"]]
+            if dets:
+                keep = nms(np.array([d.bbox for d in dets]), np.array([d.score for d in dets]),
+                           self.cfg["nms_iou"], self.cfg["max_per_object"])
+                found += [dets[i] for i in keep]
+        self.timing = DetectorTiming(t1 - t0, time.perf_counter() - t1,
+                                     {o: len(p) for o, p in props.items()})
+        return sorted(found, key=lambda d: -d.score)
+
+
+def pad_to(rgb: np.ndarray, multiple: int) -> np.ndarray:
+    """``rgb`` padded with black at the right and bottom to a multiple of ``multiple`` px
+    (LINE-2D's response maps need sides divisible by its pyramid's T; boxes are unchanged)."""
+    h, w = rgb.shape[:2]
+    H, W = -(-h // multiple) * multiple, -(-w // multiple) * multiple
+    if (H, W) == (h, w):
+        return rgb
+    out = np.zeros((H, W, 3), rgb.dtype)
+    out[:h, :w] = rgb
+    return out
