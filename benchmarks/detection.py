@@ -40,6 +40,8 @@ def parse_args(argv=None):
     ap.add_argument("--split", nargs="+", required=True, help="BOP split folder(s)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--checkpoint", default="pretrained")
+    ap.add_argument("--cache-dir", help="box-cropped banks and LINE-2D templates (default: "
+                    "beside each bank)")
     ap.add_argument("--distance-mm", help="MIN,MAX (the detector's distance_mm)")
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--max-images", type=int, default=0, help="per scene (0: all)")
@@ -130,8 +132,9 @@ def run(args) -> dict:
     for b in args.bank:
         with Bank(b) as bank:
             objects |= set(bank.object_ids)
-    predictor = Predictor(args.checkpoint, args.bank, refine=False, progress=True)
-    det = Detector(predictor.est, args.bank, config=cfg)
+    predictor = Predictor(args.checkpoint, args.bank, refine=False, progress=True,
+                          cache_dir=args.cache_dir)
+    det = Detector(predictor.est, args.bank, config=cfg, cache_dir=args.cache_dir)
     per_obj = defaultdict(lambda: {"scores": [], "tp": [], "n_pos": 0, "top1": 0, "any": 0,
                                    "fp": 0, "images": 0})
     rows, times = [], []

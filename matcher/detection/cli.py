@@ -93,37 +93,23 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def _overlay(rgb: np.ndarray, found) -> np.ndarray:
-    import cv2
-
-    from matcher.prediction.overlay import COLOURS
-
-    img = np.ascontiguousarray(rgb.copy())
-    for i, d in enumerate(found):
-        c = COLOURS[i % len(COLOURS)]
-        x, y, w, h = (int(round(v)) for v in d.bbox)
-        cv2.rectangle(img, (x, y), (x + w - 1, y + h - 1), c, 2)
-        cv2.putText(img, f"obj {d.obj_id} {d.score:.2f}", (x, max(12, y - 4)),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1, cv2.LINE_AA)
-    return img
-
-
 def detect(args) -> tuple[Path, int]:
     from tqdm import tqdm
 
+    from matcher.data.bbox_banks import bbox_bank
     from matcher.data.images import read_rgb
     from matcher.detection.detector import Detector
-    from matcher.prediction.overlay import save_png
-    from matcher.prediction.predictor import Predictor
+    from matcher.detection.overlay import boxes_image, save_png
+    from matcher.engine.estimator import PoseEstimator
 
     out = Path(args.out)
     images, obj_ids = detection_images(args)
     cfg = detector_config(args)
     guard.check_report_out(out, args.overwrite, TOOL)
     ck = Checkpoint.resolve(args.checkpoint)
-    predictor = Predictor(ck, args.bank, cache_dir=args.cache_dir, progress=not args.quiet,
-                          refine=False)
-    detector = Detector(predictor.est, args.bank, config=cfg, cache_dir=args.cache_dir)
+    crops = [bbox_bank(b, ck.input_size, 1.0, args.cache_dir, not args.quiet) for b in args.bank]
+    estimator = PoseEstimator(ck, crops, progress=not args.quiet)
+    detector = Detector(estimator, args.bank, config=cfg, cache_dir=args.cache_dir)
     tmp = guard.start_report(out, TOOL)
     rows, times = [], []
     for im in tqdm(images, desc="detect", unit="image", disable=args.quiet):
@@ -139,7 +125,7 @@ def detect(args) -> tuple[Path, int]:
         if not args.no_overlays:
             (tmp / "overlays").mkdir(exist_ok=True)
             save_png(tmp / "overlays" / f"{im['scene_id']:06d}_{im['im_id']:06d}.png",
-                     _overlay(rgb, found))
+                     boxes_image(rgb, found))
     save_detections(tmp / "detections.json", rows)
     med = {k: float(np.median([t[k] for t in times])) for k in times[0]} if times else {}
     (tmp / "timing.json").write_text(json.dumps(

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from matcher.data.arguments import parse_K
 from matcher.data.images import read_hw
 from template_bank import Bank
 
@@ -82,8 +83,6 @@ def _bop_images(split: Path) -> list[dict]:
 
 def detection_images(args) -> tuple[list[dict], list[int]]:
     """Every image to search (path, K, ids) and the objects to detect, all checked."""
-    from matcher.prediction.inputs import PredictError, parse_K
-
     have = bank_objects(args.bank)
     obj_ids = sorted(have) if not args.obj_id else [int(o) for o in args.obj_id]
     missing = [o for o in obj_ids if o not in have]
@@ -92,10 +91,7 @@ def detection_images(args) -> tuple[list[dict], list[int]]:
     if args.bop:
         images = _bop_images(Path(args.bop))
     else:
-        try:
-            K = parse_K(args.K)
-        except PredictError as err:
-            raise DetectError(str(err)) from None
+        K = parse_K(args.K, DetectError)
         images = [{"path": Path(args.image), "K": K, "scene_id": args.scene_id,
                    "im_id": args.im_id, "what": "--image / --K"}]
     for im in images:  # sizes from the headers: nothing decoded yet

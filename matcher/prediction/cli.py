@@ -242,7 +242,8 @@ def _overlay_items(pred, det, predictor, meshes, args) -> dict:
 
 
 def _one_image(image: dict, predictor, args, tmp: Path, meshes: dict, detector=None):
-    from matcher.prediction.overlay import overlay_image, save_png
+    from matcher.detection.overlay import save_png
+    from matcher.prediction.overlay import overlay_image
     from matcher.prediction.results import ResultRow
 
     rgb = read_image(image["path"])

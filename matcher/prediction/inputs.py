@@ -11,10 +11,9 @@ problem raises ``PredictError`` naming the argument or file (exit 2 in the comma
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from matcher.data import arguments
 from matcher.data.images import read_hw, read_rgb
 from matcher.detection.bop_detections import Detection, load_detections
 
@@ -23,27 +22,14 @@ class PredictError(ValueError):
     """Bad input of matcher.predict; the message names the file or argument."""
 
 
-def _numbers(text: str, n: int, what: str) -> list[float]:
-    try:
-        values = [float(v) for v in str(text).replace(" ", "").split(",") if v != ""]
-    except ValueError:
-        raise PredictError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
-    if len(values) != n or not all(math.isfinite(v) for v in values):
-        raise PredictError(f"{what}: expected {n} finite comma-separated numbers, got {text!r}")
-    return values
-
-
 def parse_K(text: str) -> np.ndarray:
     """``--K fx,fy,cx,cy`` (px) -> (3, 3) float64 intrinsics."""
-    fx, fy, cx, cy = _numbers(text, 4, "--K fx,fy,cx,cy")
-    if fx <= 0 or fy <= 0:
-        raise PredictError(f"--K: focal lengths must be > 0, got fx={fx}, fy={fy}")
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return arguments.parse_K(text, PredictError)
 
 
 def parse_box(text: str) -> tuple[float, float, float, float]:
     """``--box x,y,w,h`` (px, BOP convention) -> a tuple of 4 floats."""
-    x, y, w, h = _numbers(text, 4, "--box x,y,w,h")
+    x, y, w, h = arguments.numbers(text, 4, "--box x,y,w,h", PredictError)
     return (x, y, w, h)
 
 

@@ -15,10 +15,9 @@ import cv2
 import numpy as np
 
 from matcher.data.raster import render_silhouette
+from matcher.detection.overlay import COLOURS, draw_box
 from posekit.bop.io import BopFormatError, PlyError, read_ply
 
-COLOURS = [(255, 64, 64), (64, 220, 64), (64, 160, 255), (255, 200, 0), (255, 0, 255),
-           (0, 255, 255)]
 UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 TILE = 128  # px, side of a crop / template tile
 
@@ -88,10 +87,7 @@ def overlay_image(rgb: np.ndarray, K: np.ndarray, items: list[dict]) -> np.ndarr
             _draw_contour(img, it["mesh"], K, it["R_m2c"], it["t_m2c"], colour)
         else:
             _draw_axes(img, K, it["R_m2c"], it["t_m2c"], it.get("diameter_mm", 100.0) / 2)
-        x, y, w, h = (int(round(v)) for v in it["box"])
-        cv2.rectangle(img, (x, y), (x + w - 1, y + h - 1), colour, 1)
-        cv2.putText(img, it["label"], (x, max(12, y - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                    colour, 1, cv2.LINE_AA)
+        draw_box(img, it["box"], it["label"], colour)
     tiles = [np.concatenate([_tile(it["crop"]), _tile(it["template"])], axis=1) for it in items]
     side = np.concatenate(tiles, axis=0) if tiles else np.zeros((0, 2 * TILE, 3), np.uint8)
     height = max(img.shape[0], side.shape[0])
@@ -99,9 +95,3 @@ def overlay_image(rgb: np.ndarray, K: np.ndarray, items: list[dict]) -> np.ndarr
     canvas[:img.shape[0], :img.shape[1]] = img
     canvas[:side.shape[0], img.shape[1]:] = side
     return canvas
-
-
-def save_png(path, img: np.ndarray) -> None:
-    from PIL import Image
-
-    Image.fromarray(img).save(path)
