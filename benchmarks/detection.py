@@ -162,7 +162,7 @@ def run(args) -> dict:
                      "gts": [[o, g["bbox_visib"], g["visib_fract"]] for o, g in gts],
                      "detections": [dict(obj_id=d.obj_id, bbox=list(d.bbox), score=d.score,
                                          line2d=d.line2d, sim_star=d.sim_star,
-                                         colour=d.colour, flag=f) for d, f in flags]})
+                                         edges=d.edges, flag=f) for d, f in flags]})
         counted = sum(1 for _, g in gts if g["visib_fract"] >= args.min_visib)
         print(f"{path.name} scene {sid}: {len(found)} detections, {times[-1]:.2f} s, "
               f"found {len(gt_rank)}/{counted}", flush=True)

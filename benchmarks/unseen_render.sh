@@ -16,6 +16,9 @@
 # side-by-side table.
 # Every scene set also comes as full frames (frames/, a BOP folder; see below).
 #   bash benchmarks/unseen_render.sh val|test|family-val [OUT]   (default OUT: out/unseen)
+# STAGES="frames t_l2_ip36" renders only those stages (what benchmarks/detection.py needs: the
+# full frames and the in-plane templates); the names are the files' (t_lm, q_aligned, frames,
+# q_frames_aligned, q_frames_box, q_box, t_l2_ip36, t_l2_ip36_bbox).
 # Needs pybullet and `pip install --no-deps robosuite==1.5.2` (the meshes only).
 set -euo pipefail
 SET=${1:?usage: unseen_render.sh val|test|family-val [OUT]}
@@ -38,19 +41,20 @@ HARD=(--set-query photo_pool=$POOL --set-query min_visib=0.15 --set-query occlud
 CLUTTER=(--set-query distractor_meshes=true)
 N=${NUM_QUERIES:-30}
 mkdir -p "$D"
-[ -f "$D/t_lm.h5" ] || python scripts/render.py "${M[@]}" --preset lm --resume --out "$D/t_lm.h5"
-[ -f "$D/q_aligned.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
+want() { [ -z "${STAGES:-}" ] || [[ " $STAGES " == *" $1 "* ]]; }
+want t_lm && [ ! -f "$D/t_lm.h5" ] && python scripts/render.py "${M[@]}" --preset lm --resume --out "$D/t_lm.h5"
+want q_aligned && [ ! -f "$D/q_aligned.h5" ] && python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
   --scene-seed "$((SEED + 3))" "${HARD[@]}" "${CLUTTER[@]}" --set-query inplane_max_deg=0 --resume \
   --out "$D/q_aligned.h5"
 # the same scenes as q_aligned (same seed), rendered whole by their source camera (640 x 480,
 # LINEMOD K) into a BOP folder and cropped by matcher.prepare, as a user's photos are:
 # q_frames_aligned (virtual box, up-aligned) and q_frames_box (the ground-truth box, any roll)
-[ -f "$D/frames/test/done" ] || { python scripts/render.py "${MF[@]}" --mode queries --full-frame \
+want frames && [ ! -f "$D/frames/test/done" ] && { python scripts/render.py "${MF[@]}" --mode queries --full-frame \
   --num-queries "$N" --scene-seed "$((SEED + 3))" "${HARD[@]}" "${CLUTTER[@]}" --resume \
   --out "$D/frames" && touch "$D/frames/test/done"; }
-[ -f "$D/q_frames_aligned.h5" ] || python -m matcher.prepare --dataset bop --root "$D/frames" \
+want q_frames_aligned && [ ! -f "$D/q_frames_aligned.h5" ] && python -m matcher.prepare --dataset bop --root "$D/frames" \
   --crop virtual --quiet --out "$D/q_frames_aligned.h5"
-[ -f "$D/q_frames_box.h5" ] || python -m matcher.prepare --dataset bop --root "$D/frames" \
+want q_frames_box && [ ! -f "$D/q_frames_box.h5" ] && python -m matcher.prepare --dataset bop --root "$D/frames" \
   --crop bbox --quiet --out "$D/q_frames_box.h5"
 # WORKBENCH=1: the same frames by another renderer (Blender's Workbench: studio shading, none
 # of the scene's lights), a renderer shift between the templates (Cycles) and the queries
@@ -74,12 +78,12 @@ if [ "$SET" = family-val ]; then
     --scene-seed 2 --set-query photo_pool=val --resume --out "$D/q_rolled.h5"
   echo "rendered: $D"; exit 0
 fi
-[ -f "$D/q_box.h5" ] || python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
+want q_box && [ ! -f "$D/q_box.h5" ] && python scripts/render.py "${M[@]}" --mode queries --num-queries "$N" \
   --scene-seed "$((SEED + 10))" "${HARD[@]}" "${CLUTTER[@]}" --set-query crop=bbox \
   --set-query inplane_max_deg=180 \
   --resume --out "$D/q_box.h5"
-[ -f "$D/t_l2_ip36.h5" ] || python scripts/render.py "${M[@]}" --preset custom --level 2 \
+want t_l2_ip36 && [ ! -f "$D/t_l2_ip36.h5" ] && python scripts/render.py "${M[@]}" --preset custom --level 2 \
   --hemisphere upper --inplane-steps 36 --resume --out "$D/t_l2_ip36.h5"
-[ -f "$D/t_l2_ip36.bbox.h5" ] || python -m matcher.recrop "$D/t_l2_ip36.h5" \
+want t_l2_ip36_bbox && [ ! -f "$D/t_l2_ip36.bbox.h5" ] && python -m matcher.recrop "$D/t_l2_ip36.h5" \
   "$D/t_l2_ip36.bbox.h5" --size 224 --scale 1.0 --quiet
 echo "rendered: $D"

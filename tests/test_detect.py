@@ -153,3 +153,14 @@ def test_line2d_templates_are_built_once_then_read_back(scene, tmp_path):
     assert cache_folder(scene["bank"], 1, 600.0, cfg, tmp_path) != folder
     assert cache_folder(scene["bank"], 1, 572.4, {**cfg, "distance_mm": [300.0, 900.0]},
                         tmp_path) != folder
+
+
+def test_without_cv2_linemod_the_command_names_the_package(scene, tmp_path, capsys,
+                                                           monkeypatch):
+    import types
+
+    monkeypatch.setitem(sys.modules, "cv2", types.SimpleNamespace(__version__="4.10.0"))
+    out = tmp_path / "o"
+    assert _detect(scene, out, "--image", str(scene["photo"])) == 2
+    assert "opencv-contrib-python-headless==4.10.0.84" in capsys.readouterr().err
+    assert not out.exists()

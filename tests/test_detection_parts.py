@@ -1,5 +1,5 @@
 """The parts of matcher.detection without a network: boxes and NMS (known answers and
-properties), LINE-2D's scales, the colour histogram, BOP detections read
+properties), LINE-2D's scales, BOP detections read
 back, and the error that names the OpenCV package."""
 
 import json
@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from matcher.detection.bop_detections import Detection, load_detections, save_detections
 from matcher.detection.boxes import iou, iou_matrix, nms
-from matcher.detection.line2d import colour_histogram, scales_for
+from matcher.detection.line2d import scales_for
 
 
 # ------------------------------------------------------------------ boxes
@@ -65,17 +65,6 @@ def test_scales_cover_the_distance_range_in_steps():
         scales_for(572.4, 448.0, 400.0, (600.0, 300.0), 1.2)
     with pytest.raises(ValueError, match="scale_step"):
         scales_for(572.4, 448.0, 400.0, (300.0, 600.0), 1.0)
-
-
-def test_colour_histogram_bins():
-    red = np.tile([[250, 10, 10]], (50, 1)).astype(np.uint8)
-    grey = np.tile([[128, 128, 128]], (50, 1)).astype(np.uint8)
-    h_red, h_grey = colour_histogram(red), colour_histogram(grey)
-    assert h_red.sum() == pytest.approx(1.0) and h_grey.sum() == pytest.approx(1.0)
-    assert h_red.argmax() < 24 <= h_grey.argmax()  # coloured vs grey bins
-    assert np.minimum(h_red, h_grey).sum() == 0.0
-    # brightness of a coloured surface is left out: a darker red is the same colour
-    assert np.minimum(colour_histogram((red * 0.5).astype(np.uint8)), h_red).sum() == 1.0
 
 
 def test_without_the_contrib_build_the_package_is_named(monkeypatch):

@@ -34,9 +34,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from matcher.data.crop_warp import CropSampler
 from matcher.detection.boxes import nms
-from matcher.detection.line2d import Line2DTemplates, Proposal
+from matcher.detection.line2d import Line2DTemplates, Proposal, gradient_magnitude
 from posekit.config_merge import merge_config
 from posekit.geometry.crops import bbox_crop
 
@@ -49,12 +48,11 @@ DEFAULTS = {
     "line2d_threshold": 75.0,  # LINE-2D similarity [0, 100] a proposal needs
     "line2d_T": [5, 8],  # px, LINE-2D's spreading per pyramid level (OpenCV's default LINE)
     "line2d_features": 63,  # gradient features per template (OpenCV's default)
-    "pool": 200,  # per object: the best LINE-2D boxes after NMS, ranked by colour
-    "colour_power": 1.0,  # weight of the colour agreement in that ranking
-    "proposals": 20,  # per object: the best of the pool, each verified by the pose search
+    "pool": 300,  # per object: the best LINE-2D boxes after NMS, re-ranked by edge agreement
+    "edge_weight": 0.2,  # rank = similarity / 100 + edge_weight * edge agreement ([-1, 1])
+    "proposals": 40,  # per object: the best of the pool, each verified by the pose search
     # -- verification and output
     "line2d_power": 1.0,  # weight of LINE-2D's similarity in the score
-    "score_colour_power": 0.0,  # weight of the colour agreement in the score
     "nms_iou": 0.5,  # boxes overlapping more are the same detection
     "score_threshold": 0.3,  # detections under it are dropped
     "max_per_object": 5,  # detections kept per object and image
@@ -71,7 +69,7 @@ class Detection2D:
     line2d: float  # LINE-2D similarity of the proposal, [0, 100]
     sim_star: float  # Sim* of the best template of the box crop, [0, 1]
     template: int  # that template's row in the estimator's search table
-    colour: float = 1.0  # colour agreement of the proposal, [0, 1] (line2d.colour_histogram)
+    edges: float = 0.0  # edge agreement of the proposal with its template, [-1, 1]
 
 
 @dataclass
@@ -126,17 +124,21 @@ class Detector:
         keep = nms(np.array([p.box for p in found]), np.array([p.similarity for p in found]),
                    self.cfg["nms_iou"], self.cfg["pool"])
         pool = [found[i] for i in keep]
-        colour = tpl.colour(rgb, pool)
-        rank = (np.array([p.similarity for p in pool]) / 100.0
-                * colour ** self.cfg["colour_power"])
+        edges = tpl.edge_agreement(gradient_magnitude(tpl.cv2, rgb), pool)
+        rank = np.array([p.similarity for p in pool]) / 100.0 + self.cfg["edge_weight"] * edges
         best = np.argsort(-rank, kind="stable")[:self.cfg["proposals"]]
-        return [replace(pool[i], colour=float(colour[i])) for i in best]
+        return [replace(pool[i], edges=float(edges[i])) for i in best]
 
     def _crops(self, rgb: np.ndarray, K: np.ndarray, boxes) -> np.ndarray:
+        """The box crops ``matcher.predict`` makes (``bbox_crop``: a scale and a shift, so an
+        affine warp; black outside the photo), (N, S, S, 3) uint8."""
+        import cv2
+
         out = np.empty((len(boxes), self.size, self.size, 3), np.uint8)
         for i, box in enumerate(boxes):
-            c = bbox_crop(K, np.asarray(box, np.float64), self.size, self.box_scale)
-            out[i] = CropSampler(c.H, self.size, rgb.shape[:2]).bilinear(rgb)
+            H = bbox_crop(K, np.asarray(box, np.float64), self.size, self.box_scale).H
+            out[i] = cv2.warpAffine(rgb, H[:2], (self.size, self.size), flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return out
 
     def verify(self, rgb: np.ndarray, K: np.ndarray, props: list[Proposal]
@@ -148,10 +150,9 @@ class Detector:
         out = []
         for p, f in zip(props, feats, strict=True):
             hyp = self.est.search(f, k=1, obj_id=p.obj_id)[0]
-            score = (hyp.score * (p.similarity / 100.0) ** self.cfg["line2d_power"]
-                     * p.colour ** self.cfg["score_colour_power"])
+            score = hyp.score * (p.similarity / 100.0) ** self.cfg["line2d_power"]
             out.append(Detection2D(p.obj_id, tuple(p.box), float(score), p.similarity,
-                                   float(hyp.score), int(hyp.template), p.colour))
+                                   float(hyp.score), int(hyp.template), p.edges))
         return out
 
     def detect(self, rgb: np.ndarray, K: np.ndarray, obj_ids=None) -> list[Detection2D]:

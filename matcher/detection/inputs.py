@@ -83,6 +83,12 @@ def _bop_images(split: Path) -> list[dict]:
 
 def detection_images(args) -> tuple[list[dict], list[int]]:
     """Every image to search (path, K, ids) and the objects to detect, all checked."""
+    from matcher.detection.line2d import linemod
+
+    try:  # OpenCV's contrib build, checked before any work
+        linemod()
+    except ImportError as err:
+        raise DetectError(str(err)) from None
     have = bank_objects(args.bank)
     obj_ids = sorted(have) if not args.obj_id else [int(o) for o in args.obj_id]
     missing = [o for o in obj_ids if o not in have]

@@ -38,7 +38,7 @@ import numpy as np
 from template_bank import Bank
 
 CONTRIB = "opencv-contrib-python-headless==4.10.0.84"
-COLOUR_POINTS = 256  # mask pixels per template kept for its colour histogram
+EDGE_POINTS = 256  # mask pixels per template whose gradient magnitude is kept
 
 
 def linemod():
@@ -67,7 +67,7 @@ class Proposal:
     scale: float
     template_id: int = -1  # the LINE-2D template (Line2DTemplates.meta)
     origin: tuple[int, int] = (0, 0)  # px, where the match put the template's feature box
-    colour: float = 1.0  # colour agreement with the template ([0, 1]; Line2DTemplates.colour)
+    edges: float = 0.0  # edge agreement with the template, [-1, 1] (Line2DTemplates)
 
 
 def scales_for(f_photo: float, f_tpl: float, z_tpl_mm: float, distance_mm, step: float
@@ -128,7 +128,7 @@ def cache_folder(bank_path, obj_id: int, f_photo: float, cfg: dict, cache_dir=No
 
     src = Path(bank_path)
     what = {"bank": source_stamp(src), "obj_id": int(obj_id), "f_photo": round(f_photo, 3),
-            **{k: cfg[k] for k in TEMPLATE_KEYS}, "format": 1}
+            **{k: cfg[k] for k in TEMPLATE_KEYS}, "format": 3}
     key = hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
     return (Path(cache_dir) if cache_dir else src.parent) / f"{src.stem}.line2d" / key
 
@@ -178,10 +178,10 @@ class Line2DTemplates:
         # the object's box relative to the features' box, which is what a match locates
         box = (xs.min() - feat_box[0], ys.min() - feat_box[1],
                xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
-        pick = np.linspace(0, len(xs) - 1, COLOUR_POINTS).astype(np.int64)
+        pick = np.linspace(0, len(xs) - 1, EDGE_POINTS).astype(np.int64)
         points = np.stack([xs[pick] - feat_box[0], ys[pick] - feat_box[1]], 1).astype(np.int32)
-        hist = colour_histogram(img[ys[pick], xs[pick]])
-        self.meta[tid] = (row, angle, scale, box, points, hist)
+        edges = gradient_magnitude(self.cv2, img)[ys[pick], xs[pick]]
+        self.meta[tid] = (row, angle, scale, box, points, edges)
 
     def _save(self, folder: Path) -> None:
         """Written to a temporary folder, then renamed: a reader never sees half a cache."""
@@ -193,7 +193,7 @@ class Line2DTemplates:
         cols = list(zip(*(self.meta[t] for t in ids), strict=True))
         np.savez(tmp / "meta.npz", template_id=np.array(ids), row=np.array(cols[0]),
                  angle=np.array(cols[1]), scale=np.array(cols[2]), box=np.array(cols[3]),
-                 points=np.stack(cols[4]), hist=np.stack(cols[5]))
+                 points=np.stack(cols[4]), edges=np.stack(cols[5]))
         try:
             tmp.rename(folder)
         except OSError:  # another process wrote it first: theirs is the same
@@ -205,7 +205,7 @@ class Line2DTemplates:
             for k, tid in enumerate(z["template_id"]):
                 self.meta[int(tid)] = (int(z["row"][k]), float(z["angle"][k]),
                                        float(z["scale"][k]), tuple(z["box"][k]),
-                                       z["points"][k], z["hist"][k])
+                                       z["points"][k], z["edges"][k])
 
     def __len__(self) -> int:
         return len(self.meta)
@@ -216,37 +216,27 @@ class Line2DTemplates:
         matches, _ = self.detector.match([bgr], float(threshold), [str(self.obj_id)])
         out = []
         for m in matches:
-            row, angle, scale, (dx, dy, w, h), _, _ = self.meta[m.template_id]
+            row, angle, scale, (dx, dy, w, h), *_ = self.meta[m.template_id]
             out.append(Proposal(self.obj_id, (float(m.x + dx), float(m.y + dy), float(w),
                                                   float(h)), float(m.similarity), row, angle,
                                 scale, m.template_id, (m.x, m.y)))
         return out
 
-    def colour(self, rgb: np.ndarray, props: list[Proposal]) -> np.ndarray:
-        """Per proposal, the intersection in [0, 1] of the colour histograms
-        (``colour_histogram``) of the template's pixels and of the photo's pixels under the
-        template's mask at the match: LINE-2D sees edges only, this sees the surface."""
-        h, w = rgb.shape[:2]
+    def edge_agreement(self, grad: np.ndarray, props: list[Proposal]) -> np.ndarray:
+        """Per proposal, the correlation in [-1, 1] of the gradient magnitudes of the template
+        and of the photo (``grad``: ``gradient_magnitude``) at the template's mask pixels."""
+        h, w = grad.shape
         out = np.zeros(len(props))
         for i, p in enumerate(props):
-            *_, points, hist = self.meta[p.template_id]
+            points, edges = self.meta[p.template_id][4:6]
             u = np.clip(points[:, 0] + p.origin[0], 0, w - 1)
             v = np.clip(points[:, 1] + p.origin[1], 0, h - 1)
-            out[i] = np.minimum(colour_histogram(rgb[v, u]), hist).sum()
+            a, b = edges - edges.mean(), grad[v, u] - grad[v, u].mean()
+            out[i] = float(a @ b / max(np.sqrt((a @ a) * (b @ b)), 1e-6))
         return out
 
 
-def colour_histogram(rgb: np.ndarray) -> np.ndarray:
-    """Normalised histogram of (N, 3) uint8 RGB pixels: 12 hues x 2 saturations for coloured
-    pixels, 4 grey levels for pixels of saturation under 0.2 (hue is meaningless there); the
-    value (brightness) of coloured pixels is left out, since lights change it most."""
-    x = rgb.astype(np.float32) / 255.0
-    mx, mn = x.max(1), x.min(1)
-    sat = np.where(mx > 0, (mx - mn) / np.maximum(mx, 1e-6), 0.0)
-    r, g, b = x[:, 0], x[:, 1], x[:, 2]
-    hue = np.degrees(np.arctan2(np.sqrt(3.0) * (g - b), 2 * r - g - b)) % 360.0
-    grey = sat < 0.2
-    bins = np.where(grey, 24 + np.minimum((mx * 4).astype(np.int64), 3),
-                    (hue // 30).astype(np.int64) * 2 + (sat >= 0.5))
-    hist = np.bincount(bins, minlength=28).astype(np.float64)
-    return hist / max(hist.sum(), 1.0)
+def gradient_magnitude(cv2, rgb: np.ndarray) -> np.ndarray:
+    """(H, W) float32 Sobel gradient magnitude of the image's grey levels (0-255 scale)."""
+    grey = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    return cv2.magnitude(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
