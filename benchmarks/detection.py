@@ -46,6 +46,8 @@ def parse_args(argv=None):
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--max-images", type=int, default=0, help="per scene (0: all)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--poses", action="store_true", help="also pose each counted ground truth "
+                    "end to end (its object's top detection, refined) and from its own box")
     return ap.parse_args(argv)
 
 
@@ -72,9 +74,10 @@ def _images(splits, objects: set[int], max_images: int):
                     break
                 gts = [(g.obj_id, _box_info(info, im_id, k)) for k, g in
                        enumerate(scene.gt[im_id]) if g.obj_id in objects]
+                poses = [g for g in scene.gt[im_id] if g.obj_id in objects]
                 if gts:
                     yield (str(split), sid, im_id, scene.rgb_path(im_id),
-                           np.asarray(scene.frame_camera(im_id).K), gts)
+                           np.asarray(scene.frame_camera(im_id).K), gts, poses)
 
 
 def _box_info(info: dict, im_id: int, k: int) -> dict:
@@ -132,13 +135,18 @@ def run(args) -> dict:
     for b in args.bank:
         with Bank(b) as bank:
             objects |= set(bank.object_ids)
-    predictor = Predictor(args.checkpoint, args.bank, refine=False, progress=True,
+    predictor = Predictor(args.checkpoint, args.bank, refine=args.poses, progress=True,
                           cache_dir=args.cache_dir)
+    sym = {}
+    for b in args.bank:
+        with Bank(b) as bank:
+            sym |= {o.obj_id: o.symmetry for o in bank.objects}
     det = Detector(predictor.est, args.bank, config=cfg, cache_dir=args.cache_dir)
     per_obj = defaultdict(lambda: {"scores": [], "tp": [], "n_pos": 0, "top1": 0, "any": 0,
                                    "fp": 0, "images": 0})
     rows, times = [], []
-    for split, sid, im_id, path, K, gts in _images(args.split, objects, args.max_images):
+    for split, sid, im_id, path, K, gts, gt_poses in _images(args.split, objects,
+                                                             args.max_images):
         rgb = read_rgb(path)
         targets = sorted({o for o, _ in gts})
         t0 = time.perf_counter()
@@ -158,15 +166,51 @@ def run(args) -> dict:
                 per_obj[d.obj_id]["scores"].append(d.score)
                 per_obj[d.obj_id]["tp"].append(flag)
                 per_obj[d.obj_id]["fp"] += flag == 0
+        pose_rows = _poses(predictor, rgb, K, found, gts, gt_poses, sym, args) \
+            if args.poses else []
         rows.append({"split": split, "scene_id": sid, "im_id": im_id, "time_s": times[-1],
+                     "poses": pose_rows,
                      "gts": [[o, g["bbox_visib"], g["visib_fract"]] for o, g in gts],
                      "detections": [dict(obj_id=d.obj_id, bbox=list(d.bbox), score=d.score,
                                          line2d=d.line2d, sim_star=d.sim_star,
-                                         edges=d.edges, flag=f) for d, f in flags]})
+                                         edges=d.edges, margin=d.margin,
+                                         flag=f) for d, f in flags]})
         counted = sum(1 for _, g in gts if g["visib_fract"] >= args.min_visib)
         print(f"{path.name} scene {sid}: {len(found)} detections, {times[-1]:.2f} s, "
               f"found {len(gt_rank)}/{counted}", flush=True)
     return _summary(per_obj, rows, times, det.cfg, args)
+
+
+def _poses(predictor, rgb, K, found, gts, gt_poses, sym, args) -> list[dict]:
+    """Per counted ground truth: the view error (deg, the paper's) of the refined pose of its
+    object's top detection, and of the pose from its own visible box."""
+    from posekit.geometry.pose_error import viewpoint_error_deg
+
+    out = []
+    for (obj, g), gt in zip(gts, gt_poses, strict=True):
+        if g["visib_fract"] < args.min_visib:
+            continue
+        row = {"obj_id": obj}
+        top = next((d for d in found if d.obj_id == obj), None)
+        for name, box in (("detected", top.bbox if top else None), ("gt_box", g["bbox_visib"])):
+            if box is None:
+                row[name] = None
+                continue
+            e = predictor.predict(rgb, K, box, obj_id=obj).estimates[0]
+            row[name] = float(viewpoint_error_deg(e.R_m2c, e.t_m2c, gt.R_m2c, gt.t_m2c,
+                                                  sym.get(obj)))
+        out.append(row)
+    return out
+
+
+def _pose_summary(rows) -> dict:
+    poses = [p for r in rows for p in r.get("poses", [])]
+    if not poses:
+        return {}
+    n = len(poses)
+    return {"instances": n, **{f"acc15_{k}": sum(1 for p in poses if p[k] is not None
+                                                 and p[k] < 15) / n
+                               for k in ("detected", "gt_box")}}
 
 
 def _summary(per_obj, rows, times, cfg, args) -> dict:
@@ -184,7 +228,8 @@ def _summary(per_obj, rows, times, cfg, args) -> dict:
              "mean_ap50": float(np.nanmean([v["ap50"] for v in objs.values()])) if objs else 0,
              "fp_per_image": sum(s["fp"] for s in per_obj.values()) / max(len(rows), 1),
              "median_time_s": float(np.median(times)) if times else 0.0, "images": len(rows)}
-    return {"total": total, "objects": objs, "config": cfg, "min_visib": args.min_visib,
+    return {"total": total, "objects": objs, "poses": _pose_summary(rows), "config": cfg,
+            "min_visib": args.min_visib,
             "banks": args.bank, "splits": args.split, "checkpoint": args.checkpoint,
             "images": rows}
 
@@ -199,6 +244,11 @@ def _markdown(res: dict) -> str:
              f"{t['median_time_s']:.2f} s per image (median)", "",
              "| object | GTs | top-1 recall | any recall | AP50 | FP / image |",
              "|---|---|---|---|---|---|"]
+    if res["poses"]:
+        p = res["poses"]
+        lines[1:1] = ["", f"End to end ({p['instances']} instances, refined poses): Acc15 "
+                      f"{100 * p['acc15_detected']:.1f} % from the top detection of each "
+                      f"object, {100 * p['acc15_gt_box']:.1f} % from the ground-truth boxes"]
     for o, v in res["objects"].items():
         lines.append(f"| {o} | {v['ground_truths']} | {100 * v['recall_top1']:.1f} % | "
                      f"{100 * v['recall_any']:.1f} % | {v['ap50']:.3f} | "

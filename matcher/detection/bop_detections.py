@@ -71,4 +71,5 @@ def save_detections(path, detections: list[Detection]) -> None:
              "category_id": int(d.obj_id), "bbox": [round(float(v), 2) for v in d.bbox],
              "score": round(float(d.score), 6), "time": round(float(d.time_s), 6)}
             for d in detections]
-    Path(path).write_text(json.dumps(rows, indent=0) + "\n")
+    body = ",\n".join(" " + json.dumps(r) for r in rows)  # one detection per line
+    Path(path).write_text(f"[\n{body}\n]\n" if rows else "[]\n")

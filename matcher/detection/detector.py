@@ -59,6 +59,9 @@ DEFAULTS = {
 }
 
 
+MARGIN_K = 10  # a true object matches some views far better than the others; clutter, all alike
+
+
 @dataclass(frozen=True)
 class Detection2D:
     """One detection: object, box ``(x, y, w, h)`` px, score in [0, 1] and its two parts."""
@@ -70,6 +73,7 @@ class Detection2D:
     sim_star: float  # Sim* of the best template of the box crop, [0, 1]
     template: int  # that template's row in the estimator's search table
     edges: float = 0.0  # edge agreement of the proposal with its template, [-1, 1]
+    margin: float = 0.0  # Sim* of the best template minus that of the MARGIN_K-th best
 
 
 @dataclass
@@ -149,10 +153,12 @@ class Detector:
         feats = self.est.features_many(self._crops(rgb, K, [p.box for p in props]))
         out = []
         for p, f in zip(props, feats, strict=True):
-            hyp = self.est.search(f, k=1, obj_id=p.obj_id)[0]
+            hyps = self.est.search(f, k=MARGIN_K, obj_id=p.obj_id)
+            hyp = hyps[0]
             score = hyp.score * (p.similarity / 100.0) ** self.cfg["line2d_power"]
             out.append(Detection2D(p.obj_id, tuple(p.box), float(score), p.similarity,
-                                   float(hyp.score), int(hyp.template), p.edges))
+                                   float(hyp.score), int(hyp.template), p.edges,
+                                   float(hyp.score - hyps[-1].score)))
         return out
 
     def detect(self, rgb: np.ndarray, K: np.ndarray, obj_ids=None) -> list[Detection2D]:
