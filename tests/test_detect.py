@@ -164,3 +164,16 @@ def test_without_cv2_linemod_the_command_names_the_package(scene, tmp_path, caps
     assert _detect(scene, out, "--image", str(scene["photo"])) == 2
     assert "opencv-contrib-python-headless==4.10.0.84" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_features_of_many_crops_equal_one_by_one(scene):
+    from matcher.data.bbox_banks import bbox_bank
+    from matcher.engine.estimator import PoseEstimator
+
+    est = PoseEstimator("pretrained", [bbox_bank(scene["bank"], 224, progress=False)])
+    crops = np.stack([np.asarray(Image.open(scene["photo"]))[i:i + 224, j:j + 224]
+                      for i, j in ((0, 0), (100, 200), (250, 400))])
+    many = est.features_many(crops)
+    one = np.stack([est.features(c) for c in crops])
+    assert many.shape == one.shape == (3, 1, *one.shape[2:])
+    assert np.abs(many - one).max() <= 1e-4 * np.abs(one).max()

@@ -78,6 +78,7 @@ class PoseEstimator:
         self.resize = resize
         self._box_cache: dict[int, np.ndarray] = {}
         self._refiner = None
+        self._forward = None  # the traced network of features_many, made at its first call
         self._obj_ids = sorted(int(o) for o in np.unique(self._engine.templates.obj))
 
     def features(self, crop_rgb: np.ndarray) -> np.ndarray:
@@ -94,23 +95,27 @@ class PoseEstimator:
             x = torch.cat([rotate_images(x, a) for a in self._engine.rotations])
             return model(x).float().cpu().numpy()
 
-    def features_many(self, crops: np.ndarray, batch: int = 16) -> np.ndarray:
+    def features_many(self, crops: np.ndarray) -> np.ndarray:
         """Float32 features ``(N, V, C, h, w)`` of crops ``(N, S, S, 3)`` uint8 RGB at the
-        model's input size, in batches of ``batch`` (one network call each)."""
+        model's input size: the network traced and frozen as ``matcher.index`` runs it
+        (``matcher.nets.inference``; the same features within 1e-5 relative, 1.5x faster on the
+        CPU), in its batches (2 at 224 px on the CPU)."""
+        from matcher.nets.inference import forward_batch, inference_forward
+
         crops = np.asarray(crops)
-        size = self._engine.model.input_size
+        engine = self._engine
+        size = engine.model.input_size
         if crops.ndim != 4 or crops.shape[1:] != (size, size, 3):
             raise ValueError(f"crops must be (N, {size}, {size}, 3) RGB, got {crops.shape}")
-        out = []
-        with torch.no_grad():
-            for i in range(0, len(crops), batch):
-                x = torch.stack([to_tensor(c) for c in crops[i:i + batch]]).to(
-                    self._engine.device)
-                v = len(self._engine.rotations)
-                x = torch.cat([rotate_images(x, a) for a in self._engine.rotations])
-                f = self._engine.model(x).float().cpu().numpy()
-                out.append(f.reshape(v, -1, *f.shape[1:]).swapaxes(0, 1))
-        return np.concatenate(out) if out else np.zeros((0,), np.float32)
+        if self._forward is None:
+            self._forward = inference_forward(engine.model, "float32", engine.device)
+        batch, v, out = forward_batch(size, engine.device), len(engine.rotations), []
+        for i in range(0, len(crops), batch):
+            x = torch.stack([to_tensor(c) for c in crops[i:i + batch]]).to(engine.device)
+            x = torch.cat([rotate_images(x, a) for a in engine.rotations])
+            f = self._forward(x).float().cpu().numpy()
+            out.append(f.reshape(v, -1, *f.shape[1:]).swapaxes(0, 1))
+        return np.concatenate(out) if out else np.zeros((0, v), np.float32)
 
     def template_box(self, row: int) -> np.ndarray:
         """Pixel-edge box (x, y, w, h) of template ``row``'s mask (``bbox_of_mask``), cached."""
