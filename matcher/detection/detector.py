@@ -42,7 +42,7 @@ from posekit.geometry.crops import bbox_crop
 DEFAULTS = {
     # -- LINE-2D proposals (matcher.detection.line2d)
     "view_level": 1,  # views on icosphere levels <= 1 (level 1: 30 deg apart)
-    "inplane_step_deg": 30.0,  # each view turned in the image plane every 30 deg
+    "inplane_step_deg": 15.0,  # each view turned in the image plane every 15 deg
     "distance_mm": [300.0, 1500.0],  # object distances the photos may show (sets the scales)
     "scale_step": 1.2,  # ratio between neighbouring template scales
     "line2d_threshold": 75.0,  # LINE-2D similarity [0, 100] a proposal needs
@@ -54,7 +54,7 @@ DEFAULTS = {
     # -- verification and output
     "line2d_power": 1.0,  # weight of LINE-2D's similarity in the score
     "nms_iou": 0.5,  # boxes overlapping more are the same detection
-    "score_threshold": 0.3,  # detections under it are dropped
+    "score_threshold": 0.4,  # detections under it are dropped
     "max_per_object": 5,  # detections kept per object and image
 }
 
