@@ -145,6 +145,8 @@ def test_line2d_templates_are_built_once_then_read_back(scene, tmp_path):
     assert (folder / "meta.npz").is_file() and (folder / "class_1.yml.gz").is_file()
     read = Line2DTemplates(scene["bank"], 1, 572.4, cfg, tmp_path)
     assert len(read) == len(built) > 100
+    # read once: every template's points are rows of one array (not a copy of it each)
+    assert len({id(m[4].base) for m in read.meta.values()}) == 1
     photo = np.asarray(Image.open(scene["photo"]))
     a, b = built.match(photo, 80.0), read.match(photo, 80.0)
     assert [(p.box, p.similarity, p.bank_row) for p in a[:50]] == \

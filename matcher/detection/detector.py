@@ -122,12 +122,11 @@ class Detector:
         """LINE-2D's best boxes of ``obj_id``, at most ``proposals`` after NMS."""
         f_photo = float(np.sqrt(K[0, 0] * K[1, 1]))
         tpl = self.line2d(self._bank_of(obj_id), obj_id, f_photo)
-        found = tpl.match(pad_to(rgb, 16), self.cfg["line2d_threshold"])
-        if not found:
+        arrays = tpl.matches(pad_to(rgb, 16), self.cfg["line2d_threshold"])
+        if not len(arrays[1]):
             return []
-        keep = nms(np.array([p.box for p in found]), np.array([p.similarity for p in found]),
-                   self.cfg["nms_iou"], self.cfg["pool"])
-        pool = [found[i] for i in keep]
+        keep = nms(arrays[0], arrays[1], self.cfg["nms_iou"], self.cfg["pool"])
+        pool = tpl.proposals(arrays, keep)
         edges = tpl.edge_agreement(gradient_magnitude(tpl.cv2, rgb), pool)
         rank = np.array([p.similarity for p in pool]) / 100.0 + self.cfg["edge_weight"] * edges
         best = np.argsort(-rank, kind="stable")[:self.cfg["proposals"]]

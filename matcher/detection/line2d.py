@@ -145,6 +145,7 @@ class Line2DTemplates:
         self.detector = lm.Detector([lm.ColorGradient_create(10.0, cfg["line2d_features"], 55.0)],
                                     list(cfg["line2d_T"]))
         self.meta: dict[int, tuple] = {}
+        self._boxes: np.ndarray | None = None  # (templates, 4) object boxes by template id
         folder = cache_folder(bank_path, obj_id, f_photo, cfg, cache_dir)
         if (folder / "meta.npz").is_file():
             self._load(folder)
@@ -201,26 +202,49 @@ class Line2DTemplates:
 
     def _load(self, folder: Path) -> None:
         self.detector.readClasses([str(self.obj_id)], str(folder / "class_%s.yml.gz"))
-        with np.load(folder / "meta.npz") as z:
-            for k, tid in enumerate(z["template_id"]):
-                self.meta[int(tid)] = (int(z["row"][k]), float(z["angle"][k]),
-                                       float(z["scale"][k]), tuple(z["box"][k]),
-                                       z["points"][k], z["edges"][k])
+        with np.load(folder / "meta.npz") as npz:
+            z = {k: npz[k] for k in npz.files}  # each npz[k] reads its whole array again
+        for k, tid in enumerate(z["template_id"]):
+            self.meta[int(tid)] = (int(z["row"][k]), float(z["angle"][k]), float(z["scale"][k]),
+                                   tuple(z["box"][k]), z["points"][k], z["edges"][k])
 
     def __len__(self) -> int:
         return len(self.meta)
 
+    def matches(self, rgb: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray,
+                                                                   np.ndarray, np.ndarray]:
+        """Every match above ``threshold`` as arrays, best first: boxes (N, 4) px, similarities
+        (N,) in [0, 100], template ids (N,), origins (N, 2) px (where the match put the
+        template's feature box). Arrays, because a cluttered photo gives 10^4-10^5 matches."""
+        bgr = np.ascontiguousarray(rgb[:, :, ::-1])
+        found, _ = self.detector.match([bgr], float(threshold), [str(self.obj_id)])
+        if not found:
+            return np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 2), np.int64)
+        raw = np.array([(m.x, m.y, m.similarity, m.template_id) for m in found], np.float64)
+        tid = raw[:, 3].astype(np.int64)
+        if self._boxes is None or len(self._boxes) != max(self.meta) + 1:
+            self._boxes = np.zeros((max(self.meta) + 1, 4))
+            for t, m in self.meta.items():
+                self._boxes[t] = m[3]
+        boxes = self._boxes[tid].copy()
+        boxes[:, :2] += raw[:, :2]
+        return boxes, raw[:, 2], tid, raw[:, :2].astype(np.int64)
+
+    def proposals(self, arrays, index) -> list[Proposal]:
+        """The matches ``index`` of :meth:`matches`'s ``arrays`` as :class:`Proposal`."""
+        boxes, sim, tid, origin = arrays
+        out = []
+        for i in index:
+            row, angle, scale = self.meta[int(tid[i])][:3]
+            out.append(Proposal(self.obj_id, tuple(float(v) for v in boxes[i]), float(sim[i]),
+                                row, angle, scale, int(tid[i]),
+                                (int(origin[i, 0]), int(origin[i, 1]))))
+        return out
+
     def match(self, rgb: np.ndarray, threshold: float) -> list[Proposal]:
         """Every match above ``threshold`` (similarity in [0, 100]), best first."""
-        bgr = np.ascontiguousarray(rgb[:, :, ::-1])
-        matches, _ = self.detector.match([bgr], float(threshold), [str(self.obj_id)])
-        out = []
-        for m in matches:
-            row, angle, scale, (dx, dy, w, h), *_ = self.meta[m.template_id]
-            out.append(Proposal(self.obj_id, (float(m.x + dx), float(m.y + dy), float(w),
-                                                  float(h)), float(m.similarity), row, angle,
-                                scale, m.template_id, (m.x, m.y)))
-        return out
+        arrays = self.matches(rgb, threshold)
+        return self.proposals(arrays, range(len(arrays[1])))
 
     def edge_agreement(self, grad: np.ndarray, props: list[Proposal]) -> np.ndarray:
         """Per proposal, the correlation in [-1, 1] of the gradient magnitudes of the template
