@@ -46,6 +46,8 @@ def parse_args(argv=None):
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--max-images", type=int, default=0, help="per scene (0: all)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--repeats", type=int, default=0, help="time the detection of every "
+                    "object of the banks on the first image this many times (medians)")
     ap.add_argument("--poses", action="store_true", help="also pose each counted ground truth "
                     "end to end (its object's top detection, refined) and from its own box")
     return ap.parse_args(argv)
@@ -178,7 +180,29 @@ def run(args) -> dict:
         counted = sum(1 for _, g in gts if g["visib_fract"] >= args.min_visib)
         print(f"{path.name} scene {sid}: {len(found)} detections, {times[-1]:.2f} s, "
               f"found {len(gt_rank)}/{counted}", flush=True)
-    return _summary(per_obj, rows, times, det.cfg, args)
+    res = _summary(per_obj, rows, times, det.cfg, args)
+    if args.repeats and rows:
+        res["timing"] = _timing(det, rows[0], sorted(objects), args.repeats)
+    return res
+
+
+def _timing(det, row: dict, obj_ids, repeats: int) -> dict:
+    """Every object of the banks searched in one image, ``repeats`` times after a warm-up."""
+    scene = BopScene(Path(row["split"]), row["scene_id"])
+    rgb = read_rgb(scene.rgb_path(row["im_id"]))
+    K = np.asarray(scene.frame_camera(row["im_id"]).K)
+    det.detect(rgb, K, obj_ids)
+    walls, parts = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        det.detect(rgb, K, obj_ids)
+        walls.append(time.perf_counter() - t0)
+        parts.append((det.timing.line2d_s, det.timing.verify_s))
+    return {"image": f"{row['split']} {row['scene_id']}/{row['im_id']}", "objects": obj_ids,
+            "templates": {o: int(len(det.est.templates.select([o]))) for o in obj_ids},
+            "repeats": repeats, "median_s": float(np.median(walls)),
+            "line2d_median_s": float(np.median([p[0] for p in parts])),
+            "verify_median_s": float(np.median([p[1] for p in parts]))}
 
 
 def _poses(predictor, rgb, K, found, gts, gt_poses, sym, args) -> list[dict]:
@@ -241,14 +265,20 @@ def _markdown(res: dict) -> str:
              f"visibility >= {res['min_visib']}: top-1 recall@0.5 {100 * t['recall_top1']:.1f} "
              f"+- {100 * se:.1f} %, any-kept recall {100 * t['recall_any']:.1f} %, mean AP50 "
              f"{t['mean_ap50']:.3f}, {t['fp_per_image']:.2f} false positives per image, "
-             f"{t['median_time_s']:.2f} s per image (median)", "",
-             "| object | GTs | top-1 recall | any recall | AP50 | FP / image |",
-             "|---|---|---|---|---|---|"]
+             f"{t['median_time_s']:.2f} s per image (median)", ""]
     if res["poses"]:
         p = res["poses"]
-        lines[1:1] = ["", f"End to end ({p['instances']} instances, refined poses): Acc15 "
-                      f"{100 * p['acc15_detected']:.1f} % from the top detection of each "
-                      f"object, {100 * p['acc15_gt_box']:.1f} % from the ground-truth boxes"]
+        lines += [f"End to end ({p['instances']} instances, refined poses): Acc15 "
+                  f"{100 * p['acc15_detected']:.1f} % from the top detection of each object, "
+                  f"{100 * p['acc15_gt_box']:.1f} % from the ground-truth boxes", ""]
+    if res.get("timing"):
+        tm = res["timing"]
+        lines += [f"Time per image ({tm['image']}, objects {tm['objects']} of "
+                  f"{list(tm['templates'].values())} templates searched together, median of "
+                  f"{tm['repeats']}): {tm['median_s']:.2f} s (LINE-2D {tm['line2d_median_s']:.2f}"
+                  f" s, verification {tm['verify_median_s']:.2f} s)", ""]
+    lines += ["| object | GTs | top-1 recall | any recall | AP50 | FP / image |",
+              "|---|---|---|---|---|---|"]
     for o, v in res["objects"].items():
         lines.append(f"| {o} | {v['ground_truths']} | {100 * v['recall_top1']:.1f} % | "
                      f"{100 * v['recall_any']:.1f} % | {v['ap50']:.3f} | "
