@@ -40,23 +40,22 @@ def check_K_fits(K: np.ndarray, hw: tuple[int, int], what: str) -> None:
                           f"{w}x{h} image: is K that of another image size?")
 
 
-def bank_objects(paths) -> set[int]:
+def bank_objects(paths, error: type[Exception] = DetectError) -> set[int]:
     """The objects of the template banks; a missing file, a query set or a bank whose first
-    template of an object has an empty mask (no silhouette to detect) is refused."""
+    template of an object has an empty mask (no silhouette to detect or to box-crop) is
+    refused with ``error`` (``matcher.predict`` passes its own)."""
     have = set()
     for p in paths:
         if not Path(p).is_file():
-            raise DetectError(f"--bank {p}: no such file")
+            raise error(f"--bank {p}: no such file")
         with Bank(p) as bank:
             if bank.kind != "templates":
-                raise DetectError(f"--bank {p}: holds {bank.kind}, not templates")
-            if "mask" not in bank.fields:
-                raise DetectError(f"--bank {p}: has no masks, which detection needs")
+                raise error(f"--bank {p}: holds {bank.kind}, not templates")
             for obj in bank.object_ids:
                 first = bank.rows_of(obj).start
                 if not bank.read("mask", slice(first, first + 1)).any():
-                    raise DetectError(f"--bank {p}: object {obj}: its templates' masks are "
-                                      f"empty; detection needs the silhouettes")
+                    raise error(f"--bank {p}: object {obj}: its templates' masks are empty; "
+                                f"detection and box crops need the silhouettes")
             have |= set(bank.object_ids)
     return have
 

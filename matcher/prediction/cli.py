@@ -43,6 +43,7 @@ import numpy as np
 
 from matcher import guard
 from matcher.detection.cli import add_detector_args, detector_config
+from matcher.detection.inputs import bank_objects
 from matcher.nets.checkpoint import Checkpoint, CheckpointError
 from matcher.prediction.inputs import (
     Detection,
@@ -124,18 +125,6 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 # ------------------------------------------------------------------ inputs, checked first
-def _bank_objects(paths) -> set[int]:
-    have = set()
-    for p in paths:
-        if not Path(p).is_file():
-            raise PredictError(f"--bank {p}: no such file")
-        with Bank(p) as bank:
-            if bank.kind != "templates":
-                raise PredictError(f"--bank {p}: holds {bank.kind}, not templates")
-            have |= {o.obj_id for o in bank.objects}
-    return have
-
-
 def _frame(split: Path, scene_id: int, im_id: int):
     from matcher.data.bop import BopScene
 
@@ -158,7 +147,7 @@ def scoring_of(args) -> Scoring | None:
 
 def plan(args) -> list[dict]:
     """Every image to process: path, K, scene / image ids and its detections (all checked)."""
-    have = _bank_objects(args.bank)
+    have = bank_objects(args.bank, PredictError)
     scoring_of(args)
     if detecting(args):
         return _detection_plan(args, have)
