@@ -30,7 +30,7 @@ chosen on the out-of-family validation frames (docs/detection.md).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -82,7 +82,6 @@ class DetectorTiming:
 
     line2d_s: float = 0.0
     verify_s: float = 0.0
-    counts: dict = field(default_factory=dict)
 
 
 class Detector:
@@ -177,8 +176,7 @@ class Detector:
                 keep = nms(np.array([d.bbox for d in dets]), np.array([d.score for d in dets]),
                            self.cfg["nms_iou"], self.cfg["max_per_object"])
                 found += [dets[i] for i in keep]
-        self.timing = DetectorTiming(t1 - t0, time.perf_counter() - t1,
-                                     {o: len(p) for o, p in props.items()})
+        self.timing = DetectorTiming(t1 - t0, time.perf_counter() - t1)
         return sorted(found, key=lambda d: -d.score)
 
 
