@@ -179,3 +179,27 @@ def test_features_of_many_crops_equal_one_by_one(scene):
     one = np.stack([est.features(c) for c in crops])
     assert many.shape == one.shape == (3, 1, *one.shape[2:])
     assert np.abs(many - one).max() <= 1e-4 * np.abs(one).max()
+
+
+def test_detect_is_the_selection_of_its_candidates(scene):
+    from matcher.data.bbox_banks import bbox_bank
+    from matcher.detection.detector import Detector
+    from matcher.engine.estimator import PoseEstimator
+
+    est = PoseEstimator("pretrained", [bbox_bank(scene["bank"], 224, progress=False)])
+    det = Detector(est, [scene["bank"]], config={"distance_mm": [450.0, 900.0]})
+    rgb = np.asarray(Image.open(scene["photo"]).convert("RGB"))
+    K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]])
+    cands = det.candidates(rgb, K)
+    assert {d.obj_id for d in cands} == {1, 2}
+    assert all(sum(d.obj_id == o for d in cands) <= det.cfg["proposals"] for o in (1, 2))
+    found = det.select(cands)
+    assert [d.bbox for d in found] == [d.bbox for d in det.detect(rgb, K)]
+    assert all(d.score >= det.cfg["score_threshold"] for d in found)
+    assert {id(d) for d in found} <= {id(d) for d in cands}
+    gaps = np.array([(d.view_gap_deg, d.inplane_gap_deg) for d in cands])
+    assert ((gaps >= 0) & (gaps <= 180)).all()
+    # the pasted view (turned by 0 deg) found by a template of its own view and angle
+    best = max((d for d in cands if d.obj_id == 1), key=lambda d: d.score)
+    assert iou(best.bbox, scene["box"]) >= 0.5
+    assert best.inplane_gap_deg <= 30.0
