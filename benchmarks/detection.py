@@ -54,8 +54,7 @@ def parse_args(argv=None):
     ap.add_argument("--repeats", type=int, default=0, help="time the detection of every "
                     "object of the banks on the first image this many times (medians)")
     ap.add_argument("--candidates", action="store_true", help="also keep every verified "
-                    "proposal of every image (obj_id, box, LINE-2D, Sim*, edges, margin, view and "
-                    "in-plane gaps)")
+                    "proposal of every image (obj_id, box, LINE-2D, Sim*, edges, margin)")
     ap.add_argument("--rescore", metavar="DETECTION_JSON", help="score the detections of an "
                     "earlier run again (its banks, splits and config) instead of detecting")
     ap.add_argument("--poses", action="store_true", help="also pose each counted ground truth "
@@ -134,8 +133,7 @@ def run(args) -> dict:
                                          edges=d.edges, margin=d.margin) for d in found]})
         if args.candidates:
             rows[-1]["candidates"] = [[d.obj_id, list(d.bbox), d.line2d, d.sim_star, d.edges,
-                                       d.margin, d.view_gap_deg, d.inplane_gap_deg]
-                                      for d in cands]
+                                       d.margin] for d in cands]
         _, gt_rank = match(rows[-1]["detections"], gts, args.min_visib, "bbox_obj")
         counted = sum(1 for g in gts if g[3] >= args.min_visib)
         print(f"{path.name} scene {sid}: {len(found)} detections, {dt:.2f} s, "

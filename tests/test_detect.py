@@ -197,9 +197,5 @@ def test_detect_is_the_selection_of_its_candidates(scene):
     assert [d.bbox for d in found] == [d.bbox for d in det.detect(rgb, K)]
     assert all(d.score >= det.cfg["score_threshold"] for d in found)
     assert {id(d) for d in found} <= {id(d) for d in cands}
-    gaps = np.array([(d.view_gap_deg, d.inplane_gap_deg) for d in cands])
-    assert ((gaps >= 0) & (gaps <= 180)).all()
-    # the pasted view (turned by 0 deg) found by a template of its own view and angle
     best = max((d for d in cands if d.obj_id == 1), key=lambda d: d.score)
     assert iou(best.bbox, scene["box"]) >= 0.5
-    assert best.inplane_gap_deg <= 30.0

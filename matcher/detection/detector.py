@@ -76,9 +76,6 @@ class Detection2D:
     template: int  # that template's row in the estimator's search table
     edges: float = 0.0  # edge agreement of the proposal with its template, [-1, 1]
     margin: float = 0.0  # Sim* of the best template minus that of the MARGIN_K-th best
-    view_gap_deg: float = 0.0  # between the viewing directions of the LINE-2D template's view
-    inplane_gap_deg: float = 0.0  # and of the verified template; and between their in-plane
-    # angles (LINE-2D's turn against the template's own angle), in [0, 180]
 
 
 @dataclass
@@ -103,7 +100,6 @@ class Detector:
         self.box_scale = float(box_scale)
         self.size = estimator.model.input_size
         self._line2d: dict[tuple[str, int, float], Line2DTemplates] = {}
-        self._rows: dict[tuple[int, int], int] | None = None  # (obj, bank row) -> table row
         self.timing = DetectorTiming()
 
     def line2d(self, bank: str, obj_id: int, f_photo: float) -> Line2DTemplates:
@@ -160,25 +156,10 @@ class Detector:
             hyps = self.est.search(f, k=MARGIN_K, obj_id=p.obj_id)
             hyp = hyps[0]
             score = hyp.score * (p.similarity / 100.0) ** self.cfg["line2d_power"]
-            view_gap, inplane_gap = self._gaps(p, int(hyp.template))
             out.append(Detection2D(p.obj_id, tuple(p.box), float(score), p.similarity,
                                    float(hyp.score), int(hyp.template), p.edges,
-                                   float(hyp.score - hyps[-1].score), view_gap, inplane_gap))
+                                   float(hyp.score - hyps[-1].score)))
         return out
-
-    def _gaps(self, p: Proposal, template: int) -> tuple[float, float]:
-        """How far the verified template's pose is from the LINE-2D template's (deg): the
-        angle between their viewing directions and between their in-plane angles."""
-        t = self.est.templates
-        if self._rows is None:
-            pairs = zip(t.obj.tolist(), t.row.tolist(), strict=True)
-            self._rows = {pair: i for i, pair in enumerate(pairs)}
-        src = self._rows.get((p.obj_id, p.bank_row))
-        if src is None:
-            return float("nan"), float("nan")
-        cos = float(np.clip(t.view_dir[src] @ t.view_dir[template], -1.0, 1.0))
-        turn = (p.inplane_deg - t.inplane_deg[template]) % 360.0
-        return float(np.degrees(np.arccos(cos))), float(min(turn, 360.0 - turn))
 
     def candidates(self, rgb: np.ndarray, K: np.ndarray, obj_ids=None) -> list[Detection2D]:
         """Every verified proposal of ``obj_ids`` (default: every object of the banks), before
@@ -195,21 +176,26 @@ class Detector:
         return out
 
     def select(self, candidates: list[Detection2D]) -> list[Detection2D]:
-        """The detections among ``candidates``: over the threshold, suppressed per object, at
-        most ``max_per_object`` each, best first."""
-        found = []
-        for o in sorted({d.obj_id for d in candidates}):
-            dets = [d for d in candidates
-                    if d.obj_id == o and d.score >= self.cfg["score_threshold"]]
-            if dets:
-                keep = nms(np.array([d.bbox for d in dets]), np.array([d.score for d in dets]),
-                           self.cfg["nms_iou"], self.cfg["max_per_object"])
-                found += [dets[i] for i in keep]
-        return sorted(found, key=lambda d: -d.score)
+        """The detections among ``candidates`` under this detector's config (``select``)."""
+        return select(candidates, self.cfg)
 
     def detect(self, rgb: np.ndarray, K: np.ndarray, obj_ids=None) -> list[Detection2D]:
         """Detections of ``obj_ids`` (default: every object of the banks), best first."""
         return self.select(self.candidates(rgb, K, obj_ids))
+
+
+def select(candidates: list[Detection2D], cfg: dict) -> list[Detection2D]:
+    """The detections among ``candidates``: scores of at least ``cfg["score_threshold"]``,
+    suppressed per object at ``cfg["nms_iou"]``, at most ``cfg["max_per_object"]`` each, best
+    first."""
+    found = []
+    for o in sorted({d.obj_id for d in candidates}):
+        dets = [d for d in candidates if d.obj_id == o and d.score >= cfg["score_threshold"]]
+        if dets:
+            keep = nms(np.array([d.bbox for d in dets]), np.array([d.score for d in dets]),
+                       cfg["nms_iou"], cfg["max_per_object"])
+            found += [dets[i] for i in keep]
+    return sorted(found, key=lambda d: -d.score)
 
 
 def pad_to(rgb: np.ndarray, multiple: int) -> np.ndarray:
