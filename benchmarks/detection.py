@@ -62,6 +62,8 @@ def parse_args(argv=None):
     args = ap.parse_args(argv)
     if not args.rescore and not (args.bank and args.split):
         ap.error("--bank and --split are required (or --rescore)")
+    if args.rescore and not Path(args.rescore).is_file():
+        ap.error(f"--rescore {args.rescore}: no such file")
     return args
 
 

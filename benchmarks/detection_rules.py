@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from detection_scoring import score
 
@@ -57,7 +58,10 @@ def main(argv=None) -> int:
     ap.add_argument("--proposals", default="40,100", help="N,N,...: proposals verified")
     ap.add_argument("--rules", default="", help="names of RULES, comma-separated (default all)")
     args = ap.parse_args(argv)
-    res = json.loads(open(args.detection_json).read())
+    try:
+        res = json.loads(Path(args.detection_json).read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise SystemExit(f"{args.detection_json}: not a detection.json ({err})") from err
     if not res["images"] or "candidates" not in res["images"][0]:
         raise SystemExit(f"{args.detection_json}: no candidates (run detection.py --candidates)")
     names = [s for s in args.rules.split(",") if s] or list(RULES)
