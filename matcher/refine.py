@@ -63,6 +63,13 @@ DEFAULTS: dict = {
     "depth": "box",  # t_z of the refined pose: "pnp", or "box" (the coarse projective t_z,
     # the direction of t from PnP: PnP's depth is the least constrained of its six numbers;
     # chosen on the out-of-family validation scenes: AR_MSSD 0.456 against 0.428)
+    "featuremetric": 0,  # Levenberg-Marquardt steps (at most) of the featuremetric stage
+    # after PnP (matcher.featuremetric; 0: none)
+    "fm_depth": False,  # True: that stage moves the depth too
+    "fm_robust": 0.5,  # its Cauchy scale of the dissimilarity 1 - cos
+    "fm_templates": 3,  # templates nearest the refined pose whose points it aligns
+    "fm_select": "inliers",  # the hypothesis kept: "inliers" (PnP's most), or "cost" (each
+    # supported one through the featuremetric stage, the least cost kept)
 }
 DEPTHS = ("pnp", "box")
 _SOLVERS = {"iterative": 0, "epnp": 1, "ap3p": 5}  # cv2.SOLVEPNP_ITERATIVE / EPNP / AP3P
@@ -114,6 +121,10 @@ def make_config(overrides: dict | None = None) -> dict:
     if cfg["ransac_solver"] not in _SOLVERS:
         raise ValueError(f"refine config ransac_solver must be one of {sorted(_SOLVERS)}, not "
                          f"{cfg['ransac_solver']!r}")
+    if cfg["fm_select"] not in ("inliers", "cost") or (cfg["fm_select"] == "cost" and
+                                                       cfg["featuremetric"] <= 0):
+        raise ValueError(f"refine config fm_select must be 'inliers' or 'cost' (the latter "
+                         f"with featuremetric > 0), not {cfg['fm_select']!r}")
     if cfg["depth"] not in DEPTHS:
         raise ValueError(f"refine config depth must be one of {DEPTHS}, not {cfg['depth']!r}")
     if cfg["top_k"] < 1 or cfg["min_inliers"] < 4 or cfg["reproj_px"] <= 0 or \
@@ -255,13 +266,33 @@ class Refiner:
         """The template of ``row``'s object nearest the pose: by rotation (in-plane included)
         when the object has in-plane variants, else by viewing direction (features are not
         invariant to the in-plane angle; a bank without variants has one per view)."""
+        return self.nearest_templates(row, R, t, 1)[0]
+
+    def nearest_templates(self, row: int, R: np.ndarray, t: np.ndarray, n: int) -> list[int]:
+        """The ``n`` templates of ``row``'s object nearest the pose, nearest first."""
         from posekit.geometry.pose_error import view_dir_from_pose
 
         tt = self.templates
         rows = np.flatnonzero(tt.obj == tt.obj[row])
         if len(np.unique(tt.inplane_deg[rows])) > 1:  # max trace(R_t^T R): least geodesic
-            return int(rows[np.argmax(np.einsum("nij,ij->n", tt.R_m2c[rows], R))])
-        return int(rows[np.argmax(tt.view_dir[rows] @ view_dir_from_pose(R, t))])
+            score = np.einsum("nij,ij->n", tt.R_m2c[rows], R)
+        else:
+            score = tt.view_dir[rows] @ view_dir_from_pose(R, t)
+        return [int(r) for r in rows[np.argsort(-score, kind="stable")[:max(1, int(n))]]]
+
+    def featuremetric(self, qmap, K, row: int, R, t) -> tuple[np.ndarray, np.ndarray, float]:
+        """The pose (R, t) moved by the featuremetric stage (``matcher.featuremetric``) on the
+        points of the ``fm_templates`` templates nearest it, and its final cost."""
+        from matcher.featuremetric import align
+
+        parts = [self._template(r) for r in
+                 self.nearest_templates(row, R, t, self.cfg["fm_templates"])]
+        feats = np.concatenate([p[0] for p in parts])
+        X_m = np.concatenate([p[1] for p in parts])
+        R1, t1, _, cost = align(qmap, K, R, t, feats, X_m, parts[0][2], {
+            "iterations": self.cfg["featuremetric"], "depth": self.cfg["fm_depth"],
+            "robust": self.cfg["fm_robust"]})
+        return R1, t1, cost
 
     def refine_one(self, qmap, K, row: int, R0, t0, check_change: bool = True,
                    ransac: bool = True):
@@ -289,28 +320,41 @@ class Refiner:
         if not hypotheses:
             raise ValueError("refine: no hypothesis given")
         qmap = self.feature_map(crop_rgb) if query_map is None else query_map
-        best, origin = None, 0
+        cands = []  # (row, R, t, inliers, hypothesis index) of the supported hypotheses
         for index, (row, R0, t0) in enumerate(hypotheses):
             if t0 is None or not np.all(np.isfinite(t0)):
                 continue
             out = self.refine_one(qmap, K_crop, row, R0, t0)
-            if out is not None and (best is None or out[2] > best[3]):
+            if out is not None:
                 t_ref = out[1]
                 if self.cfg["depth"] == "box":  # keep PnP's direction, the box's depth
                     t_ref = t_ref * (float(np.asarray(t0).reshape(3)[2]) / t_ref[2])
-                best, origin = (int(row), out[0], t_ref, out[2]), index
-        for _ in range(int(self.cfg["reseed"]) if best is not None else 0):
+                cands.append((int(row), out[0], t_ref, out[2], index))
+        if not cands:
+            row, R0, t0 = hypotheses[0]
+            t0 = np.full(3, np.nan) if t0 is None else np.asarray(t0, np.float64)
+            return Refined(np.asarray(R0, np.float64), t0, int(row), 0, True)
+        if self.cfg["fm_select"] == "inliers":  # the first of the most inliers
+            cands = [max(cands, key=lambda c: c[3])]
+        done = [self._finish(qmap, K_crop, *c[:4]) + (c[4],) for c in cands]
+        best = min(done, key=lambda d: d[4])  # the least featuremetric cost (one if inliers)
+        return Refined(best[1], best[2], best[0], best[3], False, best[5])
+
+    def _finish(self, qmap, K, row: int, R, t, inliers: int) -> tuple:
+        """(row, R, t, inliers, featuremetric cost) of a supported hypothesis after the reseed
+        rounds and the featuremetric stage (cost 0.0 without it)."""
+        best = (row, R, t, inliers)
+        for _ in range(int(self.cfg["reseed"])):
             row = self.nearest_template(best[0], best[1], best[2])
             if row == best[0]:
                 break
-            out = self.refine_one(qmap, K_crop, row, best[1], best[2], check_change=False,
+            out = self.refine_one(qmap, K, row, best[1], best[2], check_change=False,
                                   ransac=False)
             if out is None or out[2] < best[3]:
                 break
             best = (row, out[0], out[1] if self.cfg["depth"] == "pnp" else
                     out[1] * (best[2][2] / out[1][2]), out[2])
-        if best is None:
-            row, R0, t0 = hypotheses[0]
-            t0 = np.full(3, np.nan) if t0 is None else np.asarray(t0, np.float64)
-            return Refined(np.asarray(R0, np.float64), t0, int(row), 0, True)
-        return Refined(best[1], best[2], best[0], best[3], False, origin)
+        if self.cfg["featuremetric"] <= 0:
+            return best + (0.0,)
+        R1, t1, cost = self.featuremetric(qmap, K, best[0], best[1], best[2])
+        return (best[0], R1, t1, best[3], cost)
