@@ -15,9 +15,14 @@ For each hypothesis (a template row with a coarse pose of the query crop):
    (query px), kept when no other point claims that cell with a higher similarity.
 3. ``cv2.solvePnPRansac`` (the current pose as the guess, ``reproj_px`` inlier threshold),
    then ``cv2.solvePnPRefineLM`` on the inliers, gives the next pose.
-The hypothesis with the most inliers wins. With fewer than ``min_inliers`` in every hypothesis,
-or a refined rotation further than ``max_change_deg`` from its coarse one, the first coarse
-pose is returned and ``fallback`` is set.
+The hypothesis with the most inliers wins, and ``reseed`` rounds re-run steps 2-3 from the
+template nearest its pose. Then the featuremetric stage (``matcher.featuremetric``,
+``featuremetric`` steps, ``fm_rounds`` rounds) aligns the points and features of the
+``fm_templates`` templates nearest the pose with the query's map by Levenberg-Marquardt, depth
+included (``fm_depth``). With ``fm_select="cost"`` every distinct supported hypothesis goes
+through it and the least cost wins instead. With fewer than ``min_inliers`` in every
+hypothesis, or a refined rotation further than ``max_change_deg`` from its coarse one, the first
+coarse pose is returned and ``fallback`` is set.
 
 Features (``level``; ``"auto"``: s4 with an EfficientNet-Lite trunk, else head): ``"s4"``,
 the trunk's stride-4 map (EfficientNet-Lite block 2, 24
@@ -25,9 +30,8 @@ channels; ImageNet weights, frozen in every shipped model), sharper than the sea
 cells; ``"s8"`` the trunk's stride-8 map; ``"head"`` the model's own output (any network).
 Inputs: ``crop_rgb`` uint8 (H, W, 3) RGB at the model's input size, ``K_crop`` (3, 3) px;
 poses ``R_m2c`` (3, 3), ``t_m2c`` (3,) mm, object to crop camera (OpenCV).
-Deviation from FoundPose: no featuremetric refinement stage and no rendering of the refined
-pose; templates stand in for renders, so the template nearest to the coarse pose gives the
-3D points.
+Deviation from FoundPose: no rendering of the refined pose; templates stand in for renders, so
+the templates nearest to the pose give the 3D points of PnP and of the featuremetric stage.
 """
 
 from __future__ import annotations
@@ -47,9 +51,8 @@ DEFAULTS: dict = {
     # output), "auto": s4 for an EfficientNet-Lite trunk (every shipped model), else head
     "radii_px": [16.0, 8.0],  # guided matching rounds: search radius around each projection
     "reproj_px": 4.0,  # RANSAC inlier threshold, query px
-    "iterations": 200,  # RANSAC iterations (first round); on the validation scenes 100 gave
-    # 51.1 against 49.6 % Acc15 but lower AR_MSSD / AR_MSPD (0.470 / 0.280 against 0.475 /
-    # 0.292) for 0.75x the time
+    "iterations": 100,  # RANSAC iterations (first round); on the validation scenes 200 gave
+    # AR 0.489 against 0.487 with the featuremetric stage, for about 20 ms more per query
     "ransac_solver": "iterative",  # minimal solver of RANSAC: "iterative" (from the guess),
     # "epnp", "ap3p" (faster, worse on the validation scenes: 48.1 % Acc15)
     "min_inliers": 12,  # fewer in every hypothesis: the coarse pose is kept (a fallback)
@@ -63,13 +66,21 @@ DEFAULTS: dict = {
     "depth": "box",  # t_z of the refined pose: "pnp", or "box" (the coarse projective t_z,
     # the direction of t from PnP: PnP's depth is the least constrained of its six numbers;
     # chosen on the out-of-family validation scenes: AR_MSSD 0.456 against 0.428)
-    "featuremetric": 0,  # Levenberg-Marquardt steps (at most) of the featuremetric stage
-    # after PnP (matcher.featuremetric; 0: none)
-    "fm_depth": False,  # True: that stage moves the depth too
+    "featuremetric": 15,  # Levenberg-Marquardt steps (at most) of the featuremetric stage
+    # after PnP (matcher.featuremetric; 0: none); on the validation scenes 8 / 30 steps gave
+    # AR 0.480 / 0.481 against 0.497 (with fm_select "cost")
+    "fm_depth": True,  # True: that stage moves the depth too (the box's depth is PnP's
+    # start; on the validation scenes AR 0.489 against 0.461, median translation error 8.0
+    # against 10.4 mm)
     "fm_robust": 0.5,  # its Cauchy scale of the dissimilarity 1 - cos
+    "fm_rounds": 2,  # rounds of that stage, each on the templates nearest its start (on the
+    # validation scenes 2 gave AR 0.492 against 0.483, median rotation error 7.6 against 8.5
+    # deg, for about 45 ms more per query)
     "fm_templates": 3,  # templates nearest the refined pose whose points it aligns
     "fm_select": "inliers",  # the hypothesis kept: "inliers" (PnP's most), or "cost" (each
     # supported one through the featuremetric stage, the least cost kept)
+    "fm_merge_deg": 3.0,  # under "cost": hypotheses PnP brought within this rotation of one
+    # with more inliers (same object) are not aligned again
 }
 DEPTHS = ("pnp", "box")
 _SOLVERS = {"iterative": 0, "epnp": 1, "ap3p": 5}  # cv2.SOLVEPNP_ITERATIVE / EPNP / AP3P
@@ -121,6 +132,9 @@ def make_config(overrides: dict | None = None) -> dict:
     if cfg["ransac_solver"] not in _SOLVERS:
         raise ValueError(f"refine config ransac_solver must be one of {sorted(_SOLVERS)}, not "
                          f"{cfg['ransac_solver']!r}")
+    if cfg["featuremetric"] < 0 or cfg["fm_rounds"] < 1 or cfg["fm_templates"] < 1:
+        raise ValueError(f"refine config: featuremetric >= 0, fm_rounds >= 1 and fm_templates "
+                         f">= 1 are required, got {cfg}")
     if cfg["fm_select"] not in ("inliers", "cost") or (cfg["fm_select"] == "cost" and
                                                        cfg["featuremetric"] <= 0):
         raise ValueError(f"refine config fm_select must be 'inliers' or 'cost' (the latter "
@@ -336,9 +350,22 @@ class Refiner:
             return Refined(np.asarray(R0, np.float64), t0, int(row), 0, True)
         if self.cfg["fm_select"] == "inliers":  # the first of the most inliers
             cands = [max(cands, key=lambda c: c[3])]
+        else:
+            cands = self._distinct(cands)
         done = [self._finish(qmap, K_crop, *c[:4]) + (c[4],) for c in cands]
         best = min(done, key=lambda d: d[4])  # the least featuremetric cost (one if inliers)
         return Refined(best[1], best[2], best[0], best[3], False, best[5])
+
+    def _distinct(self, cands: list) -> list:
+        """The candidates, most inliers first, less those whose object and rotation (within
+        ``fm_merge_deg``) repeat one with more inliers: PnP often brings neighbouring templates
+        to one pose, and the featuremetric stage would repeat its work."""
+        kept = []
+        for c in sorted(cands, key=lambda c: -c[3]):
+            if all(self.templates.obj[c[0]] != self.templates.obj[k[0]] or
+                   float(geodesic_deg(c[1], k[1])) > self.cfg["fm_merge_deg"] for k in kept):
+                kept.append(c)
+        return kept
 
     def _finish(self, qmap, K, row: int, R, t, inliers: int) -> tuple:
         """(row, R, t, inliers, featuremetric cost) of a supported hypothesis after the reseed
@@ -356,5 +383,7 @@ class Refiner:
                     out[1] * (best[2][2] / out[1][2]), out[2])
         if self.cfg["featuremetric"] <= 0:
             return best + (0.0,)
-        R1, t1, cost = self.featuremetric(qmap, K, best[0], best[1], best[2])
+        R1, t1 = best[1], best[2]
+        for _ in range(int(self.cfg["fm_rounds"])):  # the nearest templates anew each round
+            R1, t1, cost = self.featuremetric(qmap, K, best[0], R1, t1)
         return (best[0], R1, t1, best[3], cost)

@@ -63,7 +63,7 @@ def test_neighbours_pose_is_refined_to_the_templates_own(refiner):
     answer: that template's pose) for most views; views near the pole are left out (their
     neighbours differ mostly by the in-plane angle the templates do not carry)."""
     t = refiner.templates
-    before, after, home = [], [], []
+    before, after, home, depth_ratio = [], [], [], []
     for j in np.flatnonzero(t.view_dir[:, 2] <= 0.8):
         i = _neighbour(t, j)
         R0, t0 = _coarse(t, i, j)
@@ -73,16 +73,20 @@ def test_neighbours_pose_is_refined_to_the_templates_own(refiner):
         before.append(float(geodesic_deg(R0, t.R_m2c[j])))
         after.append(float(geodesic_deg(res.R_m2c, t.R_m2c[j])))
         home.append(res.row == j)
-        if res.row == j:  # matched against its own image: the pose itself; the depth is
-            # the coarse box's (config depth="box"), the direction PnP's
-            assert after[-1] < 1.0
+        if res.row == j:  # matched against its own image: the pose itself, within the pull
+            # of the neighbouring templates the featuremetric stage aligns as well (their
+            # features saw the points from 15-23 deg away; measured: at most 1.2 deg)
+            assert after[-1] < 1.5
             t_dir = res.t_m2c / np.linalg.norm(res.t_m2c)
-            assert np.linalg.norm(t_dir - t.t_m2c[j] / np.linalg.norm(t.t_m2c[j])) < 1e-3
-            assert abs(res.t_m2c[2] / t.t_m2c[j][2] - 1) < 0.15
+            assert np.linalg.norm(t_dir - t.t_m2c[j] / np.linalg.norm(t.t_m2c[j])) < 4e-3
+            depth_ratio.append(res.t_m2c[2] / t.t_m2c[j][2])
     assert len(before) > 20 and min(before) > 10, before
     # measured on 2026-12-24: 2 in 3 views land home; the median error falls from 17.9 to 0
     assert np.mean(home) >= 0.5, (before, after)
     assert np.median(after) < 0.4 * np.median(before), (before, after)
+    # the featuremetric stage moves the depth too (fm_depth): within 1 % of the truth
+    # (measured: at most 0.84 %), where the box's depth alone allowed 15 %
+    assert np.abs(np.array(depth_ratio) - 1).max() < 0.02, depth_ratio
 
 
 @needs_bpy
@@ -108,7 +112,10 @@ def test_no_supported_hypothesis_falls_back_to_the_first_coarse_pose(refiner):
 
 @pytest.mark.parametrize("over, match", [({"levle": "s4"}, "levle"), ({"level": "s2"}, "level"),
                                           ({"top_k": 0}, "top_k"), ({"radii_px": []}, "radii"),
-                                          ({"depth": "lidar"}, "depth")])
+                                          ({"depth": "lidar"}, "depth"),
+                                          ({"fm_select": "best"}, "fm_select"),
+                                          ({"featuremetric": 0, "fm_select": "cost"},
+                                           "fm_select"), ({"fm_rounds": 0}, "fm_rounds")])
 def test_bad_configs_are_refused_by_name(over, match):
     with pytest.raises(ValueError, match=match):
         make_config(over)
