@@ -51,8 +51,10 @@ DEFAULTS: dict = {
     # output), "auto": s4 for an EfficientNet-Lite trunk (every shipped model), else head
     "radii_px": [16.0, 8.0],  # guided matching rounds: search radius around each projection
     "reproj_px": 4.0,  # RANSAC inlier threshold, query px
-    "iterations": 100,  # RANSAC iterations (first round); on the validation scenes 200 gave
-    # AR 0.489 against 0.487 with the featuremetric stage, for about 20 ms more per query
+    "iterations": 200,  # RANSAC iterations (first round). 100 tie on the validation scenes
+    # (AR 0.492 against 0.490 with the featuremetric stage) but flip 17 + 17 of their queries
+    # across Acc15's threshold: a coin toss per query; on the LINEMOD-protocol scenes they
+    # cost 3-4 points of Acc15
     "ransac_solver": "iterative",  # minimal solver of RANSAC: "iterative" (from the guess),
     # "epnp", "ap3p" (faster, worse on the validation scenes: 48.1 % Acc15)
     "min_inliers": 12,  # fewer in every hypothesis: the coarse pose is kept (a fallback)
@@ -77,6 +79,9 @@ DEFAULTS: dict = {
     # validation scenes 2 gave AR 0.492 against 0.483, median rotation error 7.6 against 8.5
     # deg, for about 45 ms more per query)
     "fm_templates": 3,  # templates nearest the refined pose whose points it aligns
+    "fm_points": 600,  # points it aligns at most (evenly spread over those templates' cells)
+    "fm_min_cells": 16,  # maps with fewer cells a side skip that stage (a 32 px input's
+    # head map has 4: bilinear alignment on it moves a right pose away)
     "fm_select": "inliers",  # the hypothesis kept: "inliers" (PnP's most), or "cost" (each
     # supported one through the featuremetric stage, the least cost kept)
     "fm_merge_deg": 3.0,  # under "cost": hypotheses PnP brought within this rotation of one
@@ -299,12 +304,15 @@ class Refiner:
         points of the ``fm_templates`` templates nearest it, and its final cost."""
         from matcher.featuremetric import align
 
+        if min(qmap.shape[1:]) < self.cfg["fm_min_cells"]:  # too coarse a map to align on
+            return np.asarray(R, np.float64), np.asarray(t, np.float64), 0.0
         parts = [self._template(r) for r in
                  self.nearest_templates(row, R, t, self.cfg["fm_templates"])]
         feats = np.concatenate([p[0] for p in parts])
         X_m = np.concatenate([p[1] for p in parts])
         R1, t1, _, cost = align(qmap, K, R, t, feats, X_m, parts[0][2], {
             "iterations": self.cfg["featuremetric"], "depth": self.cfg["fm_depth"],
+            "max_points": self.cfg["fm_points"],
             "robust": self.cfg["fm_robust"]})
         return R1, t1, cost
 

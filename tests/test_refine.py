@@ -101,6 +101,20 @@ def test_own_pose_stays_and_more_inliers_win(refiner):
 
 
 @needs_bpy
+def test_least_featuremetric_cost_picks_the_own_view(refiner):
+    """``fm_select="cost"``: the hypotheses all aligned, the least cost wins; from a
+    neighbour's pose and the query's own, the own view wins, with its pose."""
+    t = refiner.templates
+    by_cost = Refiner(refiner.model, t, {"fm_select": "cost"})
+    j = 30
+    i = _neighbour(t, j)
+    res = by_cost.refine(t.image(j), t.K[j], [(i, *_coarse(t, i, j)), (j, t.R_m2c[j],
+                                                                        t.t_m2c[j])])
+    assert not res.fallback
+    assert float(geodesic_deg(res.R_m2c, t.R_m2c[j])) < 1.5
+
+
+@needs_bpy
 def test_no_supported_hypothesis_falls_back_to_the_first_coarse_pose(refiner):
     t = refiner.templates
     res = refiner.refine(t.image(3), t.K[3], [(3, t.R_m2c[3], None)])
