@@ -90,7 +90,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--topk", type=int, default=1, help="estimates per detection")
     ap.add_argument("--no-refine", action="store_true",
                     help="the coarse pose of the best template alone (default: refined by PnP "
-                         "on local-feature matches, matcher.refine; an unsupported refinement "
+                         "on local-feature matches and a featuremetric alignment, "
+                         "matcher.refine; an unsupported refinement "
                          "keeps the coarse pose and is counted in timing.json)")
     ap.add_argument("--box-scale", type=float, default=1.0,
                     help="crop square side = max(w, h) * this (queries and templates)")
