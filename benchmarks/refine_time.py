@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -37,9 +36,7 @@ def main(argv=None) -> int:
                     help="another refine setting, e.g. 'few={\"featuremetric\": 8}'")
     ap.add_argument("--out", default="out/refine_time")
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from predict import detections
-
+    from matcher.evaluation.instances import gt_detections
     from matcher.prediction.inputs import read_image
     from matcher.prediction.predictor import Predictor
     from matcher.refine import Refiner
@@ -52,8 +49,8 @@ def main(argv=None) -> int:
         except json.JSONDecodeError as e:
             raise SystemExit(f"refine_time: --variant {v!r}: not NAME=JSON ({e})") from None
     bop = Path(args.bop)
-    d = detections(bop, "lm")[0]
     scene = bop / "lm" / "test" / "000006"
+    d = gt_detections(scene, [0], (5, 6))[0]  # benchmarks/predict.py's first detection
     K = np.array(json.loads((scene / "scene_camera.json").read_text())[str(d["image_id"])]
                  ["cam_K"]).reshape(3, 3)
     rgb = read_image(scene / "rgb" / f"{d['image_id']:06d}.png")

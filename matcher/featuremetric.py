@@ -50,7 +50,7 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 def _sample(qmap: np.ndarray, uv: np.ndarray, stride: int):
     """Bilinear features (P, C) at pixels ``uv`` (P, 2) and their derivatives (P, C, 2) per px;
     points outside the grid get zeros (and ``inside`` False). ``qmap``: (C, h, w), or (h, w, C)
-    when given as ``_Channels``-last (what ``align`` passes, for contiguous gathers)."""
+    as a ``_ChannelsLast`` (h, w, C) copy (what ``align`` passes: contiguous gathers)."""
     q = qmap.hwc if isinstance(qmap, _ChannelsLast) else np.moveaxis(qmap, 0, -1)
     h, w, _ = q.shape
     x = (uv[:, 0] + 0.5) / stride - 0.5  # cell coordinates: cell j's centre is x = j
@@ -143,7 +143,7 @@ def _lm(q, K, R, t, F, X, stride: int, scale: float, depth: bool, iterations: in
         GAu, GAv = g00 * Au + g01 * Av, g01 * Au + g11 * Av
         H = (Au * wgt) @ GAu.T + (Av * wgt) @ GAv.T
         g = (Au * wgt) @ jr[0] + (Av * wgt) @ jr[1]
-        improved = False
+        improved, step = False, np.zeros(len(cols))
         for _ in range(6):
             try:
                 step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
