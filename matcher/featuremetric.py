@@ -47,11 +47,10 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * (Kx @ Kx)
 
 
-def _sample(qmap: np.ndarray, uv: np.ndarray, stride: int):
-    """Bilinear features (P, C) at pixels ``uv`` (P, 2) and their derivatives (P, C, 2) per px;
-    points outside the grid get zeros (and ``inside`` False). ``qmap``: (C, h, w), or (h, w, C)
-    as a ``_ChannelsLast`` (h, w, C) copy (what ``align`` passes: contiguous gathers)."""
-    q = qmap.hwc if isinstance(qmap, _ChannelsLast) else np.moveaxis(qmap, 0, -1)
+def _sample(q: np.ndarray, uv: np.ndarray, stride: int):
+    """Bilinear features (P, C) at pixels ``uv`` (P, 2) of the channels-last map ``q``
+    (h, w, C; contiguous, so that each corner is one gather) and their derivatives (P, C, 2)
+    per px; points outside the grid get zeros (and ``inside`` False)."""
     h, w, _ = q.shape
     x = (uv[:, 0] + 0.5) / stride - 0.5  # cell coordinates: cell j's centre is x = j
     y = (uv[:, 1] + 0.5) / stride - 0.5
@@ -69,13 +68,6 @@ def _sample(qmap: np.ndarray, uv: np.ndarray, stride: int):
     return f, d, inside
 
 
-class _ChannelsLast:
-    """A (C, h, w) map kept as a contiguous (h, w, C) copy."""
-
-    def __init__(self, qmap: np.ndarray):
-        self.hwc = np.ascontiguousarray(np.moveaxis(np.asarray(qmap, np.float64), 0, -1))
-
-
 def align(qmap: np.ndarray, K: np.ndarray, R0: np.ndarray, t0: np.ndarray,
              feats: np.ndarray, X_m: np.ndarray, stride: int, cfg: dict | None = None
              ) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -89,15 +81,13 @@ def align(qmap: np.ndarray, K: np.ndarray, R0: np.ndarray, t0: np.ndarray,
         keep = np.linspace(0, len(X) - 1, int(cfg["max_points"])).round().astype(int)
         F, X = F[keep], X[keep]
     scale = 2.0 * float(cfg["robust"])  # Cauchy on |r|^2 = 2 dissim
-    depth = bool(cfg.get("depth", False))
-    sharp = _ChannelsLast(qmap)
-    first = _lm(sharp, K, R, t, F, X, stride, scale, depth, 0)[2]
-    R, t, _, cost = _lm(sharp, K, R, t, F, X, stride, scale, depth, int(cfg["iterations"]))
-    return R, t, first, cost
+    q = np.ascontiguousarray(np.moveaxis(np.asarray(qmap, np.float64), 0, -1))  # (h, w, C)
+    return _lm(q, K, R, t, F, X, stride, scale, bool(cfg["depth"]), int(cfg["iterations"]))
 
 
 def _lm(q, K, R, t, F, X, stride: int, scale: float, depth: bool, iterations: int):
-    """Levenberg-Marquardt from (R, t) on the map ``q``: (R, t, cost before, cost after)."""
+    """Levenberg-Marquardt from (R, t) on the (h, w, C) map ``q``: (R, t, cost before, cost
+    after)."""
     def evaluate(R, t):
         Y = X @ R.T
         Xc = Y + t

@@ -25,6 +25,11 @@ def _field(seed: int = 0, C: int = 24, size: int = 56) -> np.ndarray:
     return (f / np.linalg.norm(f, axis=0)).astype(np.float32)
 
 
+def _hwc(q: np.ndarray) -> np.ndarray:
+    """The (h, w, C) layout ``_sample`` reads, from a (C, h, w) map."""
+    return np.ascontiguousarray(np.moveaxis(q.astype(np.float64), 0, -1))
+
+
 def _scene(seed: int = 0):
     """A field, 3D points (mm) and the features they see under the true pose (R, t)."""
     rng = np.random.default_rng(seed)
@@ -34,7 +39,7 @@ def _scene(seed: int = 0):
     t = np.array([3.0, -2.0, 600.0])
     Xc = X @ R.T + t
     uv = (Xc @ K.T)[:, :2] / Xc[:, 2:]
-    f, _, inside = _sample(q.astype(np.float64), uv, STRIDE)
+    f, _, inside = _sample(_hwc(q), uv, STRIDE)
     assert inside.all()
     return q, X, f / np.linalg.norm(f, axis=1, keepdims=True), R, t
 
@@ -89,7 +94,7 @@ def test_no_step_is_taken_at_the_optimum_and_costs_never_rise():
 
 
 def test_sampler_derivatives_match_finite_differences():
-    q = _field(4).astype(np.float64)
+    q = _hwc(_field(4))
     rng = np.random.default_rng(0)
     uv = rng.uniform(20, 200, size=(50, 2))
     f, d, inside = _sample(q, uv, STRIDE)
