@@ -37,7 +37,7 @@ DEFAULTS: dict = {
 }
 
 
-def _rodrigues(w: np.ndarray) -> np.ndarray:
+def rodrigues(w: np.ndarray) -> np.ndarray:
     """(3, 3) rotation of the axis-angle vector ``w`` (rad)."""
     theta = float(np.linalg.norm(w))
     if theta < 1e-12:
@@ -139,7 +139,7 @@ def _lm(q, K, R, t, F, X, stride: int, scale: float, depth: bool, iterations: in
                 step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
             except np.linalg.LinAlgError:
                 break
-            R1 = _rodrigues(step[:3]) @ R
+            R1 = rodrigues(step[:3]) @ R
             t1 = t + np.array([step[3] * t[2] / K[0, 0], step[4] * t[2] / K[1, 1], 0.0])
             if depth:
                 t1 = t1 + step[5] * t

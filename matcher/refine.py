@@ -55,6 +55,10 @@ DEFAULTS: dict = {
     # (AR 0.492 against 0.490 with the featuremetric stage) but flip 17 + 17 of their queries
     # across Acc15's threshold: a coin toss per query; on the LINEMOD-protocol scenes they
     # cost 3-4 points of Acc15
+    "pnp": "ransac",  # first round's outlier rejection: "ransac" (cv2.solvePnPRansac), or
+    # "robust" (matcher.robust_pnp: graduated Cauchy IRLS from the guess; deterministic)
+    "pnp_steps": 8,  # under "robust": Gauss-Newton steps (at most) per scale (16, 8, 4 px)
+    "match_points": 0,  # template points matched at most (evenly spread; 0: every cell)
     "ransac_solver": "iterative",  # minimal solver of RANSAC: "iterative" (from the guess),
     # "epnp", "ap3p" (faster, worse on the validation scenes: 48.1 % Acc15)
     "min_inliers": 12,  # fewer in every hypothesis: the coarse pose is kept (a fallback)
@@ -134,6 +138,8 @@ def make_config(overrides: dict | None = None) -> dict:
     cfg = merge_config(DEFAULTS, overrides, "refine config")
     if cfg["level"] not in LEVELS:
         raise ValueError(f"refine config level must be one of {LEVELS}, not {cfg['level']!r}")
+    if cfg["pnp"] not in ("ransac", "robust"):
+        raise ValueError(f"refine config pnp must be 'ransac' or 'robust', not {cfg['pnp']!r}")
     if cfg["ransac_solver"] not in _SOLVERS:
         raise ValueError(f"refine config ransac_solver must be one of {sorted(_SOLVERS)}, not "
                          f"{cfg['ransac_solver']!r}")
@@ -264,7 +270,14 @@ class Refiner:
         K = np.asarray(K, np.float64)
         rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
         tvec = np.asarray(t, np.float64).reshape(3, 1).copy()
-        if ransac:
+        if ransac and self.cfg["pnp"] == "robust":
+            from matcher.robust_pnp import robust_pnp
+
+            s = float(self.cfg["reproj_px"])
+            R, t = robust_pnp(X, uv, K, R, t, (4 * s, 2 * s, s), self.cfg["pnp_steps"])
+            rvec, tvec = cv2.Rodrigues(R)[0], t.reshape(3, 1).copy()
+            inl = np.flatnonzero(_reprojection(X, uv, K, R, t) < s)
+        elif ransac:
             ok, rvec, tvec, inl = cv2.solvePnPRansac(
                 X, uv, K, None, rvec.copy(), tvec, useExtrinsicGuess=True,
                 iterationsCount=int(self.cfg["iterations"]),
@@ -321,6 +334,9 @@ class Refiner:
         """(R, t, inliers) of one hypothesis, or None when PnP does not support it: RANSAC in
         the first round (unless ``ransac`` is False: a pose already refined), LM after."""
         feats_t, X_m, stride = self._template(int(row))
+        if 0 < self.cfg["match_points"] < len(X_m):  # evenly spread over the cells
+            keep = np.linspace(0, len(X_m) - 1, int(self.cfg["match_points"])).round()
+            feats_t, X_m = feats_t[keep.astype(int)], X_m[keep.astype(int)]
         R, t = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         result = None
         for i, radius in enumerate(self.cfg["radii_px"]):

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from matcher.featuremetric import _rodrigues, _sample, align
+from matcher.featuremetric import rodrigues, _sample, align
 from posekit.geometry.pose_error import geodesic_deg
 
 STRIDE = 4
@@ -35,7 +35,7 @@ def _scene(seed: int = 0):
     rng = np.random.default_rng(seed)
     q = _field(seed)
     X = rng.uniform(-40, 40, size=(800, 3))
-    R = _rodrigues(np.deg2rad([20.0, 30.0, 10.0]))
+    R = rodrigues(np.deg2rad([20.0, 30.0, 10.0]))
     t = np.array([3.0, -2.0, 600.0])
     Xc = X @ R.T + t
     uv = (Xc @ K.T)[:, :2] / Xc[:, 2:]
@@ -45,7 +45,7 @@ def _scene(seed: int = 0):
 
 
 def _perturbed(R, t, rot_deg=(2.0, -1.5, 3.0), shift_mm=(2.0, 1.5, 0.0)):
-    return _rodrigues(np.deg2rad(rot_deg)) @ R, t + np.asarray(shift_mm)
+    return rodrigues(np.deg2rad(rot_deg)) @ R, t + np.asarray(shift_mm)
 
 
 def test_a_perturbed_pose_returns_to_the_true_one():
