@@ -13,16 +13,18 @@ For each hypothesis (a template row with a coarse pose of the query crop):
 2. Guided matching, ``radii_px`` rounds: each 3D point is projected into the query with the
    current pose; its match is the query cell of highest cosine similarity within that radius
    (query px), kept when no other point claims that cell with a higher similarity.
-3. ``cv2.solvePnPRansac`` (the current pose as the guess, ``reproj_px`` inlier threshold),
-   then ``cv2.solvePnPRefineLM`` on the inliers, gives the next pose.
-The hypothesis with the most inliers wins, and ``reseed`` rounds re-run steps 2-3 from the
-template nearest its pose. Then the featuremetric stage (``matcher.featuremetric``,
-``featuremetric`` steps, ``fm_rounds`` rounds) aligns the points and features of the
-``fm_templates`` templates nearest the pose with the query's map by Levenberg-Marquardt, depth
-included (``fm_depth``). With ``fm_select="cost"`` every distinct supported hypothesis goes
-through it and the least cost wins instead. With fewer than ``min_inliers`` in every
-hypothesis, or a refined rotation further than ``max_change_deg`` from its coarse one, the first
-coarse pose is returned and ``fallback`` is set.
+3. The first round rejects outliers by a robust fit from the guess (``pnp="robust"``,
+   ``matcher.robust_pnp``: graduated Cauchy IRLS; or ``"ransac"``: ``cv2.solvePnPRansac``), later
+   rounds keep the matches within ``reproj_px`` of the current pose; ``cv2.solvePnPRefineLM``
+   on those inliers gives the next pose. At most ``match_points`` template points are matched.
+Each supported hypothesis's ``reseed`` rounds re-run steps 2-3 from the template nearest its
+pose, and the one with the most inliers after them wins. Then the featuremetric stage
+(``matcher.featuremetric``, ``featuremetric`` steps, ``fm_rounds`` rounds) aligns the points
+and features of the ``fm_templates`` templates nearest the pose with the query's map by
+Levenberg-Marquardt, depth included (``fm_depth``). With ``fm_select="cost"`` every distinct
+supported hypothesis goes through it and the least cost wins instead. With fewer than
+``min_inliers`` in every hypothesis, or a refined rotation further than ``max_change_deg`` from
+its coarse one, the first coarse pose is returned and ``fallback`` is set.
 
 Features (``level``; ``"auto"``: s4 with an EfficientNet-Lite trunk, else head): ``"s4"``,
 the trunk's stride-4 map (EfficientNet-Lite block 2, 24
@@ -42,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from matcher.guided_match import guided_matches
 from posekit.config_merge import merge_config
 from posekit.geometry.pose_error import geodesic_deg
 
@@ -50,15 +53,19 @@ DEFAULTS: dict = {
     "level": "auto",  # features matched: "s4" / "s8" (trunk strides), "head" (the model's
     # output), "auto": s4 for an EfficientNet-Lite trunk (every shipped model), else head
     "radii_px": [16.0, 8.0],  # guided matching rounds: search radius around each projection
-    "reproj_px": 4.0,  # RANSAC inlier threshold, query px
-    "iterations": 200,  # RANSAC iterations (first round). 100 tie on the validation scenes
-    # (AR 0.492 against 0.490 with the featuremetric stage) but flip 17 + 17 of their queries
-    # across Acc15's threshold: a coin toss per query; on the LINEMOD-protocol scenes they
-    # cost 3-4 points of Acc15
-    "pnp": "ransac",  # first round's outlier rejection: "ransac" (cv2.solvePnPRansac), or
-    # "robust" (matcher.robust_pnp: graduated Cauchy IRLS from the guess; deterministic)
-    "pnp_steps": 8,  # under "robust": Gauss-Newton steps (at most) per scale (16, 8, 4 px)
-    "match_points": 0,  # template points matched at most (evenly spread; 0: every cell)
+    "reproj_px": 4.0,  # inlier threshold of PnP, query px
+    "iterations": 200,  # RANSAC iterations (first round, under "ransac"). 100 tie on the
+    # validation scenes (AR 0.492 against 0.490 with the featuremetric stage) but flip 17 + 17
+    # of their queries across Acc15's threshold: a coin toss per query; on the
+    # LINEMOD-protocol scenes they cost 3-4 points of Acc15
+    "pnp": "robust",  # first round's outlier rejection: "robust" (matcher.robust_pnp:
+    # graduated Cauchy IRLS from the guess at 4, 2, 1 x reproj_px; deterministic), or "ransac"
+    # (cv2.solvePnPRansac). On the validation scenes robust gave Acc15 54.8 % and AR 0.534
+    # against RANSAC's 53.7 % and 0.490, at 0.8x its time
+    "pnp_steps": 4,  # under "robust": Gauss-Newton steps (at most) per scale (8: AR 0.536)
+    "match_points": 800,  # template points matched at most (evenly spread over the cells; 0:
+    # every cell, 1,400-1,700 at 224 px; on the validation scenes 800 gave AR 0.533 against
+    # 0.534, at 0.7x the time)
     "ransac_solver": "iterative",  # minimal solver of RANSAC: "iterative" (from the guess),
     # "epnp", "ap3p" (faster, worse on the validation scenes: 48.1 % Acc15)
     "min_inliers": 12,  # fewer in every hypothesis: the coarse pose is kept (a fallback)
@@ -86,12 +93,15 @@ DEFAULTS: dict = {
     "fm_points": 600,  # points it aligns at most (evenly spread over those templates' cells)
     "fm_min_cells": 16,  # maps with fewer cells a side skip that stage (a 32 px input's
     # head map has 4: bilinear alignment on it moves a right pose away)
-    "fm_select": "inliers",  # the hypothesis kept: "inliers" (PnP's most), or "cost" (each
-    # supported one through the featuremetric stage, the least cost kept)
+    "fm_select": "inliers",  # the hypothesis kept: "inliers" (the most after the reseed
+    # round, each counted against the template nearest its own pose; validation Acc15 59.3 %,
+    # AR 0.549), "pnp_inliers" (the most before it: 56.3 %, 0.533), or "cost" (each
+    # distinct supported one through the featuremetric stage, the least cost kept: 55.6 %)
     "fm_merge_deg": 3.0,  # under "cost": hypotheses PnP brought within this rotation of one
     # with more inliers (same object) are not aligned again
 }
 DEPTHS = ("pnp", "box")
+SELECTS = ("inliers", "pnp_inliers", "cost")
 _SOLVERS = {"iterative": 0, "epnp": 1, "ap3p": 5}  # cv2.SOLVEPNP_ITERATIVE / EPNP / AP3P
 LEVELS = ("auto", "s4", "s8", "head")
 
@@ -102,25 +112,6 @@ def _reprojection(X: np.ndarray, uv: np.ndarray, K: np.ndarray, R, t) -> np.ndar
     z = np.where(P[:, 2] > 1e-6, P[:, 2], np.nan)
     d = np.linalg.norm(P[:, :2] / z[:, None] - uv, axis=1)
     return np.where(np.isfinite(d), d, np.inf)
-
-
-def _parabola_offsets(feats_t: np.ndarray, q: np.ndarray, cell: np.ndarray, h: int, w: int
-                      ) -> np.ndarray:
-    """(P, 2) sub-cell offsets (x, y) in cells, in [-0.5, 0.5], of the similarity peak of each
-    point at its best cell ``cell`` (flat index into the (h, w) grid ``q``: (h * w, C))."""
-    ci, cj = cell // w, cell % w
-    out = np.zeros((len(cell), 2))
-    centre = np.einsum("pc,pc->p", feats_t, q[cell])
-    for axis, (di, dj) in enumerate(((0, 1), (1, 0))):
-        lo_i, lo_j = (ci - di).clip(0, h - 1), (cj - dj).clip(0, w - 1)
-        hi_i, hi_j = (ci + di).clip(0, h - 1), (cj + dj).clip(0, w - 1)
-        lo = np.einsum("pc,pc->p", feats_t, q[lo_i * w + lo_j])
-        hi = np.einsum("pc,pc->p", feats_t, q[hi_i * w + hi_j])
-        curv = lo - 2 * centre + hi
-        inside = (lo_i * w + lo_j != cell) & (hi_i * w + hi_j != cell) & (curv < -1e-6)
-        off = np.where(inside, 0.5 * (lo - hi) / np.where(inside, curv, -1.0), 0.0)
-        out[:, axis] = np.clip(off, -0.5, 0.5)
-    return out
 
 
 @dataclass
@@ -146,10 +137,10 @@ def make_config(overrides: dict | None = None) -> dict:
     if cfg["featuremetric"] < 0 or cfg["fm_rounds"] < 1 or cfg["fm_templates"] < 1:
         raise ValueError(f"refine config: featuremetric >= 0, fm_rounds >= 1 and fm_templates "
                          f">= 1 are required, got {cfg}")
-    if cfg["fm_select"] not in ("inliers", "cost") or (cfg["fm_select"] == "cost" and
-                                                       cfg["featuremetric"] <= 0):
-        raise ValueError(f"refine config fm_select must be 'inliers' or 'cost' (the latter "
-                         f"with featuremetric > 0), not {cfg['fm_select']!r}")
+    if cfg["fm_select"] not in SELECTS or (cfg["fm_select"] == "cost" and
+                                           cfg["featuremetric"] <= 0):
+        raise ValueError(f"refine config fm_select must be one of {SELECTS} ('cost' with "
+                         f"featuremetric > 0), not {cfg['fm_select']!r}")
     if cfg["depth"] not in DEPTHS:
         raise ValueError(f"refine config depth must be one of {DEPTHS}, not {cfg['depth']!r}")
     if cfg["top_k"] < 1 or cfg["min_inliers"] < 4 or cfg["reproj_px"] <= 0 or \
@@ -224,41 +215,6 @@ class Refiner:
         return entry
 
     # ------------------------------------------------------------------ matching
-    @staticmethod
-    def _match(feats_t, X_m, qmap, stride, K, R, t, radius_px, subpixel: bool = False):
-        """Guided matches: (3D points (M, 3), query pixels (M, 2)) under the pose (R, t)."""
-        C, h, w = qmap.shape
-        P = (X_m @ R.T + t) @ K.T
-        front = P[:, 2] > 1e-6
-        uv = P[:, :2] / np.where(front, P[:, 2], 1.0)[:, None]
-        r = int(np.ceil(radius_px / stride))
-        dy, dx = np.mgrid[-r:r + 1, -r:r + 1]
-        ci = np.rint((uv[:, 1] + 0.5) / stride - 0.5).astype(int)[:, None] + dy.reshape(1, -1)
-        cj = np.rint((uv[:, 0] + 0.5) / stride - 0.5).astype(int)[:, None] + dx.reshape(1, -1)
-        cu, cv = (cj + 0.5) * stride - 0.5, (ci + 0.5) * stride - 0.5
-        valid = ((cu - uv[:, :1]) ** 2 + (cv - uv[:, 1:]) ** 2 <= radius_px ** 2) & \
-            (ci >= 0) & (ci < h) & (cj >= 0) & (cj < w) & front[:, None]
-        flat = (ci.clip(0, h - 1) * w + cj.clip(0, w - 1))
-        q = qmap.reshape(C, -1).T  # (h * w, C)
-        sim = np.einsum("pc,pkc->pk", feats_t, q[flat])
-        sim = np.where(valid, sim, -np.inf)
-        best = sim.argmax(axis=1)
-        score = sim[np.arange(len(best)), best]
-        cell = flat[np.arange(len(best)), best]
-        keep = np.isfinite(score)
-        # one point per query cell: the most similar claimant keeps it
-        order = np.lexsort((-score, cell))
-        first = np.ones(len(order), bool)
-        first[1:] = cell[order][1:] != cell[order][:-1]
-        unique = np.zeros(len(best), bool)
-        unique[order[first]] = True
-        keep &= unique
-        pix = np.stack([(cell % w + 0.5) * stride - 0.5, (cell // w + 0.5) * stride - 0.5], 1)
-        if subpixel:
-            pix = pix + stride * _parabola_offsets(feats_t, q, cell, h, w)
-        return (np.ascontiguousarray(X_m[keep], np.float64),
-                np.ascontiguousarray(pix[keep], np.float64))
-
     def _pnp(self, X, uv, K, R, t, ransac: bool):
         """(R, t, inliers) from the matches, or None. ``ransac``: RANSAC from the guess (R, t),
         then Levenberg-Marquardt on its inliers; else (a pose already supported by a previous
@@ -331,8 +287,9 @@ class Refiner:
 
     def refine_one(self, qmap, K, row: int, R0, t0, check_change: bool = True,
                    ransac: bool = True):
-        """(R, t, inliers) of one hypothesis, or None when PnP does not support it: RANSAC in
-        the first round (unless ``ransac`` is False: a pose already refined), LM after."""
+        """(R, t, inliers) of one hypothesis, or None when PnP does not support it: outliers
+        rejected in the first round (``pnp``; unless ``ransac`` is False: a pose already
+        refined), LM after."""
         feats_t, X_m, stride = self._template(int(row))
         if 0 < self.cfg["match_points"] < len(X_m):  # evenly spread over the cells
             keep = np.linspace(0, len(X_m) - 1, int(self.cfg["match_points"])).round()
@@ -340,8 +297,8 @@ class Refiner:
         R, t = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         result = None
         for i, radius in enumerate(self.cfg["radii_px"]):
-            X, uv = self._match(feats_t, X_m, qmap, stride, np.asarray(K, np.float64), R, t,
-                                float(radius), self.cfg["subpixel"])
+            X, uv = guided_matches(feats_t, X_m, qmap, stride, np.asarray(K, np.float64), R, t,
+                                   float(radius), self.cfg["subpixel"])
             result = self._pnp(X, uv, K, R, t, ransac and i == 0)
             if result is None:
                 return None
@@ -372,11 +329,16 @@ class Refiner:
             row, R0, t0 = hypotheses[0]
             t0 = np.full(3, np.nan) if t0 is None else np.asarray(t0, np.float64)
             return Refined(np.asarray(R0, np.float64), t0, int(row), 0, True)
-        if self.cfg["fm_select"] == "inliers":  # the first of the most inliers
+        select = self.cfg["fm_select"]
+        if select == "pnp_inliers":  # the first of the most inliers of the first rounds
             cands = [max(cands, key=lambda c: c[3])]
-        else:
+        elif select == "cost":
             cands = self._distinct(cands)
-        done = [self._finish(qmap, K_crop, *c[:4]) + (c[4],) for c in cands]
+        done = [self._reseed(qmap, K_crop, *c[:4]) + (c[4],) for c in cands]
+        if select == "inliers":  # the first of the most inliers after the reseed round,
+            # each counted against the template nearest its own pose
+            done = [max(done, key=lambda d: d[3])]
+        done = [self._align(qmap, K_crop, *d) for d in done]
         best = min(done, key=lambda d: d[4])  # the least featuremetric cost (one if inliers)
         return Refined(best[1], best[2], best[0], best[3], False, best[5])
 
@@ -391,9 +353,9 @@ class Refiner:
                 kept.append(c)
         return kept
 
-    def _finish(self, qmap, K, row: int, R, t, inliers: int) -> tuple:
-        """(row, R, t, inliers, featuremetric cost) of a supported hypothesis after the reseed
-        rounds and the featuremetric stage (cost 0.0 without it)."""
+    def _reseed(self, qmap, K, row: int, R, t, inliers: int) -> tuple:
+        """(row, R, t, inliers) of a supported hypothesis after the reseed rounds: PnP again
+        from the template nearest its pose, kept when it has no fewer inliers."""
         best = (row, R, t, inliers)
         for _ in range(int(self.cfg["reseed"])):
             row = self.nearest_template(best[0], best[1], best[2])
@@ -405,9 +367,14 @@ class Refiner:
                 break
             best = (row, out[0], out[1] if self.cfg["depth"] == "pnp" else
                     out[1] * (best[2][2] / out[1][2]), out[2])
+        return best
+
+    def _align(self, qmap, K, row: int, R, t, inliers: int, index: int) -> tuple:
+        """(row, R, t, inliers, featuremetric cost, index) after the featuremetric stage
+        (cost 0.0 without it)."""
         if self.cfg["featuremetric"] <= 0:
-            return best + (0.0,)
-        R1, t1 = best[1], best[2]
+            return (row, R, t, inliers, 0.0, index)
+        cost = 0.0
         for _ in range(int(self.cfg["fm_rounds"])):  # the nearest templates anew each round
-            R1, t1, cost = self.featuremetric(qmap, K, best[0], R1, t1)
-        return (best[0], R1, t1, best[3], cost)
+            R, t, cost = self.featuremetric(qmap, K, row, R, t)
+        return (row, R, t, inliers, cost, index)

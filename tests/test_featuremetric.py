@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from matcher.featuremetric import rodrigues, _sample, align
+from matcher.featuremetric import _sample, align, rodrigues
 from posekit.geometry.pose_error import geodesic_deg
 
 STRIDE = 4
