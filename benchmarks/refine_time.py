@@ -8,9 +8,9 @@ predicted ``--repeats`` times under each refinement setting, the settings interl
 a shared machine's noise falls on all alike; the first round warms the caches (template
 features, numba) and is dropped. Reports the median ``refine_s`` per setting and its ratio to
 PnP alone. Default settings: ``defaults`` (matcher.refine.DEFAULTS), ``pnp`` (no
-featuremetric stage), ``fm_1_round``, ``fm_cost`` (every hypothesis aligned). The bank: the
-one ``benchmarks/predict.py --level 2`` renders. Output: ``OUT/refine_time.json`` and a table
-on stdout.
+featuremetric stage), ``fm_1_round``, ``fm_cost`` (every hypothesis aligned), ``ransac`` (the
+defaults before robust PnP). The bank: the one ``benchmarks/predict.py --level 2`` renders.
+Output: ``OUT/refine_time.json`` and a table on stdout.
 """
 
 from __future__ import annotations
@@ -23,7 +23,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {"defaults": {}, "pnp": {"featuremetric": 0}, "fm_1_round": {"fm_rounds": 1},
-            "fm_cost": {"fm_select": "cost"}}
+            "fm_cost": {"fm_select": "cost"},
+            # the defaults before robust PnP: RANSAC on every template cell, the winner by
+            # its inliers before the reseed round
+            "ransac": {"pnp": "ransac", "match_points": 0, "fm_select": "pnp_inliers"}}
 
 
 def main(argv=None) -> int:

@@ -1,5 +1,6 @@
 """Pose refinement beyond the nearest template: 2D-3D correspondences from local features, then
-PnP-RANSAC (after FoundPose's idea; no training, no rendering at run time).
+robust PnP and a featuremetric alignment (after FoundPose's idea; no training, no rendering at
+run time).
 
     from matcher.refine import Refiner
     ref = Refiner(model, templates)                     # a FeatureNet and a TemplateTable
@@ -216,8 +217,9 @@ class Refiner:
 
     # ------------------------------------------------------------------ matching
     def _pnp(self, X, uv, K, R, t, ransac: bool):
-        """(R, t, inliers) from the matches, or None. ``ransac``: RANSAC from the guess (R, t),
-        then Levenberg-Marquardt on its inliers; else (a pose already supported by a previous
+        """(R, t, inliers) from the matches, or None. ``ransac``: outliers rejected from the
+        guess (R, t) (``pnp``: the robust fit, or RANSAC), then Levenberg-Marquardt on the
+        inliers; else (a pose already supported by a previous
         round) LM alone on the matches within ``reproj_px`` of the guess's projection."""
         import cv2
 
