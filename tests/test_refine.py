@@ -115,6 +115,22 @@ def test_least_featuremetric_cost_picks_the_own_view(refiner):
 
 
 @needs_bpy
+@pytest.mark.parametrize("over", [{"pnp": "ransac"}, {"pnp": "both"},
+                                  {"fm_select": "pnp_inliers"}, {"match_points": 0}])
+def test_other_fits_and_choices_land_on_the_own_view(refiner, over):
+    """RANSAC, both fits, the choice before the reseed round and every cell matched: from a
+    neighbour's pose and the query's own, each lands on the own view."""
+    t = refiner.templates
+    other = Refiner(refiner.model, t, over)
+    j = 30
+    i = _neighbour(t, j)
+    res = other.refine(t.image(j), t.K[j], [(i, *_coarse(t, i, j)), (j, t.R_m2c[j],
+                                                                      t.t_m2c[j])])
+    assert not res.fallback and res.inliers >= 12
+    assert float(geodesic_deg(res.R_m2c, t.R_m2c[j])) < 1.5
+
+
+@needs_bpy
 def test_no_supported_hypothesis_falls_back_to_the_first_coarse_pose(refiner):
     t = refiner.templates
     res = refiner.refine(t.image(3), t.K[3], [(3, t.R_m2c[3], None)])
@@ -128,6 +144,7 @@ def test_no_supported_hypothesis_falls_back_to_the_first_coarse_pose(refiner):
                                           ({"top_k": 0}, "top_k"), ({"radii_px": []}, "radii"),
                                           ({"depth": "lidar"}, "depth"),
                                           ({"fm_select": "best"}, "fm_select"),
+                                          ({"pnp": "lmeds"}, "pnp"),
                                           ({"featuremetric": 0, "fm_select": "cost"},
                                            "fm_select"), ({"fm_rounds": 0}, "fm_rounds")])
 def test_bad_configs_are_refused_by_name(over, match):
