@@ -55,6 +55,9 @@ def parse_args(argv=None):
                     "object of the banks on the first image this many times (medians)")
     ap.add_argument("--candidates", action="store_true", help="also keep every verified "
                     "proposal of every image (obj_id, box, LINE-2D, Sim*, edges, margin)")
+    ap.add_argument("--inliers", type=int, default=0, metavar="N", help="with --candidates: "
+                    "the refinement's PnP inliers of the first N candidates of each object "
+                    "appended to each (-1 after the first N; 0 where refinement fell back)")
     ap.add_argument("--rescore", metavar="DETECTION_JSON", help="score the detections of an "
                     "earlier run again (its banks, splits and config) instead of detecting")
     ap.add_argument("--poses", action="store_true", help="also pose each counted ground truth "
@@ -111,7 +114,8 @@ def run(args) -> dict:
     for b in args.bank:
         with Bank(b) as bank:
             objects |= set(bank.object_ids)
-    predictor = Predictor(args.checkpoint, args.bank, refine=args.poses, progress=True,
+    predictor = Predictor(args.checkpoint, args.bank, refine=args.poses or args.inliers > 0,
+                          progress=True,
                           cache_dir=args.cache_dir)
     sym = {}
     for b in args.bank:
@@ -135,7 +139,8 @@ def run(args) -> dict:
                                          edges=d.edges, margin=d.margin) for d in found]})
         if args.candidates:
             rows[-1]["candidates"] = [[d.obj_id, list(d.bbox), d.line2d, d.sim_star, d.edges,
-                                       d.margin] for d in cands]
+                                       d.margin] + _inliers(predictor, rgb, K, d, cands, args)
+                                      for d in cands]
         _, gt_rank = match(rows[-1]["detections"], gts, args.min_visib, "bbox_obj")
         counted = sum(1 for g in gts if g[3] >= args.min_visib)
         print(f"{path.name} scene {sid}: {len(found)} detections, {dt:.2f} s, "
@@ -144,6 +149,18 @@ def run(args) -> dict:
     if args.repeats and rows:
         res["timing"] = _timing(det, rows[0], sorted(objects), args.repeats)
     return res
+
+
+def _inliers(predictor, rgb, K, d, cands, args) -> list:
+    """``[inliers]`` of the refined pose from candidate ``d``'s box, -1 past the first
+    ``--inliers`` candidates of its object; ``[]`` without ``--inliers``."""
+    if not args.inliers:
+        return []
+    rank = [c for c in cands if c.obj_id == d.obj_id].index(d)
+    if rank >= args.inliers:
+        return [-1]
+    est = predictor.predict(rgb, K, d.bbox, obj_id=d.obj_id).estimates[0]
+    return [int(est.inliers) if est.refined else 0]
 
 
 def _timing(det, row: dict, obj_ids, repeats: int) -> dict:
