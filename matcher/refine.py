@@ -103,6 +103,7 @@ DEFAULTS: dict = {
 }
 DEPTHS = ("pnp", "box")
 SELECTS = ("inliers", "pnp_inliers", "cost")
+PNPS = ("robust", "ransac", "both")
 _SOLVERS = {"iterative": 0, "epnp": 1, "ap3p": 5}  # cv2.SOLVEPNP_ITERATIVE / EPNP / AP3P
 LEVELS = ("auto", "s4", "s8", "head")
 
@@ -130,8 +131,8 @@ def make_config(overrides: dict | None = None) -> dict:
     cfg = merge_config(DEFAULTS, overrides, "refine config")
     if cfg["level"] not in LEVELS:
         raise ValueError(f"refine config level must be one of {LEVELS}, not {cfg['level']!r}")
-    if cfg["pnp"] not in ("ransac", "robust"):
-        raise ValueError(f"refine config pnp must be 'ransac' or 'robust', not {cfg['pnp']!r}")
+    if cfg["pnp"] not in PNPS:
+        raise ValueError(f"refine config pnp must be one of {PNPS}, not {cfg['pnp']!r}")
     if cfg["ransac_solver"] not in _SOLVERS:
         raise ValueError(f"refine config ransac_solver must be one of {sorted(_SOLVERS)}, not "
                          f"{cfg['ransac_solver']!r}")
@@ -218,37 +219,52 @@ class Refiner:
     # ------------------------------------------------------------------ matching
     def _pnp(self, X, uv, K, R, t, ransac: bool):
         """(R, t, inliers) from the matches, or None. ``ransac``: outliers rejected from the
-        guess (R, t) (``pnp``: the robust fit, or RANSAC), then Levenberg-Marquardt on the
-        inliers; else (a pose already supported by a previous
+        guess (R, t) (``pnp``: the robust fit, RANSAC, or both with the more inliers kept),
+        then Levenberg-Marquardt on the inliers; else (a pose already supported by a previous
         round) LM alone on the matches within ``reproj_px`` of the guess's projection."""
-        import cv2
-
         if len(X) < self.cfg["min_inliers"]:
             return None
         K = np.asarray(K, np.float64)
-        rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
-        tvec = np.asarray(t, np.float64).reshape(3, 1).copy()
-        if ransac and self.cfg["pnp"] == "robust":
+        R, t = np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3)
+        if not ransac:
+            return self._lm(X, uv, K, R, t)
+        out = []
+        if self.cfg["pnp"] in ("robust", "both"):
             from matcher.robust_pnp import robust_pnp
 
             s = float(self.cfg["reproj_px"])
-            R, t = robust_pnp(X, uv, K, R, t, (4 * s, 2 * s, s), self.cfg["pnp_steps"])
-            rvec, tvec = cv2.Rodrigues(R)[0], t.reshape(3, 1).copy()
-            inl = np.flatnonzero(_reprojection(X, uv, K, R, t) < s)
-        elif ransac:
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(
-                X, uv, K, None, rvec.copy(), tvec, useExtrinsicGuess=True,
-                iterationsCount=int(self.cfg["iterations"]),
-                reprojectionError=float(self.cfg["reproj_px"]),
-                flags=_SOLVERS[self.cfg["ransac_solver"]])
-            if not ok or inl is None:
-                return None
-            inl = inl[:, 0]
-        else:
+            out.append(self._lm(X, uv, K, *robust_pnp(X, uv, K, R, t, (4 * s, 2 * s, s),
+                                                      self.cfg["pnp_steps"])))
+        if self.cfg["pnp"] in ("ransac", "both"):
+            out.append(self._ransac(X, uv, K, R, t))
+        out = [o for o in out if o is not None]
+        return max(out, key=lambda o: o[2]) if out else None  # the first of the most inliers
+
+    def _ransac(self, X, uv, K, R, t):
+        """``cv2.solvePnPRansac`` from the guess, then ``_lm`` from its pose; or None."""
+        import cv2
+
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X, uv, K, None, cv2.Rodrigues(R)[0], t.reshape(3, 1).copy(),
+            useExtrinsicGuess=True, iterationsCount=int(self.cfg["iterations"]),
+            reprojectionError=float(self.cfg["reproj_px"]),
+            flags=_SOLVERS[self.cfg["ransac_solver"]])
+        if not ok or inl is None:
+            return None
+        return self._lm(X, uv, K, cv2.Rodrigues(rvec)[0], tvec[:, 0], inl[:, 0])
+
+    def _lm(self, X, uv, K, R, t, inl=None):
+        """(R, t, inliers): ``cv2.solvePnPRefineLM`` from (R, t) on the inliers ``inl``
+        (default: the matches within ``reproj_px`` of its projection), the inliers counted
+        anew after it; None with too few."""
+        import cv2
+
+        if inl is None:
             inl = np.flatnonzero(_reprojection(X, uv, K, R, t) < self.cfg["reproj_px"])
         if len(inl) < self.cfg["min_inliers"]:
             return None
-        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], K, None, rvec, tvec)
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], K, None, cv2.Rodrigues(R)[0],
+                                          np.asarray(t, np.float64).reshape(3, 1).copy())
         R1, t1 = cv2.Rodrigues(rvec)[0], tvec[:, 0]
         return R1, t1, int((_reprojection(X, uv, K, R1, t1) < self.cfg["reproj_px"]).sum())
 
