@@ -138,9 +138,14 @@ def run(args) -> dict:
                                          line2d=d.line2d, sim_star=d.sim_star,
                                          edges=d.edges, margin=d.margin) for d in found]})
         if args.candidates:
+            seen: dict[int, int] = {}
+            rank = []  # each candidate's place among its object's, in proposal order
+            for d in cands:
+                rank.append(seen.get(d.obj_id, 0))
+                seen[d.obj_id] = rank[-1] + 1
             rows[-1]["candidates"] = [[d.obj_id, list(d.bbox), d.line2d, d.sim_star, d.edges,
-                                       d.margin] + _inliers(predictor, rgb, K, d, cands, args)
-                                      for d in cands]
+                                       d.margin] + _inliers(predictor, rgb, K, d, r, args)
+                                      for d, r in zip(cands, rank, strict=True)]
         _, gt_rank = match(rows[-1]["detections"], gts, args.min_visib, "bbox_obj")
         counted = sum(1 for g in gts if g[3] >= args.min_visib)
         print(f"{path.name} scene {sid}: {len(found)} detections, {dt:.2f} s, "
@@ -151,12 +156,12 @@ def run(args) -> dict:
     return res
 
 
-def _inliers(predictor, rgb, K, d, cands, args) -> list:
+def _inliers(predictor, rgb, K, d, rank: int, args) -> list:
     """``[inliers]`` of the refined pose from candidate ``d``'s box, -1 past the first
-    ``--inliers`` candidates of its object; ``[]`` without ``--inliers``."""
+    ``--inliers`` candidates of its object (``rank``: its place among them); ``[]`` without
+    ``--inliers``."""
     if not args.inliers:
         return []
-    rank = [c for c in cands if c.obj_id == d.obj_id].index(d)
     if rank >= args.inliers:
         return [-1]
     est = predictor.predict(rgb, K, d.bbox, obj_id=d.obj_id).estimates[0]

@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from posekit.config_merge import merge_config
+from posekit.geometry.pose_error import rotation_vector_matrix
 
 DEFAULTS: dict = {
     "iterations": 15,  # Levenberg-Marquardt steps at most (each accepted only if the cost falls)
@@ -35,16 +36,6 @@ DEFAULTS: dict = {
     "depth": False,  # True: the depth along the ray to the object's origin moves too
     "max_points": 600,  # points aligned at most (evenly spread when there are more)
 }
-
-
-def rodrigues(w: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of the axis-angle vector ``w`` (rad)."""
-    theta = float(np.linalg.norm(w))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = w / theta
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * (Kx @ Kx)
 
 
 def _sample(q: np.ndarray, uv: np.ndarray, stride: int):
@@ -139,7 +130,7 @@ def _lm(q, K, R, t, F, X, stride: int, scale: float, depth: bool, iterations: in
                 step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
             except np.linalg.LinAlgError:
                 break
-            R1 = rodrigues(step[:3]) @ R
+            R1 = rotation_vector_matrix(step[:3]) @ R
             t1 = t + np.array([step[3] * t[2] / K[0, 0], step[4] * t[2] / K[1, 1], 0.0])
             if depth:
                 t1 = t1 + step[5] * t

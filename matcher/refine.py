@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 from matcher.guided_match import guided_matches
+from matcher.robust_pnp import project, robust_pnp
 from posekit.config_merge import merge_config
 from posekit.geometry.pose_error import geodesic_deg
 
@@ -110,10 +111,8 @@ LEVELS = ("auto", "s4", "s8", "head")
 
 def _reprojection(X: np.ndarray, uv: np.ndarray, K: np.ndarray, R, t) -> np.ndarray:
     """(M,) px distances between ``uv`` and the projections of ``X`` (mm) under (R, t)."""
-    P = (X @ np.asarray(R).T + np.asarray(t).reshape(3)) @ K.T
-    z = np.where(P[:, 2] > 1e-6, P[:, 2], np.nan)
-    d = np.linalg.norm(P[:, :2] / z[:, None] - uv, axis=1)
-    return np.where(np.isfinite(d), d, np.inf)
+    Xc, _, p = project(X, K, np.asarray(R), np.asarray(t).reshape(3))
+    return np.where(Xc[:, 2] > 1e-6, np.linalg.norm(p - uv, axis=1), np.inf)  # behind: inf
 
 
 @dataclass
@@ -230,8 +229,6 @@ class Refiner:
             return self._lm(X, uv, K, R, t)
         out = []
         if self.cfg["pnp"] in ("robust", "both"):
-            from matcher.robust_pnp import robust_pnp
-
             s = float(self.cfg["reproj_px"])
             out.append(self._lm(X, uv, K, *robust_pnp(X, uv, K, R, t, (4 * s, 2 * s, s),
                                                       self.cfg["pnp_steps"])))

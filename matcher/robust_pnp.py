@@ -20,10 +20,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from matcher.featuremetric import rodrigues
+from posekit.geometry.pose_error import rotation_vector_matrix
 
 
-def _project(X: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray):
+def project(X: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray):
     """Camera points (M, 3) mm, their depths (M,) (clamped to 1e-6) and pixels (M, 2)."""
     Xc = X @ R.T + t
     z = np.maximum(Xc[:, 2], 1e-6)
@@ -59,7 +59,7 @@ def robust_pnp(X_m: np.ndarray, uv: np.ndarray, K: np.ndarray, R0: np.ndarray,
     for s in scales_px:
         s2 = float(s) ** 2
         lam = 1e-3
-        Xc, z, p = _project(X, K, R, t)
+        Xc, z, p = project(X, K, R, t)
         front = Xc[:, 2] > 1e-6
         e = p - obs
         cost = _cost((e * e).sum(1), front, s2)
@@ -75,8 +75,8 @@ def robust_pnp(X_m: np.ndarray, uv: np.ndarray, K: np.ndarray, R0: np.ndarray,
                     step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
                 except np.linalg.LinAlgError:
                     break
-                R1, t1 = rodrigues(step[:3]) @ R, t + step[3:]
-                Xc1, z1, p1 = _project(X, K, R1, t1)
+                R1, t1 = rotation_vector_matrix(step[:3]) @ R, t + step[3:]
+                Xc1, z1, p1 = project(X, K, R1, t1)
                 front1 = Xc1[:, 2] > 1e-6
                 e1 = p1 - obs
                 c1 = _cost((e1 * e1).sum(1), front1, s2)

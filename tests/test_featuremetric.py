@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from matcher.featuremetric import _sample, align, rodrigues
-from posekit.geometry.pose_error import geodesic_deg
+from matcher.featuremetric import _sample, align
+from posekit.geometry.pose_error import geodesic_deg, rotation_vector_matrix
 
 STRIDE = 4
 K = np.array([[500.0, 0, 111.5], [0, 500.0, 111.5], [0, 0, 1]])
@@ -35,7 +35,7 @@ def _scene(seed: int = 0):
     rng = np.random.default_rng(seed)
     q = _field(seed)
     X = rng.uniform(-40, 40, size=(800, 3))
-    R = rodrigues(np.deg2rad([20.0, 30.0, 10.0]))
+    R = rotation_vector_matrix(np.deg2rad([20.0, 30.0, 10.0]))
     t = np.array([3.0, -2.0, 600.0])
     Xc = X @ R.T + t
     uv = (Xc @ K.T)[:, :2] / Xc[:, 2:]
@@ -45,7 +45,7 @@ def _scene(seed: int = 0):
 
 
 def _perturbed(R, t, rot_deg=(2.0, -1.5, 3.0), shift_mm=(2.0, 1.5, 0.0)):
-    return rodrigues(np.deg2rad(rot_deg)) @ R, t + np.asarray(shift_mm)
+    return rotation_vector_matrix(np.deg2rad(rot_deg)) @ R, t + np.asarray(shift_mm)
 
 
 def test_a_perturbed_pose_returns_to_the_true_one():

@@ -7,9 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from matcher.featuremetric import rodrigues
-from matcher.robust_pnp import _jacobian, _project, robust_pnp
-from posekit.geometry.pose_error import geodesic_deg
+from matcher.robust_pnp import _jacobian, project, robust_pnp
+from posekit.geometry.pose_error import geodesic_deg, rotation_vector_matrix
 
 K = np.array([[600.0, 0, 112], [0, 600.0, 112], [0, 0, 1]])
 
@@ -19,16 +18,16 @@ def _scene(seed: int, outliers: float = 0.0, noise_px: float = 0.0, n: int = 400
     fraction of outliers displaced up to 16 px (the first matching round's radius)."""
     rng = np.random.default_rng(seed)
     X = rng.normal(size=(n, 3)) * 40
-    R = rodrigues(np.deg2rad([20.0, 30.0, 10.0]))
+    R = rotation_vector_matrix(np.deg2rad([20.0, 30.0, 10.0]))
     t = np.array([5.0, -3.0, 600.0])
-    uv = _project(X, K, R, t)[2] + rng.normal(size=(n, 2)) * noise_px
+    uv = project(X, K, R, t)[2] + rng.normal(size=(n, 2)) * noise_px
     bad = rng.random(n) < outliers
     uv[bad] += rng.uniform(-16, 16, (int(bad.sum()), 2))
     return X, uv, R, t, rng
 
 
 def _start(R, t, rot_deg=(8.0, -6.0, 5.0), shift_mm=(10.0, 5.0, 30.0)):
-    return rodrigues(np.deg2rad(rot_deg)) @ R, t + np.asarray(shift_mm)
+    return rotation_vector_matrix(np.deg2rad(rot_deg)) @ R, t + np.asarray(shift_mm)
 
 
 def test_exact_matches_give_the_pose():
@@ -64,13 +63,13 @@ def test_deterministic_and_the_start_is_kept_without_a_better_pose():
 
 def test_jacobian_matches_finite_differences():
     X, _, R, t, _ = _scene(5, n=20)
-    Xc, z, uv = _project(X, K, R, t)
+    Xc, z, uv = project(X, K, R, t)
     A = _jacobian(Xc - t, Xc, z, K[0, 0], K[1, 1])  # (2, M, 6)
     h = 1e-6
     for k in range(6):
         step = np.zeros(6)
         step[k] = h
-        uv1 = _project(X, K, rodrigues(step[:3]) @ R, t + step[3:])[2]
+        uv1 = project(X, K, rotation_vector_matrix(step[:3]) @ R, t + step[3:])[2]
         num = (uv1 - uv) / h
         np.testing.assert_allclose(A[0, :, k], num[:, 0], rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(A[1, :, k], num[:, 1], rtol=1e-4, atol=1e-4)
@@ -84,7 +83,7 @@ def test_points_behind_the_camera_do_not_break_it():
     X = X.copy()
     behind = np.array([0.0, 0.0, -100.0]) + rng.normal(size=(80, 3)) * 20  # camera frame
     X[:80] = (behind - t0) @ R0  # object frame under the start pose
-    assert np.all(_project(X[:80], K, R0, t0)[0][:, 2] < 0)
+    assert np.all(project(X[:80], K, R0, t0)[0][:, 2] < 0)
     R1, t1 = robust_pnp(X, uv, K, R0, t0)
     assert np.all(np.isfinite(R1)) and np.all(np.isfinite(t1))
     assert float(geodesic_deg(R1, R)) < 0.5 and abs(t1[2] - t[2]) < 3.0

@@ -102,6 +102,14 @@ def geodesic_deg(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
     return np.rad2deg(np.arctan2(sin, np.clip(cos, -1.0, 1.0)))
 
 
+def rotation_vector_matrix(w: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of the rotation vector ``w`` (3,) (axis times angle, rad); identity
+    for a zero vector."""
+    w = np.asarray(w, dtype=np.float64)
+    theta = float(np.linalg.norm(w))
+    return np.eye(3) if theta < 1e-12 else axis_angle_matrix(w / theta, theta)
+
+
 def axis_angle_matrix(axis: np.ndarray, angle_rad: np.ndarray | float) -> np.ndarray:
     """Rodrigues rotation about ``axis`` (right-hand rule).
 
