@@ -65,6 +65,10 @@ def parse_args(argv=None):
     args = ap.parse_args(argv)
     if not args.rescore and not (args.bank and args.split):
         ap.error("--bank and --split are required (or --rescore)")
+    if args.inliers and not args.candidates:
+        ap.error("--inliers goes with --candidates (the inliers are a column of each)")
+    if args.inliers < 0:
+        ap.error(f"--inliers must be >= 0, not {args.inliers}")
     if args.rescore and not Path(args.rescore).is_file():
         ap.error(f"--rescore {args.rescore}: no such file")
     return args
